@@ -1,0 +1,81 @@
+"""Lubricators and their controllers (SPEC §3)."""
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from schemas.common import ConfigModel
+
+RailSide = Literal["left", "right"]
+"""A rail of a track, left or right relative to the track's running direction."""
+
+
+class PerWheelController(ConfigModel):
+    """Seed 000: a dose on every flange-contact wheel that passes (target ``wheels``)."""
+
+    type: Literal["per_wheel"] = "per_wheel"
+    dose_g: float = Field(5.0, gt=0.0, le=100.0, description="Dose per flange-contact wheel (g).")
+    every_n_trains: int = Field(1, ge=1, le=1000, description="Dose every N-th passing train.")
+
+
+class PulseController(ConfigModel):
+    """Thesis, Hy-Power: ``pulses`` pulses of a fixed volume every N trains, onto the rail.
+
+    "2×3" is two pulses every three trains (thesis §5.1.2); a pulse is 1.4 cm³ (thesis Table 1).
+    """
+
+    type: Literal["pulses"] = "pulses"
+    pulses: int = Field(2, ge=1, le=50, description="Pulses per shot.")
+    every_n_trains: int = Field(3, ge=1, le=1000, description="A shot every N-th passing train.")
+    pulse_volume_cm3: float = Field(1.4, gt=0.0, le=50.0, description="Volume per pulse (cm³).")
+    grease_density_g_cm3: float = Field(0.9, gt=0.5, le=2.0, description="Grease density (g/cm³).")
+
+    @property
+    def shot_mass_g(self) -> float:
+        """Mass of one shot, all pulses (g)."""
+        return self.pulses * self.pulse_volume_cm3 * self.grease_density_g_cm3
+
+
+Controller = Annotated[PerWheelController | PulseController, Field(discriminator="type")]
+
+
+class Reservoir(ConfigModel):
+    """Grease reservoir of a lubricator (thesis: 25 kg)."""
+
+    capacity_kg: float = Field(25.0, gt=0.0, le=1000.0, description="Full reservoir (kg).")
+    initial_kg: float | None = Field(
+        None, ge=0.0, le=1000.0, description="Level at the start (kg); default full.",
+    )
+    low_level_kg: float = Field(2.5, ge=0.0, le=1000.0, description="Low-level alert below (kg).")
+
+
+class Lubricator(ConfigModel):
+    """A wayside lubricator: where it is, which rails it greases and what it is set to do."""
+
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    track: str = Field(min_length=1, max_length=64)
+    chainage_m: float = Field(ge=0.0, le=1_000_000.0, description="Position on its track (m).")
+    rails: tuple[RailSide, ...] = Field(
+        ("right",), min_length=1, max_length=2, description="Rails it greases.",
+    )
+    controller: Controller = PerWheelController()
+    applicator_length_m: float = Field(
+        1.0, gt=0.0, le=50.0,
+        description="Length downstream of the chainage over which a rail deposit is spread (m).",
+    )
+    reservoir: Reservoir = Reservoir()
+    enabled: bool = True
+
+
+class LubricatorPlacement(ConfigModel):
+    """Seed 000's placement rule, to generate lubricators for every track of a line.
+
+    A lubricator where a curve of radius below ``radius_below_m`` starts (in the running
+    direction) and another after every ``spacing_m`` inside the same curve, on its outer rail.
+    """
+
+    radius_below_m: float = Field(1000.0, gt=0.0, le=100_000.0, description="Radius threshold (m).")
+    spacing_m: float = Field(500.0, gt=1.0, le=100_000.0, description="Spacing inside a curve (m).")
+    controller: Controller = PerWheelController()
+    applicator_length_m: float = Field(1.0, gt=0.0, le=50.0, description="Applicator length (m).")
+    reservoir: Reservoir = Reservoir()

@@ -1,0 +1,72 @@
+"""A slow, obviously correct oracle of the transport kernel: SPEC §1 line by line.
+
+Plain Python floats and lists, every wheel over every segment, no skipping, no saturation
+shortcut. The numba kernel must agree with it.
+"""
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass
+class NaiveResult:
+    rail_mg: list[float]
+    wheel_exit_mg: list[float]
+    energy_j: list[float]
+    consumed_mg: list[float]
+    wear_ug: list[float]
+    mu: list[list[float]]  # per wheel, NaN out of flange contact
+    wheel_mg: list[list[float]]  # per wheel, lubricant brought into each segment
+
+
+def wear_rate(iw: float) -> float:
+    if iw < 10.4:
+        return 5.3 * iw
+    if iw <= 77.2:
+        return 55.0
+    return 61.9 * iw
+
+
+def naive_transport(
+    rail_mg, q_max_j, *, mu_lub, mu_dry, c_per_mg, k_consume, s_wheel, dx_m,
+    doses=None, area_mm2=None, wheel_mg_in=None,
+) -> NaiveResult:
+    """``doses``: {(wheel, segment): mg}; ``area_mm2``: wheels × segments or None (50)."""
+    rail = [float(x) for x in rail_mg]
+    n_wheels, n_seg = len(q_max_j), len(rail)
+    doses = doses or {}
+    energy = [0.0] * n_seg
+    consumed = [0.0] * n_seg
+    wear = [0.0] * n_seg
+    mu_rec, wheel_rec, exits = [], [], []
+    for w in range(n_wheels):
+        wheel = 0.0 if wheel_mg_in is None else float(wheel_mg_in[w])
+        mu_row, wheel_row = [], []
+        for i in range(n_seg):
+            wheel += doses.get((w, i), 0.0)  # step 1
+            wheel_row.append(wheel)
+            q = float(q_max_j[w][i])
+            if q == 0.0:  # step 2: not in flange contact
+                mu_row.append(math.nan)
+                continue
+            total = wheel + rail[i]  # step 3
+            if total > 0.0:
+                mu = mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * total)
+                e = mu * q
+                used = min(total, k_consume * e)
+                total -= used
+                wheel = s_wheel * total
+                rail[i] = total - wheel
+            else:
+                mu = mu_dry
+                e = mu_dry * q
+                used = 0.0
+            area = 50.0 if area_mm2 is None else float(area_mm2[w][i])
+            wear[i] += wear_rate(e / (dx_m * area)) * dx_m * area
+            energy[i] += e
+            consumed[i] += used
+            mu_row.append(mu)
+        mu_rec.append(mu_row)
+        wheel_rec.append(wheel_row)
+        exits.append(wheel)
+    return NaiveResult(rail, exits, energy, consumed, wear, mu_rec, wheel_rec)

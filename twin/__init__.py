@@ -1,0 +1,1 @@
+"""The lubrication model: geometry, contact conditions, the transport kernel, the twin state."""

@@ -1,0 +1,257 @@
+"""The lubricant transport kernel of seed 000, section 2 (SPEC §1).
+
+Three levels, after stumpy: ``_transport_rail`` is the numba kernel (arrays and scalars only,
+writes into preallocated outputs, no allocation in the loop); ``transport_rail`` validates,
+prepares and calls it; ``twin.model.TwinModel`` holds the state on top.
+
+One call advances one rail through one passage: every flange-contact wheel of the train runs
+over the rail in order, front wheel first, segment by segment in the direction of travel.
+For wheel ``w`` at segment ``i`` (SPEC §1 steps 1-4):
+
+1. a dose at ``i`` is added to ``wheel_mg`` (even out of flange contact; it is carried on);
+2. out of flange contact (``q_max[w, i] == 0``) nothing else happens;
+3. in flange contact, with ``total = wheel_mg + rail_mg[i]`` (mg):
+   ``mu = mu_lub + (mu_dry - mu_lub) exp(-c total)`` (seed 000 eq. (1), corrected),
+   ``E = mu q_max[w, i]`` (J), ``total -= min(total, k_consume E)`` (mg; seed 000, 0.003 mg/J),
+   ``wheel_mg = s_wheel total``, ``rail_mg[i] = total - wheel_mg`` (seed 000, s_wheel = 0.75);
+   a dry contact (``total == 0``) dissipates ``mu_dry q_max`` and moves nothing;
+4. ``wheel_mg`` moves on to ``i + 1``.
+
+Work is skipped only where nothing can change: segments out of flange contact are jumped
+over by precomputed contact runs (doses there are still applied), and ``exp`` is skipped
+where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.parameters import TransportParameters
+from twin.friction import saturation_mg
+from twin.jit import jit
+from twin.wear import wear_rate_ug_per_m_mm2
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class ContactRuns:
+    """Runs of consecutive flange-contact segments per wheel, in CSR form.
+
+    Wheel ``w`` is in flange contact on segments ``lo[r] <= i < hi[r]`` for
+    ``ptr[w] <= r < ptr[w + 1]``.
+    """
+
+    ptr: IntArray
+    lo: IntArray
+    hi: IntArray
+
+    @classmethod
+    def from_q_max(cls, q_max_j: FloatArray) -> "ContactRuns":
+        """The runs where ``q_max_j > 0``, per wheel (row)."""
+        ptr = [0]
+        lo: list[int] = []
+        hi: list[int] = []
+        for row in q_max_j:
+            contact = np.concatenate(([False], row > 0.0, [False]))
+            edges = np.flatnonzero(np.diff(contact.astype(np.int8)))
+            lo.extend(edges[0::2].tolist())
+            hi.extend(edges[1::2].tolist())
+            ptr.append(len(lo))
+        return cls(
+            np.asarray(ptr, dtype=np.int64),
+            np.asarray(lo, dtype=np.int64),
+            np.asarray(hi, dtype=np.int64),
+        )
+
+
+@dataclass
+class RailPassageOutput:
+    """What one rail's passage produced, all arrays in travel order (segment 0 met first).
+
+    ``mu_rec``/``wheel_rec`` hold one row per recorded wheel: ``wheel_rec[r, i]`` is the
+    lubricant (mg) the wheel brings into segment ``i`` after any dose there, ``mu_rec[r, i]``
+    the friction coefficient it met there (NaN where it is not in flange contact).
+    """
+
+    energy_j: FloatArray
+    consumed_mg: FloatArray
+    wear_ug: FloatArray
+    wheel_exit_mg: FloatArray
+    mu_rec: FloatArray
+    wheel_rec: FloatArray
+
+
+@jit
+def _contact_step(
+    wheel_mg: float,
+    rail_mg: float,
+    q_j: float,
+    area_mm2: float,
+    dx_m: float,
+    mu_lub: float,
+    mu_dry: float,
+    c_per_mg: float,
+    k_consume: float,
+    s_wheel: float,
+    saturation: float,
+) -> tuple[float, float, float, float, float, float]:
+    """One wheel in flange contact over one segment: (wheel, rail, mu, E, consumed, wear)."""
+    total = wheel_mg + rail_mg
+    if total > 0.0:
+        if total >= saturation:
+            mu = mu_lub
+        else:
+            mu = mu_lub + (mu_dry - mu_lub) * np.exp(-c_per_mg * total)
+        energy = mu * q_j
+        consumed = min(total, k_consume * energy)
+        total -= consumed
+        wheel_mg = s_wheel * total
+        rail_mg = total - wheel_mg
+    else:
+        mu = mu_dry
+        energy = mu_dry * q_j
+        consumed = 0.0
+    # thesis eq. 22 with Iw = E / (dx A) (N/mm²); wear mass = rate * dx * A (µg)
+    wear = wear_rate_ug_per_m_mm2(energy / (dx_m * area_mm2)) * dx_m * area_mm2
+    return wheel_mg, rail_mg, mu, energy, consumed, wear
+
+
+@jit
+def _transport_rail(
+    rail_mg: FloatArray,
+    q_max_j: FloatArray,
+    area_mm2: FloatArray,
+    run_ptr: IntArray,
+    run_lo: IntArray,
+    run_hi: IntArray,
+    dose_seg: IntArray,
+    dose_mg: FloatArray,
+    wheel_mg: FloatArray,
+    record_row: IntArray,
+    mu_rec: FloatArray,
+    wheel_rec: FloatArray,
+    energy_j: FloatArray,
+    consumed_mg: FloatArray,
+    wear_ug: FloatArray,
+    dx_m: float,
+    mu_lub: float,
+    mu_dry: float,
+    c_per_mg: float,
+    k_consume: float,
+    s_wheel: float,
+    saturation: float,
+) -> None:
+    n_wheels, n_seg = q_max_j.shape
+    n_doses = dose_seg.shape[0]
+    for w in range(n_wheels):
+        carried = wheel_mg[w]
+        k = 0
+        row = record_row[w]
+        if row >= 0:
+            # Recorded wheels walk every segment so their records are complete.
+            for i in range(n_seg):
+                if k < n_doses and dose_seg[k] == i:
+                    carried += dose_mg[w, k]
+                    k += 1
+                wheel_rec[row, i] = carried
+                q = q_max_j[w, i]
+                if q > 0.0:
+                    carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
+                        carried, rail_mg[i], q, area_mm2[w, i], dx_m, mu_lub, mu_dry,
+                        c_per_mg, k_consume, s_wheel, saturation,
+                    )
+                    mu_rec[row, i] = mu
+                    energy_j[i] += energy
+                    consumed_mg[i] += consumed
+                    wear_ug[i] += wear
+                else:
+                    mu_rec[row, i] = np.nan
+        else:
+            for r in range(run_ptr[w], run_ptr[w + 1]):
+                lo = run_lo[r]
+                while k < n_doses and dose_seg[k] < lo:
+                    carried += dose_mg[w, k]
+                    k += 1
+                for i in range(lo, run_hi[r]):
+                    if k < n_doses and dose_seg[k] == i:
+                        carried += dose_mg[w, k]
+                        k += 1
+                    carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
+                        carried, rail_mg[i], q_max_j[w, i], area_mm2[w, i], dx_m, mu_lub,
+                        mu_dry, c_per_mg, k_consume, s_wheel, saturation,
+                    )
+                    energy_j[i] += energy
+                    consumed_mg[i] += consumed
+                    wear_ug[i] += wear
+            while k < n_doses:
+                carried += dose_mg[w, k]
+                k += 1
+        wheel_mg[w] = carried
+
+
+def transport_rail(
+    rail_mg: FloatArray,
+    q_max_j: FloatArray,
+    params: TransportParameters,
+    *,
+    dx_m: float,
+    area_mm2: FloatArray | None = None,
+    runs: ContactRuns | None = None,
+    dose_seg: npt.ArrayLike = (),
+    dose_mg: npt.ArrayLike | None = None,
+    wheel_mg_in: FloatArray | None = None,
+    record_wheels: tuple[int, ...] = (),
+) -> RailPassageOutput:
+    """Advance one rail through one passage, in place on ``rail_mg`` (mg per segment).
+
+    ``q_max_j`` (wheels × segments, J) is the frictional energy per wheel and segment at
+    mu = 1, zero out of flange contact; rows are wheels front to back, columns segments in
+    the direction of travel. ``dose_seg`` (segment indices) with ``dose_mg`` (wheels × doses,
+    mg) are the wheel doses; rail deposits are added to ``rail_mg`` by the caller before the
+    call (SPEC §1 step 0). ``wheel_mg_in`` is the lubricant each wheel brings into segment 0
+    (zero for a whole track; a chunk passes on the previous chunk's ``wheel_exit_mg``).
+    ``area_mm2`` (wheels × segments) is the contact area for the wear index (default 50 mm²).
+    """
+    q = np.ascontiguousarray(q_max_j, dtype=np.float64)
+    if q.ndim != 2 or rail_mg.shape != (q.shape[1],):
+        raise ValueError(
+            f"q_max_j must be wheels × segments matching rail_mg; got {q.shape} and {rail_mg.shape}"
+        )
+    if rail_mg.dtype != np.float64 or not rail_mg.flags.c_contiguous:
+        raise ValueError("rail_mg must be a contiguous float64 array (it is updated in place)")
+    n_wheels, n_seg = q.shape
+    area = np.full_like(q, 50.0) if area_mm2 is None else np.ascontiguousarray(area_mm2, np.float64)
+    if area.shape != q.shape or not np.all(area > 0.0):
+        raise ValueError("area_mm2 must be positive and shaped like q_max_j")
+    runs = runs or ContactRuns.from_q_max(q)
+    segs = np.asarray(dose_seg, dtype=np.int64).reshape(-1)
+    doses = (
+        np.zeros((n_wheels, 0)) if dose_mg is None else np.asarray(dose_mg, dtype=np.float64)
+    ).reshape(n_wheels, segs.shape[0])
+    if segs.size:
+        if np.any(np.diff(segs) <= 0) or segs[0] < 0 or segs[-1] >= n_seg:
+            raise ValueError("dose_seg must be strictly increasing segment indices on the rail")
+        if not np.all(np.isfinite(doses)) or np.any(doses < 0.0):
+            raise ValueError("dose_mg must be finite and non-negative (mg)")
+    carried = np.zeros(n_wheels) if wheel_mg_in is None else np.array(wheel_mg_in, np.float64)
+    record_row = np.full(n_wheels, -1, dtype=np.int64)
+    for row, wheel in enumerate(record_wheels):
+        record_row[wheel] = row
+    out = RailPassageOutput(
+        energy_j=np.zeros(n_seg),
+        consumed_mg=np.zeros(n_seg),
+        wear_ug=np.zeros(n_seg),
+        wheel_exit_mg=carried,
+        mu_rec=np.full((len(record_wheels), n_seg), np.nan),
+        wheel_rec=np.zeros((len(record_wheels), n_seg)),
+    )
+    _transport_rail(
+        rail_mg, q, area, runs.ptr, runs.lo, runs.hi, segs, np.ascontiguousarray(doses),
+        carried, record_row, out.mu_rec, out.wheel_rec, out.energy_j, out.consumed_mg,
+        out.wear_ug, float(dx_m), params.mu_lub, params.mu_dry, params.c_per_mg,
+        params.k_consume_mg_per_j, params.s_wheel, saturation_mg(params),
+    )
+    return out
