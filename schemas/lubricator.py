@@ -76,6 +76,12 @@ class LubricatorPlacement(ConfigModel):
 
     radius_below_m: float = Field(1000.0, gt=0.0, le=100_000.0, description="Radius threshold (m).")
     spacing_m: float = Field(500.0, gt=1.0, le=100_000.0, description="Spacing inside a curve (m).")
+    offset_m: float = Field(
+        0.0, ge=0.0, le=1000.0,
+        description="Distance after the curve start where each lubricator stands (m). A rail "
+        "applicator must stand where flanges touch the rail (no pick-up out of flange contact, "
+        "SPEC §1); a wheel doser may stand at the curve start.",
+    )
     controller: Controller = PerWheelController()
     applicator_length_m: float = Field(1.0, gt=0.0, le=50.0, description="Applicator length (m).")
     reservoir: Reservoir = Reservoir()

@@ -48,3 +48,11 @@ def wear_regime(wear_index_n_mm2: npt.ArrayLike) -> npt.NDArray[np.int8]:
     regime[iw > SEVERE_UPPER_N_MM2] = WearRegime.CATASTROPHIC
     regime[iw <= 0.0] = WearRegime.NONE
     return regime
+
+
+def wear_rate_array(wear_index_n_mm2: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Vectorised ``wear_rate_ug_per_m_mm2`` (µg/(m·mm²)), thesis eq. 22."""
+    iw = np.asarray(wear_index_n_mm2, dtype=np.float64)
+    return np.where(
+        iw < MILD_UPPER_N_MM2, 5.3 * iw, np.where(iw <= SEVERE_UPPER_N_MM2, 55.0, 61.9 * iw)
+    )

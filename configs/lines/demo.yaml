@@ -64,6 +64,7 @@ tracks:
 lubricator_placement:
   radius_below_m: 1000
   spacing_m: 500
+  offset_m: 15                # the Hy-Power applicator sits in the rail, inside the curve
   controller: {type: pulses, pulses: 2, every_n_trains: 3, pulse_volume_cm3: 1.4, grease_density_g_cm3: 0.9}
   applicator_length_m: 2.0    # thesis: 4 holes 47 cm apart on each rail
   reservoir: {capacity_kg: 25.0, low_level_kg: 2.5}

@@ -1,0 +1,143 @@
+"""Contact conditions of the flange contact: ``q_max`` per wheel and segment (SPEC §2).
+
+``q_max[w, i]`` (J) is the frictional energy wheel ``w`` dissipates in its flange contact over
+segment ``i`` at mu = 1: flange normal force × creepage × dx. That is frictional power
+(force × slip velocity; thesis seed 001 eq. 19-20, ``P = (T_x g_x + T_y g_y + M phi) V``)
+times the time ``dx / v`` in the segment, so the speed cancels. Seed 000's eq. (2), printed
+``q = F·s/v``, does not match its own words ("product of friction force, slip, and velocity");
+its units settle it as above.
+
+The built-in estimator is the quasi-static force balance of SPEC §2, per guiding wheelset:
+
+- uncompensated lateral acceleration ``a_q = v² |kappa| - g h / e`` (m/s²);
+- angle of attack ``psi = a |kappa|`` (rad, ``a`` semi-wheelbase);
+- lateral force from the car body ``H = m_share a_q`` (N, ``m_share`` car mass / wheelsets);
+- guiding force ``Y = max(0, H + mu_t W min(1, psi / psi_sat))`` (N, ``W`` axle load);
+- flange contact on the outer rail where ``Y >= Y_min``;
+- flange normal force ``N_f = Y / sin(gamma_f)`` (N);
+- flange creepage ``s_f = sqrt((dr / r0)² + psi²)`` (-);
+- ``q_max = N_f s_f dx`` (J).
+
+With a 12.5 t axle load at 60 km/h in a 300 m curve with 150 mm cant this gives N_f ≈ 38 kN
+and q_max ≈ 0.9 kJ per metre (SPEC §2's sanity range). The contact area for the wear index is
+the configured default (``ContactParameters.contact_area_mm2``), not a Hertz estimate.
+Users with multibody results load them instead: ``twin.contact_file``.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.consist import Consist
+from schemas.parameters import ContactParameters, TransportParameters
+from twin.geometry import RAILS, TrackGeometry
+from twin.kernel import ContactRuns
+from twin.speed import SpeedProfile, speed_profile
+from twin.wear import wear_rate_array
+from twin.wheels import GuidingWheelset, guiding_wheelsets
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RailContact:
+    """Contact conditions of one rail for one passage type, arrays wheels × segments.
+
+    Columns are in travel order (column 0 is the first segment the train meets).
+    """
+
+    q_max_j: FloatArray
+    normal_force_n: FloatArray
+    creepage: FloatArray
+    area_mm2: FloatArray
+    runs: ContactRuns
+    flange_wheels: tuple[int, ...]  # rows with flange contact somewhere on the rail
+
+    @classmethod
+    def build(
+        cls, q_max_j: FloatArray, normal_force_n: FloatArray, creepage: FloatArray,
+        area_mm2: FloatArray,
+    ) -> "RailContact":
+        """Assemble, deriving the contact runs and the flange-contact wheels."""
+        q = np.ascontiguousarray(q_max_j, dtype=np.float64)
+        flange = tuple(int(w) for w in np.flatnonzero(np.any(q > 0.0, axis=1)))
+        return cls(q, normal_force_n, creepage, area_mm2, ContactRuns.from_q_max(q), flange)
+
+    def dry_energy_j(self, params: TransportParameters) -> FloatArray:
+        """Frictional energy per segment of a dry passage, summed over wheels (J)."""
+        return np.sum(params.mu_dry * self.q_max_j, axis=0)
+
+    def dry_wear_ug(self, params: TransportParameters, dx_m: float) -> FloatArray:
+        """Wear per segment of a dry passage, summed over wheels (µg), thesis eq. 22."""
+        energy = params.mu_dry * self.q_max_j
+        rate = wear_rate_array(energy / (dx_m * self.area_mm2))
+        return np.sum(np.where(self.q_max_j > 0.0, rate * dx_m * self.area_mm2, 0.0), axis=0)
+
+
+@dataclass(frozen=True)
+class PassageContact:
+    """Everything about a passage type that does not depend on lubricant."""
+
+    track_id: str
+    reverse: bool
+    consist_id: str
+    speed: SpeedProfile
+    wheelsets: tuple[GuidingWheelset, ...]
+    rails: dict[str, RailContact]
+
+    def travel_index(self, segment: int, n_segments: int) -> int:
+        """Column in travel order of track segment ``segment``."""
+        return n_segments - 1 - segment if self.reverse else segment
+
+
+def estimate_contact(
+    geometry: TrackGeometry,
+    consist: Consist,
+    params: ContactParameters,
+    *,
+    reverse: bool = False,
+    speed_scale: float = 1.0,
+) -> PassageContact:
+    """Quasi-static estimate of the flange contact of every guiding wheelset (SPEC §2)."""
+    profile = speed_profile(geometry, consist, reverse=reverse, scale=speed_scale)
+    wheelsets = tuple(guiding_wheelsets(consist, reverse=reverse))
+    kappa = geometry.curvature_1_m[::-1] if reverse else geometry.curvature_1_m
+    cant = geometry.cant_m[::-1] if reverse else geometry.cant_m
+    abs_kappa = np.abs(kappa)
+    v = profile.speed_m_s
+    a_q = v**2 * abs_kappa - params.gravity_m_s2 * cant / params.contact_spacing_m
+    sin_gamma = math.sin(math.radians(params.flange_angle_deg))
+    shape = (len(wheelsets), geometry.n_segments)
+    normal = np.zeros(shape)
+    creep = np.zeros(shape)
+    for row, ws in enumerate(wheelsets):
+        psi = ws.semi_wheelbase_m * abs_kappa
+        axle_load_n = ws.axle_mass_kg * params.gravity_m_s2
+        steering = params.tread_friction * axle_load_n * np.minimum(1.0, psi / params.psi_saturation_rad)
+        guiding = np.maximum(0.0, ws.axle_mass_kg * a_q + steering)
+        contact = (guiding >= params.flange_force_threshold_n) & (abs_kappa > 0.0)
+        normal[row] = np.where(contact, guiding / sin_gamma, 0.0)
+        creep[row] = np.where(
+            contact, np.sqrt((params.flange_radius_increase_m / ws.wheel_radius_m) ** 2 + psi**2), 0.0
+        )
+    q_max = normal * creep * geometry.dx_m
+    area = np.full(shape, params.contact_area_mm2)
+    rails = {}
+    for rail in RAILS:
+        # kappa > 0 bends left: the right rail is outside and takes the flange (SPEC §1).
+        outer = kappa > 0.0 if rail == "right" else kappa < 0.0
+        mask = outer[np.newaxis, :]
+        rails[rail] = RailContact.build(
+            np.where(mask, q_max, 0.0), np.where(mask, normal, 0.0), np.where(mask, creep, 0.0),
+            area,
+        )
+    return PassageContact(
+        track_id=geometry.track_id,
+        reverse=reverse,
+        consist_id=consist.id,
+        speed=profile,
+        wheelsets=wheelsets,
+        rails=rails,
+    )

@@ -1,0 +1,70 @@
+"""Controllers as generators of dispenses (SPEC §3, §5).
+
+In the live twin grease enters only through reported dispenses; a controller is the model of
+what a lubricator is set to do. These functions turn settings into the dispenses a passage
+would get, for the offline simulator, traffic days and what-if queries alike.
+"""
+
+from schemas.lubricator import Lubricator, PerWheelController, PulseController
+from twin.contact import PassageContact
+from twin.events import Dispense, Passage
+from twin.model import TwinModel
+
+
+def lubricator_dispenses(
+    lubricator: Lubricator,
+    passage: Passage,
+    trains_before: int,
+    contact: PassageContact,
+    reservoir_g: float,
+) -> list[Dispense]:
+    """Dispenses a lubricator fires for a passage, given the trains it counted before it.
+
+    Per wheel (seed 000): ``dose_g`` on every flange-contact wheel of each of its rails, as one
+    ``wheels`` dispense per rail. Pulses (thesis Hy-Power): ``pulses × volume × density`` onto
+    its rails every N-th train. An empty reservoir gives what is left, then nothing.
+    """
+    if not lubricator.enabled or lubricator.track != passage.track:
+        return []
+    controller = lubricator.controller
+    if (trains_before + 1) % controller.every_n_trains != 0:
+        return []
+    shots: list[tuple[float, str, tuple[str, ...]]] = []
+    if isinstance(controller, PerWheelController):
+        for rail in lubricator.rails:
+            n_wheels = len(contact.rails[rail].flange_wheels)
+            if n_wheels:
+                shots.append((controller.dose_g * n_wheels, "wheels", (rail,)))
+    elif isinstance(controller, PulseController):
+        shots.append((controller.shot_mass_g, "rail", lubricator.rails))
+    dispenses = []
+    for number, (mass_g, target, rails) in enumerate(shots):
+        mass_g = min(mass_g, reservoir_g)
+        reservoir_g -= mass_g
+        if mass_g <= 0.0:
+            break
+        dispenses.append(
+            Dispense(
+                event_id=f"{passage.event_id}/{lubricator.id}/{number}",
+                lubricator=lubricator.id,
+                time_ns=passage.entry_time_ns,
+                mass_g=mass_g,
+                target=target,  # type: ignore[arg-type]
+                rails=rails,
+                train_id=passage.train_id,
+            )
+        )
+    return dispenses
+
+
+def controller_dispenses(model: TwinModel, passage: Passage) -> list[Dispense]:
+    """Dispenses every lubricator of the passage's track would fire for it, by its settings."""
+    contact = model.passage_contact(passage)
+    dispenses: list[Dispense] = []
+    for lub in model.line.lubricators.values():
+        dispenses.extend(
+            lubricator_dispenses(
+                lub, passage, model.trains_seen[lub.id], contact, model.reservoir_g[lub.id]
+            )
+        )
+    return dispenses
