@@ -1,5 +1,6 @@
 """Loading config files, with errors that name the file, the field and what was expected."""
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -9,8 +10,11 @@ from pydantic import ValidationError
 from schemas.consist import Consist
 from schemas.line import LineConfig
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-"""The configs shipped with the project (``configs/`` at the repository root)."""
+CONFIG_DIR = Path(
+    os.environ.get("LUBTWIN_CONFIG_DIR", Path(__file__).resolve().parent.parent / "configs")
+)
+"""The configs shipped with the project: ``configs/`` at the repository root, or
+``$LUBTWIN_CONFIG_DIR`` (an installed package has no repository beside it)."""
 
 
 class ConfigError(ValueError):
