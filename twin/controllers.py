@@ -61,7 +61,7 @@ def controller_dispenses(model: TwinModel, passage: Passage) -> list[Dispense]:
     """Dispenses every lubricator of the passage's track would fire for it, by its settings."""
     contact = model.passage_contact(passage)
     dispenses: list[Dispense] = []
-    for lub in model.line.lubricators.values():
+    for lub in model.settings.values():
         dispenses.extend(
             lubricator_dispenses(
                 lub, passage, model.trains_seen[lub.id], contact, model.reservoir_g[lub.id]

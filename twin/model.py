@@ -19,6 +19,7 @@ from twin.events import Dispense, Passage
 from twin.friction import friction_mu
 from twin.geometry import RAILS
 from twin.kernel import transport_rail
+from schemas.lubricator import Lubricator
 from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -76,7 +77,13 @@ class TwinSnapshot:
     rail_mg: dict[RailKey, FloatArray]
     trains_seen: dict[str, int]
     reservoir_g: dict[str, float]
-    passages_applied: int
+    track_passages: dict[str, int]
+    settings: dict[str, dict[str, object]] = field(default_factory=dict)  # controller, enabled
+
+    @property
+    def passages_applied(self) -> int:
+        """Passages applied on every track."""
+        return sum(self.track_passages.values())
 
     def to_bytes(self) -> bytes:
         """Serialise (``.npz`` with a JSON header); floats are stored exactly."""
@@ -86,7 +93,8 @@ class TwinSnapshot:
             "rails": [list(k) for k in self.rail_mg],
             "trains_seen": self.trains_seen,
             "reservoir_g": {k: v.hex() for k, v in self.reservoir_g.items()},
-            "passages_applied": self.passages_applied,
+            "track_passages": self.track_passages,
+            "settings": self.settings,
         }
         buffer = io.BytesIO()
         arrays = {f"rail_{i}": a for i, a in enumerate(self.rail_mg.values())}
@@ -108,8 +116,20 @@ class TwinSnapshot:
             rail_mg=rails,
             trains_seen={k: int(v) for k, v in meta["trains_seen"].items()},
             reservoir_g={k: float.fromhex(v) for k, v in meta["reservoir_g"].items()},
-            passages_applied=int(meta["passages_applied"]),
+            track_passages={k: int(v) for k, v in meta["track_passages"].items()},
+            settings=meta.get("settings", {}),
         )
+
+
+@dataclass
+class TrackState:
+    """The part of the state one track's events change: its rails and its lubricators."""
+
+    track: str
+    rail_mg: dict[str, FloatArray]
+    trains_seen: dict[str, int]
+    reservoir_g: dict[str, float]
+    passages: int
 
 
 def geometry_hash(line: LineModel) -> str:
@@ -139,11 +159,17 @@ class TwinModel:
             )
             for lub in line.lubricators.values()
         }
-        self.passages_applied = 0
+        self.settings: dict[str, Lubricator] = dict(line.lubricators)
+        self.track_passages: dict[str, int] = {track: 0 for track in line.geometry}
         self._hash = geometry_hash(line)
         self._dry: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     # ----- reading -----------------------------------------------------------------------
+    @property
+    def passages_applied(self) -> int:
+        """Passages applied on every track."""
+        return sum(self.track_passages.values())
+
     def rail_mg(self, track: str, rail: str) -> FloatArray:
         """Lubricant on a rail per segment (mg), read-only view."""
         view = self._rail_mg[(track, rail)].view()
@@ -167,7 +193,11 @@ class TwinModel:
             rail_mg={k: a.copy() for k, a in self._rail_mg.items()},
             trains_seen=dict(self.trains_seen),
             reservoir_g=dict(self.reservoir_g),
-            passages_applied=self.passages_applied,
+            track_passages=dict(self.track_passages),
+            settings={
+                lub_id: lub.model_dump(mode="json", include={"controller", "enabled"})
+                for lub_id, lub in self.settings.items()
+            },
         )
 
     @classmethod
@@ -184,8 +214,31 @@ class TwinModel:
             model._rail_mg[key] = array.copy()
         model.trains_seen = dict(snapshot.trains_seen)
         model.reservoir_g = dict(snapshot.reservoir_g)
-        model.passages_applied = snapshot.passages_applied
+        model.track_passages = dict(snapshot.track_passages)
+        for lub_id, changes in snapshot.settings.items():
+            model.settings[lub_id] = model.settings[lub_id].model_validate(
+                {**model.settings[lub_id].model_dump(), **changes}
+            )
         return model
+
+    def track_state(self, track: str) -> "TrackState":
+        """A copy of everything a passage on ``track`` can change (for roll-back)."""
+        lubs = [lub for lub, s in self.settings.items() if s.track == track]
+        return TrackState(
+            track=track,
+            rail_mg={rail: self._rail_mg[(track, rail)].copy() for rail in RAILS},
+            trains_seen={lub: self.trains_seen[lub] for lub in lubs},
+            reservoir_g={lub: self.reservoir_g[lub] for lub in lubs},
+            passages=self.track_passages[track],
+        )
+
+    def restore_track_state(self, state: "TrackState") -> None:
+        """Put a track back to ``state`` (other tracks untouched)."""
+        for rail, array in state.rail_mg.items():
+            self._rail_mg[(state.track, rail)][:] = array
+        self.trains_seen.update(state.trains_seen)
+        self.reservoir_g.update(state.reservoir_g)
+        self.track_passages[state.track] = state.passages
 
     # ----- applying events ---------------------------------------------------------------
     def passage_contact(self, passage: Passage) -> PassageContact:
@@ -246,7 +299,7 @@ class TwinModel:
         for lub in self.line.lubricators.values():
             if lub.track == passage.track:
                 self.trains_seen[lub.id] += 1
-        self.passages_applied += 1
+        self.track_passages[passage.track] += 1
         return PassageResult(passage, results)
 
     # ----- internals ---------------------------------------------------------------------

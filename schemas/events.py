@@ -1,0 +1,147 @@
+"""Messages on the bus: input events, commands and the twin's outputs (SPEC §5).
+
+Inputs are parsed strictly: wrong types are not coerced, NaN and infinities are refused,
+unknown fields are errors. Times are integer nanoseconds since the Unix epoch, UTC.
+"""
+
+from typing import Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schemas.lubricator import Controller, RailSide
+
+EVENT_ID = r"^[A-Za-z0-9_.:/@+-]{1,160}$"
+MAX_TIME_NS = 2**62
+"""Latest accepted time (ns): year 2116; also keeps times far from int64 overflow."""
+MAX_PAYLOAD_BYTES = 16_384
+"""Largest accepted input message (bytes)."""
+
+
+class Message(BaseModel):
+    """Base of every bus message: strict, immutable, no unknown fields, finite floats."""
+
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, strict=True, allow_inf_nan=False, validate_default=True
+    )
+
+
+class PassageEvent(Message):
+    """A train that has left the track (sent at its exit; SPEC §5).
+
+    Topic ``lubtwin/<line>/events/passage``.
+    """
+
+    event_id: str = Field(pattern=EVENT_ID, description="Unique id of this event.")
+    exit_time_ns: int = Field(ge=0, le=MAX_TIME_NS, description="Exit time, ns since epoch UTC.")
+    entry_time_ns: int = Field(ge=0, le=MAX_TIME_NS, description="Entry time, ns since epoch UTC.")
+    track: str = Field(min_length=1, max_length=64, description="Track id of the line.")
+    direction: Literal["forward", "reverse"] | None = Field(
+        None, description="Travel against (reverse) or with the running direction (default).",
+    )
+    train_id: str = Field(pattern=EVENT_ID, description="Id of the train run.")
+    consist: str = Field(min_length=1, max_length=64, description="Consist id of the line.")
+    mean_speed_m_s: float | None = Field(
+        None, gt=0.0, le=150.0, description="Measured mean speed over the track (m/s).",
+    )
+
+    @model_validator(mode="after")
+    def _entry_before_exit(self) -> Self:
+        if not self.entry_time_ns <= self.exit_time_ns:
+            raise ValueError(
+                f"entry_time_ns ({self.entry_time_ns}) must not be after exit_time_ns "
+                f"({self.exit_time_ns})"
+            )
+        if self.exit_time_ns - self.entry_time_ns > 86_400 * 10**9:
+            raise ValueError("a passage longer than one day (exit - entry) is not a passage")
+        return self
+
+
+class DispenseEvent(Message):
+    """A lubricator shot, as the lubricator reports it (SPEC §5).
+
+    Topic ``lubtwin/<line>/events/dispense``. Give ``mass_g`` or ``pulses`` (converted with
+    the lubricator's pulse volume and grease density).
+    """
+
+    event_id: str = Field(pattern=EVENT_ID, description="Unique id of this event.")
+    time_ns: int = Field(ge=0, le=MAX_TIME_NS, description="Time of the shot, ns since epoch UTC.")
+    lubricator: str = Field(min_length=1, max_length=64, description="Lubricator id.")
+    mass_g: float | None = Field(None, ge=0.0, le=10_000.0, description="Grease dispensed (g).")
+    pulses: int | None = Field(None, ge=0, le=1000, description="Pump pulses dispensed.")
+    target: Literal["wheels", "rail"] | None = Field(
+        None, description="Onto the wheel flanges or the rail; default from the controller type.",
+    )
+    rails: tuple[RailSide, ...] | None = Field(
+        None, min_length=1, max_length=2, description="Rails greased; default the lubricator's.",
+    )
+    train_id: str | None = Field(
+        None, pattern=EVENT_ID, description="The train it greased, if fired for one.",
+    )
+    reservoir_kg: float | None = Field(
+        None, ge=0.0, le=1000.0, description="Reservoir level reported after the shot (kg).",
+    )
+
+    @model_validator(mode="after")
+    def _mass_or_pulses(self) -> Self:
+        if (self.mass_g is None) == (self.pulses is None):
+            raise ValueError("give exactly one of mass_g (g) or pulses")
+        return self
+
+
+class LubricatorCommand(Message):
+    """An authorised change of a lubricator's settings; stored and applied in order.
+
+    Sent as a query to ``lubtwin/<line>/command/lubricator`` with this as payload.
+    """
+
+    command_id: str = Field(pattern=EVENT_ID, description="Unique id of this command.")
+    time_ns: int = Field(ge=0, le=MAX_TIME_NS, description="Time of the command, ns UTC.")
+    lubricator: str = Field(min_length=1, max_length=64, description="Lubricator id.")
+    controller: Controller | None = Field(None, description="New controller settings.")
+    enabled: bool | None = Field(None, description="Switch the lubricator on or off.")
+    api_key: str | None = Field(None, max_length=256, description="Authorisation key.")
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> Self:
+        if self.controller is None and self.enabled is None:
+            raise ValueError("a command must change controller or enabled")
+        return self
+
+
+class FieldMeta(BaseModel):
+    """JSON attachment of a field sample; the payload is little-endian float32 values.
+
+    Topics ``lubtwin/<line>/friction/<track>/<rail>`` (mu, -) and
+    ``lubtwin/<line>/lubricant/<track>/<rail>`` (rail lubricant, mg per segment).
+    """
+
+    line: str
+    track: str
+    rail: RailSide
+    quantity: Literal["mu", "lubricant_mg"]
+    first_chainage_m: float = Field(description="Chainage of the first segment's start (m).")
+    segment_length_m: float = Field(gt=0.0, description="Segment length (m).")
+    count: int = Field(ge=0, description="Number of float32 values in the payload.")
+    seq: int = Field(ge=0, description="Sequence number of the state this field belongs to.")
+    event_time_ns: int = Field(description="Event time of that state (ns UTC).")
+    encoding: Literal["float32-le"] = "float32-le"
+
+
+class Ack(BaseModel):
+    """Sent on ``lubtwin/<line>/acks`` once an accepted event or command is stored."""
+
+    event_id: str
+    kind: Literal["passage", "dispense", "command"]
+    seq: int = Field(ge=0, description="Sequence number of the state after it.")
+    duplicate: bool = False
+
+
+class ErrorReport(BaseModel):
+    """Sent on ``lubtwin/<line>/errors`` for every rejected message."""
+
+    line: str
+    topic: str
+    reason: str = Field(description="What was wrong and what was expected.")
+    payload: str = Field(description="The offending payload, truncated (text or base64).")
+    payload_encoding: Literal["utf-8", "base64"] = "utf-8"
+    event_id: str | None = None
