@@ -23,11 +23,12 @@ Semantics (all windows in event time, so a replay at any speed gives the live re
 
 import base64
 import bisect
+import io
 import json
 import logging
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -44,7 +45,8 @@ from schemas.events import (
 from schemas.lubricator import PulseController
 from twin.controllers import lubricator_dispenses
 from twin.events import Dispense, Passage
-from twin.model import TrackState, TwinError, TwinModel
+from twin.line_model import LineModel
+from twin.model import TrackState, TwinError, TwinModel, TwinSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -171,13 +173,10 @@ class TwinHandler:
             return self._reject(topic or kind, str(exc), payload)
         return self.handle(event, topic=topic, payload=payload)
 
-    def handle(self, event: Event, *, topic: str = "", payload: bytes = b"") -> Outputs:
-        """Apply one validated event or command."""
-        event_id = event.command_id if isinstance(event, LubricatorCommand) else event.event_id
-        kind: InputKind = (
-            "passage" if isinstance(event, PassageEvent)
-            else "dispense" if isinstance(event, DispenseEvent) else "command"
-        )
+    def admit(self, event: Event, *, topic: str = "", payload: bytes = b"") -> Outputs | None:
+        """Check an event without applying it: None if it would be applied, else the outputs
+        of its refusal (a duplicate, or an error naming what was wrong)."""
+        event_id, kind = event_identity(event)
         if event_id in self.seen_ids:
             self.counters.duplicates += 1
             out = Outputs(duplicate=True)
@@ -187,6 +186,14 @@ class TwinHandler:
             self._check_references(event)
         except TwinError as exc:
             return self._reject(topic or kind, str(exc), payload or _dump(event), event_id)
+        return None
+
+    def handle(self, event: Event, *, topic: str = "", payload: bytes = b"") -> Outputs:
+        """Apply one validated event or command (``admit`` first, then the change)."""
+        refused = self.admit(event, topic=topic, payload=payload)
+        if refused is not None:
+            return refused
+        event_id, kind = event_identity(event)
         out = Outputs(accepted=True)
         self.seen_ids.add(event_id)
         self.counters.accepted += 1
@@ -427,6 +434,107 @@ class TwinHandler:
         log.info("rejected message on %s: %s", topic, reason)
         return out
 
+    # ----- snapshots ---------------------------------------------------------------------
+    def snapshot(self) -> bytes:
+        """The exact full state: model arrays and counters, pending dispenses, roll-back
+        history with its pre-states, seen ids, health. ``restore`` gives it back bit for bit."""
+        arrays: dict[str, npt.NDArray[Any]] = {
+            "model": np.frombuffer(self.model.snapshot().to_bytes(), dtype=np.uint8),
+        }
+        history = {}
+        for track, items in self._history.items():
+            rows = []
+            for k, item in enumerate(items):
+                pre_key = None
+                if item.pre is not None:
+                    pre_key = f"pre/{track}/{k}"
+                    for rail, array in item.pre.rail_mg.items():
+                        arrays[f"{pre_key}/{rail}"] = array
+                rows.append({
+                    "time_ns": item.time_ns,
+                    "order": item.order,
+                    "passage": None if item.passage is None else asdict(item.passage),
+                    "dispenses": [asdict(d) for d in item.dispenses],
+                    "pre": None if item.pre is None else {
+                        "key": pre_key,
+                        "trains_seen": item.pre.trains_seen,
+                        "reservoir_g": {k2: v.hex() for k2, v in item.pre.reservoir_g.items()},
+                        "passages": item.pre.passages,
+                    },
+                })
+            history[track] = rows
+        meta = {
+            "line_id": self.line_id,
+            "seq": self.seq,
+            "watermark_ns": self.watermark_ns,
+            "seen_ids": sorted(self.seen_ids),
+            "counters": asdict(self.counters),
+            "last_event_id": self.last_event_id,
+            "order": self._order,
+            "pending": {t: [asdict(d) for d in ds] for t, ds in self._pending.items()},
+            "history": history,
+            "applied_trains": {
+                train: [track, self._history[track].index(item)]
+                for train, (track, item) in self._applied_trains.items()
+                if item in self._history[track]
+            },
+            "health": {lub: list(h.trains) for lub, h in self.health.items()},
+            "reported_reservoir": sorted(self.reported_reservoir),
+        }
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        buffer = io.BytesIO()
+        np.savez(buffer, allow_pickle=False, **arrays)
+        return buffer.getvalue()
+
+    @classmethod
+    def restore(
+        cls, line: LineModel, data: bytes, settings: HandlerSettings | None = None
+    ) -> "TwinHandler":
+        """A handler holding exactly the state ``snapshot`` saved."""
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            meta = json.loads(npz["meta"].tobytes().decode())
+            model = TwinModel.restore(line, TwinSnapshot.from_bytes(npz["model"].tobytes()))
+            handler = cls(model, settings)
+            for track, rows in meta["history"].items():
+                items = []
+                for row in rows:
+                    pre = None
+                    if row["pre"] is not None:
+                        key = row["pre"]["key"]
+                        pre = TrackState(
+                            track=track,
+                            rail_mg={r: np.array(npz[f"{key}/{r}"]) for r in ("left", "right")},
+                            trains_seen=row["pre"]["trains_seen"],
+                            reservoir_g={
+                                k: float.fromhex(v) for k, v in row["pre"]["reservoir_g"].items()
+                            },
+                            passages=row["pre"]["passages"],
+                        )
+                    items.append(_Item(
+                        row["time_ns"], row["order"],
+                        None if row["passage"] is None else Passage(**row["passage"]),
+                        [_dispense_from_dict(d) for d in row["dispenses"]],
+                        pre,
+                    ))
+                handler._history[track] = items
+        handler.seq = meta["seq"]
+        handler.watermark_ns = meta["watermark_ns"]
+        handler.seen_ids = set(meta["seen_ids"])
+        handler.counters = Counters(**meta["counters"])
+        handler.last_event_id = meta["last_event_id"]
+        handler._order = meta["order"]
+        handler._pending = {
+            t: [_dispense_from_dict(d) for d in ds] for t, ds in meta["pending"].items()
+        }
+        handler._applied_trains = {
+            train: (track, handler._history[track][index])
+            for train, (track, index) in meta["applied_trains"].items()
+        }
+        for lub, rows in meta["health"].items():
+            handler.health[lub].trains.extend(tuple(r) for r in rows)
+        handler.reported_reservoir = set(meta["reported_reservoir"])
+        return handler
+
     # ----- outputs -----------------------------------------------------------------------
     def _fields(self, track: str) -> list[FieldUpdate]:
         return [
@@ -470,6 +578,15 @@ class TwinHandler:
                 "status": flag,
             }
         return report
+
+
+def event_identity(event: Event) -> tuple[str, InputKind]:
+    """The id and kind of an event or command."""
+    if isinstance(event, PassageEvent):
+        return event.event_id, "passage"
+    if isinstance(event, DispenseEvent):
+        return event.event_id, "dispense"
+    return event.command_id, "command"
 
 
 class InputError(ValueError):
@@ -517,6 +634,10 @@ def error_report(
         payload_encoding=encoding,  # type: ignore[arg-type]
         event_id=event_id,
     )
+
+
+def _dispense_from_dict(data: dict[str, Any]) -> Dispense:
+    return Dispense(**{**data, "rails": tuple(data["rails"])})
 
 
 def _dump(event: Event) -> bytes:
