@@ -46,7 +46,7 @@ from schemas.lubricator import PulseController
 from twin.controllers import lubricator_dispenses
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
-from twin.model import TrackState, TwinError, TwinModel, TwinSnapshot
+from twin.model import PassageResult, TrackState, TwinError, TwinModel, TwinSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +158,7 @@ class TwinHandler:
             for lub in model.settings
         }
         self.reported_reservoir: set[str] = set()
+        self.last_results: dict[str, PassageResult] = {}  # newest applied passage per track
 
     @property
     def line_id(self) -> str:
@@ -208,7 +209,7 @@ class TwinHandler:
         self._prune()
         self.seq += 1
         for track in sorted(out.changed_tracks):
-            out.fields.extend(self._fields(track))
+            out.fields.extend(self.current_fields(track))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
         return out
 
@@ -314,7 +315,7 @@ class TwinHandler:
                 self.model.deposit(dispense)
             return
         expected = self._expected_g(item.passage)
-        self.model.apply_passage(item.passage, item.dispenses)
+        self.last_results[track] = self.model.apply_passage(item.passage, item.dispenses)
         reported: dict[str, float] = {}
         for dispense in item.dispenses:
             reported[dispense.lubricator] = reported.get(dispense.lubricator, 0.0) + dispense.mass_g
@@ -536,7 +537,8 @@ class TwinHandler:
         return handler
 
     # ----- outputs -----------------------------------------------------------------------
-    def _fields(self, track: str) -> list[FieldUpdate]:
+    def current_fields(self, track: str) -> list[FieldUpdate]:
+        """Both rails' fields of a track as they are now."""
         return [
             FieldUpdate(
                 track=track,

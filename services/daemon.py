@@ -1,0 +1,401 @@
+"""The twin daemon: events in over Zenoh, friction field out (SPEC §5).
+
+One worker thread owns every line's handler. Zenoh callbacks only enqueue; the worker
+takes messages in batches, validates them, stores the accepted ones in the journal (one
+commit per batch), applies them through the one handler and publishes fields, acks, errors
+and summaries. Queries read the state under the same lock.
+
+Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``):
+
+- in: ``events/passage``, ``events/dispense`` (JSON, ``schemas.events``);
+- out: ``friction/<track>/<rail>``, ``lubricant/<track>/<rail>`` (float32 LE + JSON
+  attachment ``FieldMeta``), ``summary`` (JSON), ``errors`` (``ErrorReport``), ``acks``
+  (``Ack``);
+- queryables: ``state/summary``, ``state/friction/<track>/<rail>``,
+  ``state/lubricant/<track>/<rail>``, ``state/snapshot`` (the exact state, ``.npz``);
+  ``command/lubricator`` (``LubricatorCommand``; needs the configured command key);
+- liveliness token ``daemon`` while the line is served.
+"""
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from schemas.events import LubricatorCommand
+from schemas.line import LineConfig
+from services.codec import encode_field, json_bytes, topic
+from services.handler import (
+    HandlerSettings,
+    InputError,
+    InputKind,
+    Outputs,
+    TwinHandler,
+    error_report,
+    parse_event,
+)
+from services.journal import Journal
+from services.settings import DaemonSettings
+from services.state_view import line_summary, track_summary
+from twin.controllers import controller_dispenses
+from twin.events import Passage
+from twin.line_model import LineModel
+from twin.model import TwinModel, geometry_hash
+
+log = logging.getLogger(__name__)
+
+
+class DaemonError(RuntimeError):
+    """The daemon cannot start as asked; the message says why."""
+
+
+@dataclass
+class _Inbound:
+    line: str
+    kind: InputKind
+    topic: str
+    payload: bytes
+    reply: Future[dict[str, Any]] | None = None
+
+
+@dataclass
+class LineRuntime:
+    """One served line: its handler and publishers."""
+
+    name: str
+    line: LineModel
+    handler: TwinHandler
+    publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    track_summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    since_snapshot: int = 0
+    journal_pos: int = 0
+
+
+def warm_up(line: LineModel) -> None:
+    """Compile the kernel and fill the contact cache before the daemon says it is ready."""
+    model = TwinModel(line)
+    for run in line.config.traffic.runs:
+        for consist in run.consists:
+            passage = Passage("warm-up", run.track, consist, "warm-up", 0, 0, run.direction)
+            model.apply_passage(passage, controller_dispenses(model, passage))
+
+
+class Daemon:
+    """Serves one or more lines on one Zenoh session."""
+
+    def __init__(
+        self,
+        settings: DaemonSettings,
+        configs: list[LineConfig],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        names = [c.id for c in configs]
+        if len(set(names)) != len(names):
+            raise DaemonError(f"line names {names} must be unique (use --as-line to rename)")
+        self.settings = settings
+        self.configs = configs
+        self.clock = clock
+        self.lines: dict[str, LineRuntime] = {}
+        self.session: zenoh.Session | None = None
+        self._queue: queue.Queue[_Inbound] = queue.Queue()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._declared: list[Any] = []
+        self.journal = Journal(settings.state_dir / "journal.sqlite3")
+        self.ready = threading.Event()
+
+    # ----- life cycle --------------------------------------------------------------------
+    def start(self) -> None:
+        """Open Zenoh, claim the lines, load state, warm up, subscribe; then ready."""
+        self.session = zenoh.open(self.settings.zenoh.zenoh_config())
+        try:
+            for config in self.configs:
+                self._claim(config.id)
+            for config in self.configs:
+                self.lines[config.id] = self._load_line(config)
+            for runtime in self.lines.values():
+                warm_up(runtime.line)
+                self._declare(runtime)
+            self._worker = threading.Thread(target=self._work, name="lubtwin-worker", daemon=True)
+            self._worker.start()
+        except BaseException:
+            self._close_session()
+            self.journal.close()
+            raise
+        self.ready.set()
+        log.info("lubtwin daemon ready: lines %s", sorted(self.lines))
+
+    def stop(self) -> None:
+        """Finish queued work, save every line's state, leave the network."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+        with self._lock:
+            for runtime in self.lines.values():
+                self._snapshot(runtime)
+        self._close_session()
+        self.journal.close()
+        log.info("lubtwin daemon stopped; state saved in %s", self.settings.state_dir)
+
+    def _close_session(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def _claim(self, name: str) -> None:
+        """Refuse a line another daemon on the network already serves."""
+        assert self.session is not None
+        key = topic(name, "daemon")
+        replies = self.session.liveliness().get(key, timeout=self.settings.liveliness_timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                raise DaemonError(
+                    f"line {name!r} is already served by another daemon on this Zenoh network "
+                    f"(liveliness token {reply.ok.key_expr}); stop it, or run this config "
+                    "under another name with --as-line"
+                )
+
+    def _load_line(self, config: LineConfig) -> LineRuntime:
+        line = LineModel(config)
+        self.journal.bind_line(config.id, geometry_hash(line), config.model_dump_json())
+        handler_settings = HandlerSettings(
+            reorder_window_s=self.settings.reorder_window_s,
+            dispense_wait_s=self.settings.dispense_wait_s,
+        )
+        saved = self.journal.latest_snapshot(config.id)
+        if saved is None:
+            handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
+        else:
+            pos, data = saved
+            handler = TwinHandler.restore(line, data, handler_settings)
+        replayed = 0
+        for entry in self.journal.entries_after(config.id, pos):
+            handler.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
+            pos = entry.pos
+            replayed += 1
+        log.info(
+            "line %s: state from %s, %d journal entries re-applied",
+            config.id, "snapshot" if saved else "empty", replayed,
+        )
+        runtime = LineRuntime(config.id, line, handler, journal_pos=pos)
+        for track in line.geometry:
+            runtime.track_summaries[track] = track_summary(handler, track)
+        return runtime
+
+    def _declare(self, runtime: LineRuntime) -> None:
+        assert self.session is not None
+        session, name = self.session, runtime.name
+        block = zenoh.CongestionControl.BLOCK
+        keys = [topic(name, "summary"), topic(name, "errors"), topic(name, "acks")]
+        for track in runtime.line.geometry:
+            for rail in ("left", "right"):
+                keys += [topic(name, "friction", track, rail), topic(name, "lubricant", track, rail)]
+        for key in keys:
+            publisher = session.declare_publisher(key, congestion_control=block, express=True)
+            runtime.publishers[key] = publisher
+            self._declared.append(publisher)
+        for kind in ("passage", "dispense"):
+            self._declared.append(
+                session.declare_subscriber(
+                    topic(name, "events", kind), self._on_sample(name, kind)  # type: ignore[arg-type]
+                )
+            )
+        self._declared.append(
+            session.declare_queryable(topic(name, "state", "**"), self._on_state_query(runtime))
+        )
+        self._declared.append(
+            session.declare_queryable(topic(name, "command", "**"), self._on_command(runtime))
+        )
+        self._declared.append(session.liveliness().declare_token(topic(name, "daemon")))
+
+    # ----- inbound -----------------------------------------------------------------------
+    def _on_sample(self, line: str, kind: InputKind) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            self._queue.put(_Inbound(line, kind, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return callback
+
+    def submit(self, line: str, kind: InputKind, payload: bytes, key: str = "") -> None:
+        """Queue a message as if it had arrived on the bus (in-process drivers)."""
+        self._queue.put(_Inbound(line, kind, key or topic(line, "events", kind), payload))
+
+    def _on_command(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
+        def callback(query: zenoh.Query) -> None:
+            reply_key = topic(runtime.name, "command", "lubricator")
+            try:
+                answer = self._command(runtime, query)
+                query.reply(reply_key, json_bytes(answer))
+            except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+                query.reply_err(json_bytes({"accepted": False, "reason": str(exc)}))
+            finally:
+                query.drop()
+
+        return callback
+
+    def _command(self, runtime: LineRuntime, query: zenoh.Query) -> dict[str, Any]:
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        try:
+            command = parse_event("command", payload)
+        except InputError as exc:
+            self._publish_errors(runtime, [error_report(runtime.name, str(query.key_expr), str(exc), payload)])
+            return {"accepted": False, "reason": str(exc)}
+        assert isinstance(command, LubricatorCommand)
+        key = self.settings.command_key
+        if key is None or command.api_key != key.get_secret_value():
+            reason = (
+                "commands are disabled: the daemon has no command key configured"
+                if key is None else "command refused: wrong or missing api_key"
+            )
+            return {"accepted": False, "reason": reason}
+        stored = command.model_copy(update={"api_key": None}).model_dump_json().encode()
+        future: Future[dict[str, Any]] = Future()
+        self._queue.put(_Inbound(runtime.name, "command", str(query.key_expr), stored, future))
+        return future.result(timeout=30.0)
+
+    def _on_state_query(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
+        def callback(query: zenoh.Query) -> None:
+            try:
+                asked = zenoh.KeyExpr(str(query.key_expr))
+                with self._lock:
+                    for key, payload, attachment in self._state_replies(runtime, asked):
+                        query.reply(key, payload, attachment=attachment)
+            except Exception as exc:  # noqa: BLE001
+                log.exception("state query failed")
+                query.reply_err(str(exc).encode())
+            finally:
+                query.drop()
+
+        return callback
+
+    def _state_replies(
+        self, runtime: LineRuntime, asked: zenoh.KeyExpr
+    ) -> list[tuple[str, bytes, bytes | None]]:
+        name, handler = runtime.name, runtime.handler
+        replies: list[tuple[str, bytes, bytes | None]] = []
+        snapshot_key = topic(name, "state", "snapshot")
+        if str(asked) == snapshot_key:
+            return [(snapshot_key, handler.snapshot(), json_bytes({"seq": handler.seq}))]
+        summary_key = topic(name, "state", "summary")
+        if asked.intersects(zenoh.KeyExpr(summary_key)):
+            replies.append(
+                (summary_key, json_bytes(line_summary(handler, runtime.track_summaries)), None)
+            )
+        for track in runtime.line.geometry:
+            for update in handler.current_fields(track):
+                for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
+                    key = topic(name, "state", word, track, update.rail)
+                    if asked.intersects(zenoh.KeyExpr(key)):
+                        payload, attachment = encode_field(
+                            update, name, quantity, runtime.line.dx_m
+                        )
+                        replies.append((key, payload, attachment))
+        return replies
+
+    # ----- the worker --------------------------------------------------------------------
+    def _work(self) -> None:
+        while not (self._stop.is_set() and self._queue.empty()):
+            try:
+                first = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            batch = [first]
+            while len(batch) < self.settings.batch_max:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                with self._lock:
+                    self._process(batch)
+            except Exception:  # noqa: BLE001 - the twin keeps running
+                log.exception("processing a batch of %d messages failed", len(batch))
+                for item in batch:
+                    if item.reply is not None and not item.reply.done():
+                        item.reply.set_result({"accepted": False, "reason": "internal error"})
+
+    def _process(self, batch: list[_Inbound]) -> None:
+        accepted = []
+        for item in batch:
+            runtime = self.lines[item.line]
+            try:
+                event = parse_event(item.kind, item.payload)
+            except InputError as exc:
+                report = error_report(item.line, item.topic, str(exc), item.payload)
+                runtime.handler.counters.rejected += 1
+                self._publish_errors(runtime, [report])
+                self._answer(item, {"accepted": False, "reason": str(exc)})
+                continue
+            refused = runtime.handler.admit(event, topic=item.topic, payload=item.payload)
+            if refused is not None:
+                self._publish(runtime, refused)
+                reason = refused.errors[0].reason if refused.errors else "duplicate"
+                self._answer(item, {"accepted": False, "reason": reason})
+                continue
+            accepted.append((item, runtime, event))
+        positions = self.journal.append(
+            [(item.line, item.kind, item.topic, item.payload) for item, _, _ in accepted]
+        )
+        changed: set[str] = set()
+        for (item, runtime, event), pos in zip(accepted, positions, strict=True):
+            outputs = runtime.handler.handle(event, topic=item.topic, payload=item.payload)
+            runtime.journal_pos = pos
+            runtime.since_snapshot += 1
+            self._publish(runtime, outputs)
+            for track in outputs.changed_tracks:
+                runtime.track_summaries[track] = track_summary(runtime.handler, track)
+            changed.add(runtime.name)
+            self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
+        for name in changed:
+            runtime = self.lines[name]
+            summary = line_summary(runtime.handler, runtime.track_summaries)
+            runtime.publishers[topic(name, "summary")].put(json_bytes(summary))
+            if runtime.since_snapshot >= self.settings.snapshot_every:
+                self._snapshot(runtime)
+
+    def _answer(self, item: _Inbound, answer: dict[str, Any]) -> None:
+        if item.reply is not None and not item.reply.done():
+            item.reply.set_result(answer)
+
+    def _publish(self, runtime: LineRuntime, outputs: Outputs) -> None:
+        name = runtime.name
+        for update in outputs.fields:
+            for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
+                payload, attachment = encode_field(update, name, quantity, runtime.line.dx_m)
+                runtime.publishers[topic(name, word, update.track, update.rail)].put(
+                    payload, attachment=attachment
+                )
+        for ack in outputs.acks:
+            runtime.publishers[topic(name, "acks")].put(ack.model_dump_json().encode())
+        self._publish_errors(runtime, outputs.errors)
+
+    def _publish_errors(self, runtime: LineRuntime, errors: list[Any]) -> None:
+        for report in errors:
+            runtime.publishers[topic(runtime.name, "errors")].put(report.model_dump_json().encode())
+
+    def _snapshot(self, runtime: LineRuntime) -> None:
+        self.journal.save_snapshot(runtime.name, runtime.journal_pos, runtime.handler.snapshot())
+        runtime.since_snapshot = 0
+
+
+def main(settings: DaemonSettings, configs: list[LineConfig], stop: threading.Event) -> None:
+    """Run the daemon until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
+    daemon = Daemon(settings, configs)
+    daemon.start()
+    try:
+        stop.wait()
+    finally:
+        daemon.stop()

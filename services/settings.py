@@ -1,0 +1,68 @@
+"""Runtime settings (endpoints, paths, windows): separate from the physics parameters.
+
+Read from the environment with the ``LUBTWIN_`` prefix (``LUBTWIN_STATE_DIR=...``) and
+overridden by command-line options.
+"""
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ZenohSettings(BaseSettings):
+    """How to join the Zenoh network."""
+
+    model_config = SettingsConfigDict(env_prefix="LUBTWIN_ZENOH_", extra="forbid")
+
+    config_file: Path | None = Field(None, description="A Zenoh JSON5 config file to start from.")
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[str, ...] = Field((), description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447.")
+    connect: tuple[str, ...] = Field((), description="Endpoints to connect to.")
+    multicast_scouting: bool = Field(
+        True, description="Find peers by multicast (turn off in tests and on shared hosts).",
+    )
+
+    def zenoh_config(self) -> zenoh.Config:
+        """The ``zenoh.Config`` these settings describe."""
+        config = (
+            zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
+        )
+        config.insert_json5("mode", json.dumps(self.mode))
+        if self.listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        return config
+
+
+class DaemonSettings(BaseSettings):
+    """Settings of the twin daemon."""
+
+    model_config = SettingsConfigDict(env_prefix="LUBTWIN_", extra="forbid")
+
+    state_dir: Path = Field(Path("state"), description="Where the journal and snapshots live.")
+    zenoh: ZenohSettings = ZenohSettings()
+    reorder_window_s: float = Field(
+        120.0, ge=0.0, le=86_400.0,
+        description="Event time within which late events are put in their place (s).",
+    )
+    dispense_wait_s: float = Field(
+        1800.0, ge=0.0, le=86_400.0,
+        description="Event time a dispense waits for its train's passage (s).",
+    )
+    snapshot_every: int = Field(
+        1000, ge=1, le=10_000_000, description="Accepted events between snapshots.",
+    )
+    command_key: SecretStr | None = Field(
+        None, description="Key that authorises commands; without one, commands are refused.",
+    )
+    liveliness_timeout_s: float = Field(
+        1.0, gt=0.0, le=60.0,
+        description="How long to look for another daemon owning a line at start (s).",
+    )
+    batch_max: int = Field(256, ge=1, le=100_000, description="Messages per journal commit.")
