@@ -51,6 +51,8 @@ from twin.model import PassageResult, TrackState, TwinError, TwinModel, TwinSnap
 log = logging.getLogger(__name__)
 
 NS = 1_000_000_000
+PAST_TRAINS_NS = 86_400 * NS
+"""How long an applied train is remembered, to recognise its late dispenses (ns)."""
 InputKind = Literal["passage", "dispense", "command"]
 Event = PassageEvent | DispenseEvent | LubricatorCommand
 
@@ -151,6 +153,7 @@ class TwinHandler:
         self._pending: dict[str, list[Dispense]] = {}  # train id -> dispenses waiting for it
         self._history: dict[str, list[_Item]] = {track: [] for track in model.line.geometry}
         self._applied_trains: dict[str, tuple[str, _Item]] = {}
+        self._past_trains: dict[str, int] = {}  # train id -> exit time, after the window
         self._order = 0
         window = self.settings.health_window_trains
         self.health: dict[str, LubricatorHealth] = {
@@ -247,12 +250,12 @@ class TwinHandler:
             self._deposit_at(track, dispense, out)
             return
         applied = self._applied_trains.get(dispense.train_id)
-        if applied is None:
+        if applied is None and dispense.train_id not in self._past_trains:
             self._pending.setdefault(dispense.train_id, []).append(dispense)
             return
-        applied_track, item = applied
-        history = self._history[applied_track]
-        if applied_track == track and item in history:
+        applied_track, item = applied if applied is not None else ("", None)
+        history = self._history.get(applied_track, [])
+        if applied_track == track and item is not None and item in history:
             item.dispenses.append(dispense)
             self._replay_from(track, history.index(item), out)
             self.counters.reapplied += 1
@@ -366,9 +369,15 @@ class TwinHandler:
                 for item in history[:cut]:
                     if item.passage is not None:
                         self._applied_trains.pop(item.passage.train_id, None)
+                        self._past_trains[item.passage.train_id] = item.passage.exit_time_ns
                 del history[:cut]
             # the newest item stays so a late event still finds its place after it
             del track
+        # trains whose dispenses can still come late: a day of event time
+        forget = self.watermark_ns - PAST_TRAINS_NS
+        for train, exit_ns in list(self._past_trains.items()):
+            if exit_ns < forget:
+                del self._past_trains[train]
 
     def _window_start_ns(self) -> int:
         return self.watermark_ns - int(self.settings.reorder_window_s * NS)
@@ -479,6 +488,7 @@ class TwinHandler:
                 for train, (track, item) in self._applied_trains.items()
                 if item in self._history[track]
             },
+            "past_trains": self._past_trains,
             "health": {lub: list(h.trains) for lub, h in self.health.items()},
             "reported_reservoir": sorted(self.reported_reservoir),
         }
@@ -531,6 +541,7 @@ class TwinHandler:
             train: (track, handler._history[track][index])
             for train, (track, index) in meta["applied_trains"].items()
         }
+        handler._past_trains = {k: int(v) for k, v in meta["past_trains"].items()}
         for lub, rows in meta["health"].items():
             handler.health[lub].trains.extend(tuple(r) for r in rows)
         handler.reported_reservoir = set(meta["reported_reservoir"])

@@ -162,7 +162,7 @@ class TwinModel:
         self.settings: dict[str, Lubricator] = dict(line.lubricators)
         self.track_passages: dict[str, int] = {track: 0 for track in line.geometry}
         self._hash = geometry_hash(line)
-        self._dry: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._dry: dict[int, tuple[RailContact, FloatArray, FloatArray]] = {}
 
     # ----- reading -----------------------------------------------------------------------
     @property
@@ -385,6 +385,7 @@ class TwinModel:
         )
         wheels = rail_contact.flange_wheels
         recorded = (wheels[0], wheels[-1]) if wheels else ()
+        unique = tuple(dict.fromkeys(recorded))  # one kernel row per wheel
         out = transport_rail(
             travel_state,
             rail_contact.q_max_j,
@@ -394,22 +395,26 @@ class TwinModel:
             runs=rail_contact.runs,
             dose_seg=dose_seg,
             dose_mg=dose_mg,
-            record_wheels=recorded,
+            record_wheels=unique,
         )
+        rows = [unique.index(w) for w in recorded]
         if reverse:
             state[:] = travel_state[::-1]
 
         def track_order(a: FloatArray) -> FloatArray:
             return np.ascontiguousarray(a[..., ::-1]) if reverse else a
 
-        dry = self._dry.get(id(rail_contact))
-        if dry is None:
+        cached = self._dry.get(id(rail_contact))
+        if cached is None or cached[0] is not rail_contact:
             params = self.line.params.transport
-            dry = (
+            # the cache holds the contact itself, so its id cannot be reused meanwhile
+            cached = (
+                rail_contact,
                 rail_contact.dry_energy_j(params),
                 rail_contact.dry_wear_ug(params, self.line.dx_m),
             )
-            self._dry[id(rail_contact)] = dry
+            self._dry[id(rail_contact)] = cached
+        dry = cached[1:]
         return RailResult(
             track=passage.track,
             rail=rail,
@@ -424,8 +429,8 @@ class TwinModel:
             rail_deposit_mg=deposit,
             wheel_exit_mg=float(out.wheel_exit_mg.sum()),
             recorded_wheels=recorded,
-            records_mu=track_order(out.mu_rec),
-            records_wheel_mg=track_order(out.wheel_rec),
+            records_mu=track_order(out.mu_rec[rows]),
+            records_wheel_mg=track_order(out.wheel_rec[rows]),
         )
 
     def _draw_reservoir(self, dispense: Dispense) -> None:

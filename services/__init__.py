@@ -1,0 +1,1 @@
+"""The services around the twin: the ``lubtwin`` command line (offline simulator today)."""

@@ -1,0 +1,107 @@
+"""``lubtwin daemon``: argument parsing and signal handling around ``services.daemon``."""
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+from schemas.line import LineConfig
+from schemas.loading import load_line
+from services.daemon import Daemon, DaemonError
+from services.journal import JournalError
+from services.settings import DaemonSettings, ZenohSettings
+
+
+def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    """Register ``daemon``."""
+    parser = subparsers.add_parser(
+        "daemon",
+        help="run the live twin: events in over Zenoh, friction field out",
+        description="Run the twin daemon. The command key that authorises lubricator "
+        "commands is read from the environment (LUBTWIN_COMMAND_KEY), never from arguments.",
+    )
+    parser.add_argument(
+        "--config", action="append", required=True, metavar="LINE",
+        help="line config (path or name in configs/lines/); repeat for several lines",
+    )
+    parser.add_argument("--state-dir", type=Path, default=None, help="journal and snapshots")
+    parser.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
+    parser.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument(
+        "--no-multicast", action="store_true", help="turn off multicast scouting",
+    )
+    parser.add_argument(
+        "--as-line", default=None, metavar="NAME",
+        help="serve the (single) line config under another name, e.g. beside the live twin",
+    )
+    parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
+    parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
+    parser.set_defaults(handler=command)
+
+
+def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
+    """Environment settings overridden by the command line."""
+    base = DaemonSettings()
+    zenoh_changes: dict[str, object] = {}
+    if args.zenoh_config is not None:
+        zenoh_changes["config_file"] = args.zenoh_config
+    if args.mode is not None:
+        zenoh_changes["mode"] = args.mode
+    if args.listen:
+        zenoh_changes["listen"] = tuple(args.listen)
+    if args.connect:
+        zenoh_changes["connect"] = tuple(args.connect)
+    if args.no_multicast:
+        zenoh_changes["multicast_scouting"] = False
+    changes: dict[str, object] = {
+        "zenoh": ZenohSettings.model_validate({**base.zenoh.model_dump(), **zenoh_changes})
+    }
+    if args.state_dir is not None:
+        changes["state_dir"] = args.state_dir
+    if args.reorder_window is not None:
+        changes["reorder_window_s"] = args.reorder_window
+    if args.dispense_wait is not None:
+        changes["dispense_wait_s"] = args.dispense_wait
+    return DaemonSettings.model_validate({**base.model_dump(), **changes})
+
+
+def configs_from_args(args: argparse.Namespace) -> list[LineConfig]:
+    """The line configs, renamed with ``--as-line`` where asked."""
+    configs = [load_line(name) for name in args.config]
+    if args.as_line is not None:
+        if len(configs) != 1:
+            raise DaemonError("--as-line renames one line: give exactly one --config with it")
+        configs = [configs[0].model_copy(update={"id": args.as_line})]
+        LineConfig.model_validate(configs[0].model_dump())  # the new name must be valid too
+    return configs
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run until SIGINT or SIGTERM; state is saved on the way out."""
+    settings = settings_from_args(args)
+    configs = configs_from_args(args)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        daemon = Daemon(settings, configs)
+        daemon.start()
+    except (DaemonError, JournalError) as exc:
+        print(f"lubtwin daemon: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        daemon.stop()
+    print("lubtwin daemon stopped, state saved", flush=True)
+    return 0

@@ -1,0 +1,360 @@
+"""Summaries of the twin state and of a passage: per lubricator zone, per curve, per rail.
+
+Pure functions (no IO) over a ``TwinModel`` and the ``PassageResult`` it returned; every
+result is a frozen dataclass of plain floats, ints, strings and bools, so
+``dataclasses.asdict`` gives JSON-serialisable dicts (``to_dict``).
+
+Definitions (SPEC §1, §3, §4):
+
+- **published friction field** ``mu(rail_mg[i])`` (-): what a clean flange meets on the rail
+  (``TwinModel.mu_field``; seed 000 eq. (1) as corrected in SPEC §1);
+- **lubricated length** (m): the number of segments of a span where the published field is
+  below ``TransportParameters.mu_mid`` (midpoint of ``mu_lub`` and ``mu_dry``, 0.2885 by
+  default), times ``dx`` (SPEC §1 "Lubricated length", §3 "Curves");
+- **zone** of a lubricator on one rail (``LineModel.zones``): from its segment to the next
+  lubricator's segment downstream on the same rail, or to the end of the track (SPEC §1);
+  applied, consumed and remaining lubricant and friction energy are attributed to it;
+- **energy saving** (J): ``dry_energy_j - energy_j``, the frictional energy a dry passage
+  (``mu = mu_dry`` everywhere) would have dissipated minus what this one did (SPEC §4);
+- **wear** (µg) from thesis eq. 22 per wheel and segment (``RailResult.wear_ug``), and the
+  **mean wear index of a curve** (N/mm²)
+  ``Iw_mean = sum_i E_i / sum_{(w, i) in flange contact} dx * A[w, i]``:
+  the frictional energy of the curve's outer rail (J = N·m) over the contact-area-weighted
+  length of all wheel-segments in flange contact (m·mm²). Because ``E = T * gamma * dx``
+  per wheel and segment, this is the area-weighted mean of ``Iw = T * gamma / A`` over the
+  flange contacts of the passage (thesis eq. 21-22; SPEC §4); with a constant area, as the
+  built-in estimator has, it is the plain mean. Its regime is ``twin.wear.wear_regime``.
+- **mass balance** of a rail (mg): ``initial on rail + dosed = on rail + left on the wheels
+  leaving the track + consumed``, to floating-point rounding (SPEC §1).
+"""
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.parameters import TransportParameters
+from twin.contact import PassageContact
+from twin.geometry import CurveSpan
+from twin.line_model import Zone
+from twin.model import PassageResult, RailResult, TwinModel
+from twin.wear import WearRegime, wear_regime
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+# ----- span primitives (arrays in track chainage order) -----------------------------------
+
+
+def lubricated_mask(mu_field: FloatArray, params: TransportParameters) -> BoolArray:
+    """Segments whose published friction is below ``mu_mid`` (SPEC §1 "Lubricated length")."""
+    return np.asarray(mu_field < params.mu_mid)
+
+
+def lubricated_length_m(
+    mu_field: FloatArray, params: TransportParameters, dx_m: float,
+    first_segment: int = 0, end_segment: int | None = None,
+) -> float:
+    """Lubricated length (m) of segments ``[first_segment, end_segment)`` of a rail."""
+    span = mu_field[first_segment:end_segment]
+    return float(np.count_nonzero(lubricated_mask(span, params))) * dx_m
+
+
+def _span_sum(values: FloatArray | None, first: int, end: int) -> float:
+    """Sum of ``values[first:end]``; 0 when there is no passage (``values is None``)."""
+    return 0.0 if values is None else float(values[first:end].sum())
+
+
+def _track_order(values: npt.NDArray[Any], reverse: bool) -> npt.NDArray[Any]:
+    """Columns of a travel-order array (``RailContact``) in track chainage order."""
+    return values[..., ::-1] if reverse else values
+
+
+def regime_name(wear_index_n_mm2: float) -> str:
+    """Name of the wear regime of thesis eq. 22 (``none``/``mild``/``severe``/``catastrophic``)."""
+    return WearRegime(int(wear_regime(wear_index_n_mm2))).name.lower()
+
+
+# ----- zones ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ZoneSummary:
+    """A lubricator's zone on one rail after a passage (SPEC §1, §3, §4).
+
+    Chainages in m; masses in mg, except the reservoir level in kg; energies in J.
+    """
+
+    lubricator: str
+    track: str
+    rail: str
+    start_m: float  # chainage of the zone's first segment's start (m)
+    end_m: float  # chainage of the zone's end (m), exclusive
+    applied_mg: float  # entered this rail from this lubricator in the passage (mg)
+    consumed_mg: float  # consumed by friction in the zone in the passage (mg)
+    on_rail_mg: float  # left on the rail in the zone after the passage (mg)
+    lubricated_length_m: float  # published mu < mu_mid in the zone (m)
+    energy_j: float  # frictional energy of the passage in the zone, all wheels (J)
+    dry_energy_j: float  # the same for a dry passage (J)
+    energy_saving_j: float  # dry_energy_j - energy_j (J)
+    reservoir_kg: float  # the lubricator's reservoir level (kg)
+    low_level: bool  # reservoir below its low-level alert threshold
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict of the fields."""
+        return asdict(self)
+
+
+def zone_summary(
+    model: TwinModel, zone: Zone, mu_field: FloatArray, rail_result: RailResult | None = None
+) -> ZoneSummary:
+    """Figures of one zone; ``mu_field`` is the rail's published field (``model.mu_field``).
+
+    Without ``rail_result`` (state only) the passage quantities are zero.
+    """
+    line = model.line
+    lo, hi = zone.first_segment, zone.end_segment
+    lubricator = line.lubricators[zone.lubricator]
+    energy = _span_sum(None if rail_result is None else rail_result.energy_j, lo, hi)
+    dry = _span_sum(None if rail_result is None else rail_result.dry_energy_j, lo, hi)
+    reservoir_kg = model.reservoir_g[zone.lubricator] / 1000.0
+    return ZoneSummary(
+        lubricator=zone.lubricator,
+        track=zone.track,
+        rail=zone.rail,
+        start_m=lo * line.dx_m,
+        end_m=hi * line.dx_m,
+        applied_mg=0.0 if rail_result is None else float(
+            rail_result.dosed_by.get(zone.lubricator, 0.0)
+        ),
+        consumed_mg=_span_sum(None if rail_result is None else rail_result.consumed_mg, lo, hi),
+        on_rail_mg=_span_sum(model.rail_mg(zone.track, zone.rail), lo, hi),
+        lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
+        energy_j=energy,
+        dry_energy_j=dry,
+        energy_saving_j=dry - energy,
+        reservoir_kg=reservoir_kg,
+        low_level=bool(reservoir_kg < lubricator.reservoir.low_level_kg),
+    )
+
+
+def zone_summaries(
+    model: TwinModel, track: str, result: PassageResult | None = None
+) -> list[ZoneSummary]:
+    """Every lubricator zone of a track, left rail then right, in chainage order."""
+    _check_track(track, result)
+    summaries: list[ZoneSummary] = []
+    for (zone_track, rail), zones in model.line.zones.items():
+        if zone_track != track:
+            continue
+        mu = model.mu_field(track, rail)
+        rail_result = None if result is None else result.rails[rail]
+        summaries.extend(zone_summary(model, zone, mu, rail_result) for zone in zones)
+    return summaries
+
+
+# ----- curves --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CurveSummary:
+    """A curve's outer rail after a passage (SPEC §3 "Curves", §4).
+
+    Friction coefficients (-), lengths (m), lubricant (mg), energies (J), wear (µg), wear
+    index (N/mm², the area-weighted mean over the passage's flange contacts, module docs).
+    """
+
+    curve: str
+    track: str
+    outer_rail: str
+    radius_m: float
+    start_m: float
+    end_m: float
+    mu_min: float  # published field over the outer rail (-)
+    mu_mean: float
+    mu_max: float
+    lubricated_length_m: float
+    on_rail_mg: float
+    energy_j: float
+    dry_energy_j: float
+    energy_saving_j: float
+    wear_ug: float
+    dry_wear_ug: float
+    wear_saving_ug: float
+    flange_contact_length_m: float  # metres where at least one wheel is in flange contact
+    wear_index_n_mm2: float
+    wear_regime: str
+    dry_wear_index_n_mm2: float
+    dry_wear_regime: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict of the fields."""
+        return asdict(self)
+
+
+def contact_area_length_mm2_m(
+    contact: PassageContact, rail: str, first_segment: int, end_segment: int, dx_m: float
+) -> tuple[float, float]:
+    """(sum of ``dx * A`` over wheel-segments in flange contact (m·mm²), contact length (m)).
+
+    Over track segments ``[first_segment, end_segment)`` of ``rail``; the contact length
+    counts segments where at least one wheel is in flange contact.
+    """
+    rail_contact = contact.rails[rail]
+    in_contact = _track_order(rail_contact.q_max_j > 0.0, contact.reverse)[
+        :, first_segment:end_segment
+    ]
+    area = _track_order(rail_contact.area_mm2, contact.reverse)[:, first_segment:end_segment]
+    weighted = float(np.sum(np.where(in_contact, area, 0.0))) * dx_m
+    length = float(np.count_nonzero(np.any(in_contact, axis=0))) * dx_m
+    return weighted, length
+
+
+def mean_wear_index_n_mm2(energy_j: float, area_length_mm2_m: float) -> float:
+    """``Iw_mean = sum E / sum dx A`` (N/mm²; J / (m·mm²) = N/mm²); 0 without flange contact."""
+    return energy_j / area_length_mm2_m if area_length_mm2_m > 0.0 else 0.0
+
+
+def curve_summary(
+    model: TwinModel,
+    track: str,
+    curve: CurveSpan,
+    mu_field: FloatArray,
+    rail_result: RailResult | None = None,
+    contact: PassageContact | None = None,
+) -> CurveSummary:
+    """Figures of one curve over its outer rail; ``mu_field`` is that rail's published field.
+
+    ``rail_result`` is the outer rail's part of the passage and ``contact`` the passage's
+    contact conditions (``model.passage_contact``); without them the passage quantities and
+    the wear index are zero.
+    """
+    line = model.line
+    lo, hi = curve.first_segment, curve.end_segment
+    mu = mu_field[lo:hi]
+    rr = rail_result
+
+    def passage_sum(name: str) -> float:
+        return 0.0 if rr is None else _span_sum(getattr(rr, name), lo, hi)
+
+    energy, dry = passage_sum("energy_j"), passage_sum("dry_energy_j")
+    wear, dry_wear = passage_sum("wear_ug"), passage_sum("dry_wear_ug")
+    area_length, contact_m = (
+        (0.0, 0.0) if contact is None
+        else contact_area_length_mm2_m(contact, curve.outer_rail, lo, hi, line.dx_m)
+    )
+    iw = mean_wear_index_n_mm2(energy, area_length)
+    iw_dry = mean_wear_index_n_mm2(dry, area_length)
+    return CurveSummary(
+        curve=curve.id,
+        track=track,
+        outer_rail=curve.outer_rail,
+        radius_m=float(curve.radius_m),
+        start_m=float(curve.start_m),
+        end_m=float(curve.end_m),
+        mu_min=float(mu.min()) if mu.size else line.params.transport.mu_dry,
+        mu_mean=float(mu.mean()) if mu.size else line.params.transport.mu_dry,
+        mu_max=float(mu.max()) if mu.size else line.params.transport.mu_dry,
+        lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
+        on_rail_mg=_span_sum(model.rail_mg(track, curve.outer_rail), lo, hi),
+        energy_j=energy,
+        dry_energy_j=dry,
+        energy_saving_j=dry - energy,
+        wear_ug=wear,
+        dry_wear_ug=dry_wear,
+        wear_saving_ug=dry_wear - wear,
+        flange_contact_length_m=contact_m,
+        wear_index_n_mm2=iw,
+        wear_regime=regime_name(iw),
+        dry_wear_index_n_mm2=iw_dry,
+        dry_wear_regime=regime_name(iw_dry),
+    )
+
+
+def curve_summaries(
+    model: TwinModel, track: str, result: PassageResult | None = None
+) -> list[CurveSummary]:
+    """Every curve of a track in chainage order, over its outer rail."""
+    _check_track(track, result)
+    contact = None if result is None else model.passage_contact(result.passage)
+    fields: dict[str, FloatArray] = {}
+    summaries = []
+    for curve in model.line.curves(track):
+        rail = curve.outer_rail
+        if rail not in fields:
+            fields[rail] = model.mu_field(track, rail)
+        rail_result = None if result is None else result.rails[rail]
+        summaries.append(curve_summary(model, track, curve, fields[rail], rail_result, contact))
+    return summaries
+
+
+# ----- mass balance --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RailBalance:
+    """Mass balance of one rail over one passage or a run of passages (mg; SPEC §1).
+
+    ``initial_on_rail_mg + dosed_mg = on_rail_mg + left_on_wheels_mg + consumed_mg``.
+    """
+
+    track: str
+    rail: str
+    initial_on_rail_mg: float  # on the rail before the first passage counted (mg)
+    dosed_mg: float  # wheel doses plus rail deposits (mg)
+    on_rail_mg: float  # on the rail after the last passage counted (mg)
+    left_on_wheels_mg: float  # carried off the track's end by the wheels (mg)
+    consumed_mg: float  # consumed by friction (mg)
+
+    @property
+    def residual_mg(self) -> float:
+        """What the balance fails to account for (mg): zero up to rounding."""
+        return (self.initial_on_rail_mg + self.dosed_mg) - (
+            self.on_rail_mg + self.left_on_wheels_mg + self.consumed_mg
+        )
+
+    def then(self, later: "RailBalance") -> "RailBalance":
+        """Chain ``later`` (same rail) onto this balance: one balance over both."""
+        if (later.track, later.rail) != (self.track, self.rail):
+            raise ValueError(
+                f"cannot chain the balance of {later.track}/{later.rail} onto "
+                f"{self.track}/{self.rail}: balances must be of the same rail"
+            )
+        return RailBalance(
+            track=self.track,
+            rail=self.rail,
+            initial_on_rail_mg=self.initial_on_rail_mg,
+            dosed_mg=self.dosed_mg + later.dosed_mg,
+            on_rail_mg=later.on_rail_mg,
+            left_on_wheels_mg=self.left_on_wheels_mg + later.left_on_wheels_mg,
+            consumed_mg=self.consumed_mg + later.consumed_mg,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict of the fields and the residual."""
+        return {**asdict(self), "residual_mg": self.residual_mg}
+
+
+def rail_balance(
+    rail_result: RailResult, on_rail_before_mg: float, on_rail_after_mg: float
+) -> RailBalance:
+    """Mass balance of one rail over one passage, from the totals on the rail around it (mg)."""
+    return RailBalance(
+        track=rail_result.track,
+        rail=rail_result.rail,
+        initial_on_rail_mg=float(on_rail_before_mg),
+        dosed_mg=rail_result.dosed_mg,
+        on_rail_mg=float(on_rail_after_mg),
+        left_on_wheels_mg=float(rail_result.wheel_exit_mg),
+        consumed_mg=float(rail_result.consumed_mg.sum()),
+    )
+
+
+def _check_track(track: str, result: PassageResult | None) -> None:
+    if result is not None and result.passage.track != track:
+        raise ValueError(
+            f"passage {result.passage.event_id} ran on track {result.passage.track}, "
+            f"not on the track {track} being summarised"
+        )
