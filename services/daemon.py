@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -58,10 +58,11 @@ class DaemonError(RuntimeError):
 @dataclass
 class _Inbound:
     line: str
-    kind: InputKind
+    kind: InputKind | Literal["invalid"]
     topic: str
     payload: bytes
     reply: Future[dict[str, Any]] | None = None
+    reason: str | None = None  # set for a message refused before parsing
 
 
 @dataclass
@@ -208,12 +209,12 @@ class Daemon:
             publisher = session.declare_publisher(key, congestion_control=block, express=True)
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
-        for kind in ("passage", "dispense"):
-            self._declared.append(
-                session.declare_subscriber(
-                    topic(name, "events", kind), self._on_sample(name, kind)  # type: ignore[arg-type]
-                )
-            )
+        # One subscriber for both event kinds: its callbacks run on one thread, in the order
+        # the events arrived; two subscribers would let a burst of passages overtake the
+        # dispenses sent before them.
+        self._declared.append(
+            session.declare_subscriber(topic(name, "events", "*"), self._on_sample(runtime))
+        )
         self._declared.append(
             session.declare_queryable(topic(name, "state", "**"), self._on_state_query(runtime))
         )
@@ -223,9 +224,16 @@ class Daemon:
         self._declared.append(session.liveliness().declare_token(topic(name, "daemon")))
 
     # ----- inbound -----------------------------------------------------------------------
-    def _on_sample(self, line: str, kind: InputKind) -> Callable[[zenoh.Sample], None]:
+    def _on_sample(self, runtime: LineRuntime) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
-            self._queue.put(_Inbound(line, kind, str(sample.key_expr), sample.payload.to_bytes()))
+            key = str(sample.key_expr)
+            kind = key.rsplit("/", 1)[-1]
+            payload = sample.payload.to_bytes()
+            if kind not in ("passage", "dispense"):
+                reason = f"unknown event kind {kind!r} in {key}: expected events/passage or events/dispense"
+                self._queue.put(_Inbound(runtime.name, "invalid", key, payload, reason=reason))
+                return
+            self._queue.put(_Inbound(runtime.name, kind, key, payload))  # type: ignore[arg-type]
 
         return callback
 
@@ -332,6 +340,8 @@ class Daemon:
         for item in batch:
             runtime = self.lines[item.line]
             try:
+                if item.reason is not None:
+                    raise InputError(item.reason)
                 event = parse_event(item.kind, item.payload)
             except InputError as exc:
                 report = error_report(item.line, item.topic, str(exc), item.payload)
