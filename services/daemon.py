@@ -359,17 +359,19 @@ class Daemon:
         positions = self.journal.append(
             [(item.line, item.kind, item.topic, item.payload) for item, _, _ in accepted]
         )
-        changed: set[str] = set()
+        changed: set[tuple[str, str]] = set()
         for (item, runtime, event), pos in zip(accepted, positions, strict=True):
             outputs = runtime.handler.handle(event, topic=item.topic, payload=item.payload)
             runtime.journal_pos = pos
             runtime.since_snapshot += 1
             self._publish(runtime, outputs)
-            for track in outputs.changed_tracks:
-                runtime.track_summaries[track] = track_summary(runtime.handler, track)
-            changed.add(runtime.name)
+            changed.update((runtime.name, track) for track in outputs.changed_tracks)
             self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
-        for name in changed:
+        # one summary per batch and line: under a burst it describes the newest state
+        for name, track in changed:
+            runtime = self.lines[name]
+            runtime.track_summaries[track] = track_summary(runtime.handler, track)
+        for name in {name for name, _ in changed}:
             runtime = self.lines[name]
             summary = line_summary(runtime.handler, runtime.track_summaries)
             runtime.publishers[topic(name, "summary")].put(json_bytes(summary))

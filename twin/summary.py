@@ -28,7 +28,7 @@ Definitions (SPEC §1, §3, §4):
   leaving the track + consumed``, to floating-point rounding (SPEC §1).
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -72,6 +72,11 @@ def _track_order(values: npt.NDArray[Any], reverse: bool) -> npt.NDArray[Any]:
     return values[..., ::-1] if reverse else values
 
 
+def _flat_dict(instance: Any) -> dict[str, Any]:
+    """Fields of a flat dataclass as a dict (``asdict`` deep-copies: slow on a hot path)."""
+    return {f.name: getattr(instance, f.name) for f in fields(instance)}
+
+
 def regime_name(wear_index_n_mm2: float) -> str:
     """Name of the wear regime of thesis eq. 22 (``none``/``mild``/``severe``/``catastrophic``)."""
     return WearRegime(int(wear_regime(wear_index_n_mm2))).name.lower()
@@ -104,7 +109,7 @@ class ZoneSummary:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict of the fields."""
-        return asdict(self)
+        return _flat_dict(self)
 
 
 def zone_summary(
@@ -191,7 +196,7 @@ class CurveSummary:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict of the fields."""
-        return asdict(self)
+        return _flat_dict(self)
 
 
 def contact_area_length_mm2_m(

@@ -1,0 +1,177 @@
+"""Daemon latency and throughput on the demo line, through a real daemon process.
+
+Starts ``lubtwin daemon`` as a subprocess (its own Zenoh session listening on loopback),
+connects a client session and
+
+1. sends passages of a demo day at a fixed rate (default 10 per second) — each preceded by
+   the dispenses its lubricators' settings give — and measures the time from publishing a
+   passage to receiving its mu field (``friction/<track>/<rail>`` with that exit time);
+2. sends a burst of passages as fast as possible and measures sustained passages per second
+   (first publish to the last passage's ack), journaling on.
+
+Targets: p99 latency <= 20 ms at 10 passages/s; >= 200 passages/s sustained.
+Run: ``.venv/bin/python benchmarks/daemon.py [--rate 10] [--passages 300] [--burst 1000]``.
+"""
+
+import argparse
+import datetime as dt
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from schemas.events import FieldMeta  # noqa: E402
+from schemas.loading import load_line  # noqa: E402
+from services.codec import dispense_event, passage_event  # noqa: E402
+from services.settings import ZenohSettings  # noqa: E402
+from twin.controllers import controller_dispenses  # noqa: E402
+from twin.events import Passage  # noqa: E402
+from twin.line_model import LineModel  # noqa: E402
+from twin.model import TwinModel  # noqa: E402
+from twin.traffic import passages_for_day  # noqa: E402
+
+NS = 1_000_000_000
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def traffic(n: int, start_day: dt.date) -> list[tuple[Passage, list[bytes]]]:
+    """n passages of consecutive demo days, with their dispenses encoded, in order."""
+    line = LineModel(load_line("demo"))
+    model = TwinModel(line)
+    out: list[tuple[Passage, list[bytes]]] = []
+    day = start_day
+    while len(out) < n:
+        for passage in passages_for_day(line, day):
+            dispenses = controller_dispenses(model, passage)
+            model.apply_passage(passage, dispenses)
+            out.append((passage, [dispense_event(d).model_dump_json().encode() for d in dispenses]))
+            if len(out) == n:
+                break
+        day += dt.timedelta(days=1)
+    return out
+
+
+def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "daemon", "--config", "demo",
+         "--state-dir", state_dir, "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if "ready" not in line:
+        proc.kill()
+        raise SystemExit(f"daemon did not start: {line!r}")
+    return proc
+
+
+def latency_run(session: zenoh.Session, events: list[tuple[Passage, list[bytes]]], rate: float) -> list[float]:
+    arrived: dict[tuple[str, int], float] = {}
+    lock = threading.Lock()
+
+    def on_field(sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        assert sample.attachment is not None
+        meta = FieldMeta.model_validate_json(sample.attachment.to_bytes())
+        with lock:
+            arrived.setdefault((meta.track, meta.event_time_ns), now)
+
+    subscriber = session.declare_subscriber("lubtwin/demo/friction/**", on_field)
+    time.sleep(0.5)
+    sent: dict[tuple[str, int], float] = {}
+    period = 1.0 / rate
+    next_at = time.perf_counter()
+    for passage, dispenses in events:
+        for payload in dispenses:
+            session.put("lubtwin/demo/events/dispense", payload)
+        key = (passage.track, passage.exit_time_ns)
+        sent[key] = time.perf_counter()
+        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+        next_at += period
+        time.sleep(max(0.0, next_at - time.perf_counter()))
+    deadline = time.perf_counter() + 10.0
+    while time.perf_counter() < deadline:
+        with lock:
+            if all(k in arrived for k in sent):
+                break
+        time.sleep(0.01)
+    subscriber.undeclare()
+    missing = [k for k in sent if k not in arrived]
+    if missing:
+        print(f"  {len(missing)} passages got no field within 10 s")
+    return [arrived[k] - sent[k] for k in sent if k in arrived]
+
+
+def throughput_run(session: zenoh.Session, events: list[tuple[Passage, list[bytes]]]) -> float:
+    want = {p.event_id for p, _ in events}
+    done = threading.Event()
+    seen: set[str] = set()
+
+    def on_ack(sample: zenoh.Sample) -> None:
+        ack = json.loads(sample.payload.to_bytes())
+        if ack["event_id"] in want:
+            seen.add(ack["event_id"])
+            if len(seen) == len(want):
+                done.set()
+
+    subscriber = session.declare_subscriber("lubtwin/demo/acks", on_ack)
+    time.sleep(0.5)
+    start = time.perf_counter()
+    for passage, dispenses in events:
+        for payload in dispenses:
+            session.put("lubtwin/demo/events/dispense", payload)
+        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+    if not done.wait(120.0):
+        print(f"  only {len(seen)} of {len(want)} passages acknowledged within 120 s")
+    elapsed = time.perf_counter() - start
+    subscriber.undeclare()
+    return len(seen) / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rate", type=float, default=10.0, help="passages per second")
+    parser.add_argument("--passages", type=int, default=300, help="passages in the latency run")
+    parser.add_argument("--burst", type=int, default=1000, help="passages in the burst run")
+    args = parser.parse_args()
+    events = traffic(args.passages + args.burst, dt.date(2026, 12, 14))
+    port = free_port()
+    with tempfile.TemporaryDirectory() as state_dir:
+        proc = start_daemon(port, state_dir)
+        try:
+            config = ZenohSettings(
+                connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False
+            ).zenoh_config()
+            with zenoh.open(config) as session:
+                lat = np.array(latency_run(session, events[: args.passages], args.rate)) * 1000.0
+                rate = throughput_run(session, events[args.passages :])
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    p50, p99 = np.percentile(lat, [50, 99])
+    print(f"daemon benchmark, demo line, journal on (SQLite WAL, synchronous=FULL), cpus={os.cpu_count()}")
+    print(f"  latency publish passage -> mu field at {args.rate:g} passages/s over {len(lat)} passages:")
+    print(f"    p50 {p50:.2f} ms   p99 {p99:.2f} ms   max {lat.max():.2f} ms   "
+          f"target p99 <= 20 ms: {'met' if p99 <= 20.0 else 'NOT met'}")
+    print(f"  sustained throughput over {args.burst} passages (with their dispenses): "
+          f"{rate:.0f} passages/s   target >= 200: {'met' if rate >= 200 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()
