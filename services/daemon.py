@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import zenoh
 
@@ -49,6 +49,7 @@ from twin.line_model import LineModel
 from twin.model import TwinModel, geometry_hash
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 class DaemonError(RuntimeError):
@@ -259,9 +260,23 @@ class Daemon:
         try:
             command = parse_event("command", payload)
         except InputError as exc:
-            self._publish_errors(runtime, [error_report(runtime.name, str(query.key_expr), str(exc), payload)])
+            report = error_report(runtime.name, str(query.key_expr), str(exc), payload)
+            self._publish_errors(runtime, [report])
             return {"accepted": False, "reason": str(exc)}
         assert isinstance(command, LubricatorCommand)
+        return self.submit_command(runtime.name, command, str(query.key_expr))
+
+    def submit_command(
+        self, line: str, command: LubricatorCommand, key_expr: str = ""
+    ) -> dict[str, Any]:
+        """Authorise a command, store and apply it in order with the events; the answer.
+
+        ``{"accepted": True, "seq": n}`` once stored and applied, else
+        ``{"accepted": False, "reason": ...}``. Blocks until the worker has taken it.
+        """
+        runtime = self.lines.get(line)
+        if runtime is None:
+            return {"accepted": False, "reason": f"unknown line {line!r}"}
         key = self.settings.command_key
         if key is None or command.api_key != key.get_secret_value():
             reason = (
@@ -271,8 +286,19 @@ class Daemon:
             return {"accepted": False, "reason": reason}
         stored = command.model_copy(update={"api_key": None}).model_dump_json().encode()
         future: Future[dict[str, Any]] = Future()
-        self._queue.put(_Inbound(runtime.name, "command", str(query.key_expr), stored, future))
+        self._queue.put(
+            _Inbound(line, "command", key_expr or topic(line, "command", "lubricator"), stored, future)
+        )
         return future.result(timeout=30.0)
+
+    def read(self, line: str, reader: Callable[[TwinHandler], T]) -> T:
+        """Run ``reader`` on a line's handler under the state lock (a consistent view).
+
+        ``reader`` must not keep references to mutable state: copy what it needs.
+        """
+        runtime = self.lines[line]
+        with self._lock:
+            return reader(runtime.handler)
 
     def _on_state_query(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
         def callback(query: zenoh.Query) -> None:
