@@ -10,13 +10,29 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from schemas.consist import Consist
+from schemas.events import (
+    Ack,
+    DispenseEvent,
+    ErrorReport,
+    FieldMeta,
+    LubricatorCommand,
+    PassageEvent,
+)
 from schemas.line import LineConfig
+from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
 
 MODELS: dict[str, type[BaseModel]] = {
     "line_config": LineConfig,
     "consist": Consist,
+    "passage_event": PassageEvent,
+    "dispense_event": DispenseEvent,
+    "lubricator_command": LubricatorCommand,
+    "field_meta": FieldMeta,
+    "ack": Ack,
+    "error_report": ErrorReport,
+    "summary_message": SummaryMessage,
 }
 
 

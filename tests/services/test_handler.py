@@ -204,3 +204,16 @@ def test_health_flags_a_lubricator_that_reports_no_shots() -> None:
     assert health[silent]["status"].startswith("no shots reported")
     assert health["T1-C5-1"]["status"] == "ok"
     assert health[silent]["reservoir_source"] == "modelled"
+
+
+def test_published_summary_validates_against_its_schema_model() -> None:
+    from schemas.summary import SummaryMessage
+    from services.state_view import line_summary, track_summary
+
+    groups, _ = reference(6)
+    handler = TwinHandler(TwinModel(demo()))
+    feed(handler, raw(groups))
+    tracks = {t: track_summary(handler, t) for t in demo().geometry}
+    message = SummaryMessage.model_validate(line_summary(handler, tracks))
+    assert message.tracks["T1"].curves[3].curve == "C4"
+    assert message.counters.passages_applied == 6
