@@ -31,7 +31,7 @@ class TransportParameters(ConfigModel):
         0.45, gt=0.0, le=1.0, description="Friction coefficient of a dry flange contact (-).",
     )
     mu_lub: float = Field(
-        0.127, gt=0.0, le=1.0,
+        0.127, ge=0.001, le=1.0,
         description="Friction coefficient of a fully lubricated flange contact (-).",
     )
     c_per_mg: float = Field(

@@ -51,7 +51,8 @@ def naive_transport(
                 continue
             total = wheel + rail[i]  # step 3
             if total > 0.0:
-                mu = mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * total)
+                # capped at mu_dry: rounding near total = 0 could exceed it by an ulp
+                mu = min(mu_dry, mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * total))
                 e = mu * q
                 used = min(total, k_consume * e)
                 total -= used

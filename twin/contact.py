@@ -33,7 +33,7 @@ import numpy.typing as npt
 from schemas.consist import Consist
 from schemas.parameters import ContactParameters, TransportParameters
 from twin.geometry import RAILS, TrackGeometry
-from twin.kernel import ContactRuns
+from twin.kernel import ContactRuns, check_contact
 from twin.speed import SpeedProfile, speed_profile
 from twin.wear import wear_rate_array
 from twin.wheels import GuidingWheelset, guiding_wheelsets
@@ -62,6 +62,7 @@ class RailContact:
     ) -> "RailContact":
         """Assemble, deriving the contact runs and the flange-contact wheels."""
         q = np.ascontiguousarray(q_max_j, dtype=np.float64)
+        check_contact(q, area_mm2)
         flange = tuple(int(w) for w in np.flatnonzero(np.any(q > 0.0, axis=1)))
         return cls(q, normal_force_n, creepage, area_mm2, ContactRuns.from_q_max(q), flange)
 

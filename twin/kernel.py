@@ -22,6 +22,7 @@ over by precomputed contact runs (doses there are still applied), and ``exp`` is
 where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,21 @@ class RailPassageOutput:
     wheel_rec: FloatArray
 
 
+DEFAULT_AREA_MM2 = 50.0
+"""Contact area for the wear index when none is given (mm²; ``ContactParameters`` default)."""
+
+
+def check_contact(q_max_j: FloatArray, area_mm2: FloatArray | None) -> None:
+    """Refuse contact conditions the kernel cannot use: q_max must be finite and >= 0 (J),
+    the area positive (mm²) and shaped like q_max."""
+    if not np.all(np.isfinite(q_max_j)) or np.any(q_max_j < 0.0):
+        raise ValueError("q_max_j must be finite and non-negative (J); 0 means no flange contact")
+    if area_mm2 is not None and (
+        np.shape(area_mm2) != q_max_j.shape or not np.all(np.asarray(area_mm2) > 0.0)
+    ):
+        raise ValueError("area_mm2 must be positive (mm²) and shaped like q_max_j")
+
+
 @jit
 def _contact_step(
     wheel_mg: float,
@@ -104,7 +120,9 @@ def _contact_step(
         if total >= saturation:
             mu = mu_lub
         else:
-            mu = mu_lub + (mu_dry - mu_lub) * np.exp(-c_per_mg * total)
+            # math.exp is libm's exp both compiled and under NUMBA_DISABLE_JIT; the min()
+            # keeps mu <= mu_dry where rounding near total = 0 would exceed it by an ulp
+            mu = min(mu_dry, mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * total))
         energy = mu * q_j
         consumed = min(total, k_consume * energy)
         total -= consumed
@@ -223,22 +241,36 @@ def transport_rail(
     if rail_mg.dtype != np.float64 or not rail_mg.flags.c_contiguous:
         raise ValueError("rail_mg must be a contiguous float64 array (it is updated in place)")
     n_wheels, n_seg = q.shape
-    area = np.full_like(q, 50.0) if area_mm2 is None else np.ascontiguousarray(area_mm2, np.float64)
-    if area.shape != q.shape or not np.all(area > 0.0):
-        raise ValueError("area_mm2 must be positive and shaped like q_max_j")
-    runs = runs or ContactRuns.from_q_max(q)
+    if runs is None:  # prepared contacts (RailContact) were checked when they were built
+        check_contact(q, area_mm2)
+        runs = ContactRuns.from_q_max(q)
+    area = (
+        np.full_like(q, DEFAULT_AREA_MM2) if area_mm2 is None
+        else np.ascontiguousarray(area_mm2, np.float64)
+    )
     segs = np.asarray(dose_seg, dtype=np.int64).reshape(-1)
-    doses = (
-        np.zeros((n_wheels, 0)) if dose_mg is None else np.asarray(dose_mg, dtype=np.float64)
-    ).reshape(n_wheels, segs.shape[0])
+    doses = np.zeros((n_wheels, 0)) if dose_mg is None else np.asarray(dose_mg, dtype=np.float64)
+    if doses.shape != (n_wheels, segs.shape[0]):
+        raise ValueError(
+            f"dose_mg must be wheels × doses = {(n_wheels, segs.shape[0])}, got {doses.shape}"
+        )
     if segs.size:
         if np.any(np.diff(segs) <= 0) or segs[0] < 0 or segs[-1] >= n_seg:
             raise ValueError("dose_seg must be strictly increasing segment indices on the rail")
         if not np.all(np.isfinite(doses)) or np.any(doses < 0.0):
             raise ValueError("dose_mg must be finite and non-negative (mg)")
     carried = np.zeros(n_wheels) if wheel_mg_in is None else np.array(wheel_mg_in, np.float64)
+    if carried.shape != (n_wheels,) or not np.all(np.isfinite(carried)) or np.any(carried < 0):
+        raise ValueError(
+            f"wheel_mg_in must hold {n_wheels} finite non-negative values (mg), got {carried!r}"
+        )
     record_row = np.full(n_wheels, -1, dtype=np.int64)
     for row, wheel in enumerate(record_wheels):
+        if not 0 <= wheel < n_wheels or record_row[wheel] >= 0:
+            raise ValueError(
+                f"record_wheels must be distinct wheel indices in 0..{n_wheels - 1}, "
+                f"got {record_wheels}"
+            )
         record_row[wheel] = row
     out = RailPassageOutput(
         energy_j=np.zeros(n_seg),

@@ -256,6 +256,11 @@ class TwinModel:
                 f"passage {passage.event_id}: unknown consist {passage.consist!r}, expected one "
                 f"of {known}"
             ) from None
+        if passage.direction not in ("forward", "reverse"):
+            raise TwinError(
+                f"passage {passage.event_id}: direction {passage.direction!r} must be "
+                "'forward' or 'reverse'"
+            )
         nominal = self.line.contact(passage.track, passage.direction, passage.consist)
         if passage.mean_speed_m_s is None:
             return nominal
@@ -319,6 +324,11 @@ class TwinModel:
             raise TwinError(
                 f"dispense {dispense.event_id}: rails {list(rails)} must be distinct values of "
                 f"{list(RAILS)}"
+            )
+        if dispense.target not in ("wheels", "rail"):
+            raise TwinError(
+                f"dispense {dispense.event_id}: target {dispense.target!r} must be 'wheels' or "
+                "'rail'"
             )
         if not (np.isfinite(dispense.mass_g) and dispense.mass_g >= 0.0):
             raise TwinError(

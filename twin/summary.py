@@ -28,7 +28,7 @@ Definitions (SPEC §1, §3, §4):
   leaving the track + consumed``, to floating-point rounding (SPEC §1).
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
