@@ -81,7 +81,9 @@ def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
     return proc
 
 
-def latency_run(session: zenoh.Session, events: list[tuple[Passage, list[bytes]]], rate: float) -> list[float]:
+def latency_run(
+    session: zenoh.Session, events: list[tuple[Passage, list[bytes]]], rate: float
+) -> list[float]:
     arrived: dict[tuple[str, int], float] = {}
     lock = threading.Lock()
 

@@ -160,7 +160,8 @@ class LineConfig(ConfigModel):
                 if base is None or base.reverse_of is not None:
                     raise ValueError(
                         f"track {track.id}: reverse_of {track.reverse_of!r} must name a track "
-                        f"with its own geometry, one of {sorted(t.id for t in self.tracks if t.reverse_of is None)}"
+                        "with its own geometry, one of "
+                        f"{sorted(t.id for t in self.tracks if t.reverse_of is None)}"
                     )
         consist_ids = {c.id for c in self.consists}
         for lub in self.lubricators:

@@ -24,8 +24,8 @@ def encode_field(
     meta = FieldMeta(
         line=line,
         track=update.track,
-        rail=update.rail,  # type: ignore[arg-type]
-        quantity=quantity,  # type: ignore[arg-type]
+        rail=update.rail,
+        quantity=quantity,
         first_chainage_m=0.0,
         segment_length_m=segment_length_m,
         count=int(values.shape[0]),

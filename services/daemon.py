@@ -155,7 +155,7 @@ class Daemon:
                 log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
         if self.session is not None:
-            self.session.close()
+            self.session.close()  # type: ignore[no-untyped-call]
             self.session = None
 
     def _claim(self, name: str) -> None:
@@ -251,7 +251,7 @@ class Daemon:
             except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
                 query.reply_err(json_bytes({"accepted": False, "reason": str(exc)}))
             finally:
-                query.drop()
+                query.drop()  # type: ignore[no-untyped-call]
 
         return callback
 
@@ -311,7 +311,7 @@ class Daemon:
                 log.exception("state query failed")
                 query.reply_err(str(exc).encode())
             finally:
-                query.drop()
+                query.drop()  # type: ignore[no-untyped-call]
 
         return callback
 
@@ -366,8 +366,8 @@ class Daemon:
         for item in batch:
             runtime = self.lines[item.line]
             try:
-                if item.reason is not None:
-                    raise InputError(item.reason)
+                if item.reason is not None or item.kind == "invalid":
+                    raise InputError(item.reason or "invalid message")
                 event = parse_event(item.kind, item.payload)
             except InputError as exc:
                 report = error_report(item.line, item.topic, str(exc), item.payload)

@@ -44,7 +44,7 @@ from schemas.events import (
 )
 from schemas.lubricator import PulseController
 from twin.controllers import lubricator_dispenses
-from twin.events import Dispense, Passage
+from twin.events import Dispense, Passage, Target
 from twin.line_model import LineModel
 from twin.model import PassageResult, TrackState, TwinError, TwinModel, TwinSnapshot
 
@@ -178,8 +178,11 @@ class TwinHandler:
         return self.handle(event, topic=topic, payload=payload)
 
     def admit(self, event: Event, *, topic: str = "", payload: bytes = b"") -> Outputs | None:
-        """Check an event without applying it: None if it would be applied, else the outputs
-        of its refusal (a duplicate, or an error naming what was wrong)."""
+        """Check an event without applying it.
+
+        None if it would be applied, else the outputs of its refusal (a duplicate, or an
+        error naming what was wrong).
+        """
         event_id, kind = event_identity(event)
         if event_id in self.seen_ids:
             self.counters.duplicates += 1
@@ -425,7 +428,7 @@ class TwinHandler:
         else:
             assert isinstance(lub.controller, PulseController) and event.pulses is not None
             mass_g = event.pulses * lub.controller.pulse_volume_cm3 * lub.controller.grease_density_g_cm3
-        default_target = "rail" if isinstance(lub.controller, PulseController) else "wheels"
+        default_target: Target = "rail" if isinstance(lub.controller, PulseController) else "wheels"
         return Dispense(
             event_id=event.event_id,
             lubricator=event.lubricator,
@@ -446,8 +449,11 @@ class TwinHandler:
 
     # ----- snapshots ---------------------------------------------------------------------
     def snapshot(self) -> bytes:
-        """The exact full state: model arrays and counters, pending dispenses, roll-back
-        history with its pre-states, seen ids, health. ``restore`` gives it back bit for bit."""
+        """The exact full state, as ``.npz`` bytes.
+
+        Model arrays and counters, pending dispenses, roll-back history with its pre-states,
+        seen ids, health: ``restore`` gives it back bit for bit.
+        """
         arrays: dict[str, npt.NDArray[Any]] = {
             "model": np.frombuffer(self.model.snapshot().to_bytes(), dtype=np.uint8),
         }
@@ -644,7 +650,7 @@ def error_report(
         text, encoding = base64.b64encode(head).decode("ascii"), "base64"
     return ErrorReport(
         line=line, topic=topic, reason=reason, payload=text,
-        payload_encoding=encoding,  # type: ignore[arg-type]
+        payload_encoding=encoding,
         event_id=event_id,
     )
 

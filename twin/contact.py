@@ -68,13 +68,14 @@ class RailContact:
 
     def dry_energy_j(self, params: TransportParameters) -> FloatArray:
         """Frictional energy per segment of a dry passage, summed over wheels (J)."""
-        return np.sum(params.mu_dry * self.q_max_j, axis=0)
+        return np.asarray(np.sum(params.mu_dry * self.q_max_j, axis=0), dtype=np.float64)
 
     def dry_wear_ug(self, params: TransportParameters, dx_m: float) -> FloatArray:
         """Wear per segment of a dry passage, summed over wheels (µg), thesis eq. 22."""
         energy = params.mu_dry * self.q_max_j
         rate = wear_rate_array(energy / (dx_m * self.area_mm2))
-        return np.sum(np.where(self.q_max_j > 0.0, rate * dx_m * self.area_mm2, 0.0), axis=0)
+        wear = np.where(self.q_max_j > 0.0, rate * dx_m * self.area_mm2, 0.0)
+        return np.asarray(np.sum(wear, axis=0), dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ class TrackGeometry:
     @property
     def centres_m(self) -> FloatArray:
         """Chainage of the segment centres (m)."""
-        return (np.arange(self.n_segments) + 0.5) * self.dx_m
+        return np.asarray((np.arange(self.n_segments) + 0.5) * self.dx_m, dtype=np.float64)
 
     def segment_of(self, chainage_m: float) -> int:
         """Index of the segment holding ``chainage_m``."""
@@ -98,7 +98,7 @@ def _curve_profile(curve: Curve, x: FloatArray) -> FloatArray:
     if curve.transition_m > 0.0:
         up = (x - curve.start_m) / curve.transition_m
         down = (curve.end_m - x) / curve.transition_m
-        share = np.clip(np.minimum(up, down), 0.0, 1.0)
+        share: FloatArray = np.clip(np.minimum(up, down), 0.0, 1.0)
     else:
         share = np.ones_like(x)
     share[(x < curve.start_m) | (x >= curve.end_m)] = 0.0
@@ -114,7 +114,7 @@ def build_track_geometry(line: LineConfig, track_id: str) -> TrackGeometry:
     assert track.line_speed_kmh is not None
     dx = line.segment_length_m
     n = int(round(length / dx))
-    x = (np.arange(n) + 0.5) * dx
+    x: FloatArray = np.asarray((np.arange(n) + 0.5) * dx, dtype=np.float64)
     curvature = np.zeros(n)
     cant = np.zeros(n)
     spans = []

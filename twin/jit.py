@@ -8,7 +8,7 @@
 """
 
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from numba import njit
 
@@ -17,5 +17,5 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 def jit(func: F) -> F:
     """Compile ``func`` with the project's numba flags."""
-    compiled: F = njit(cache=True, nogil=True, error_model="numpy", fastmath=False)(func)
-    return compiled
+    compiled = njit(cache=True, nogil=True, error_model="numpy", fastmath=False)(func)
+    return cast(F, compiled)

@@ -90,8 +90,10 @@ DEFAULT_AREA_MM2 = 50.0
 
 
 def check_contact(q_max_j: FloatArray, area_mm2: FloatArray | None) -> None:
-    """Refuse contact conditions the kernel cannot use: q_max must be finite and >= 0 (J),
-    the area positive (mm²) and shaped like q_max."""
+    """Refuse contact conditions the kernel cannot use.
+
+    ``q_max_j`` must be finite and >= 0 (J), the area positive (mm²) and shaped like it.
+    """
     if not np.all(np.isfinite(q_max_j)) or np.any(q_max_j < 0.0):
         raise ValueError("q_max_j must be finite and non-negative (J); 0 means no flange contact")
     if area_mm2 is not None and (

@@ -10,16 +10,17 @@ import hashlib
 import io
 import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from schemas.lubricator import Lubricator
 from twin.contact import PassageContact, RailContact
 from twin.events import Dispense, Passage
 from twin.friction import friction_mu
 from twin.geometry import RAILS
 from twin.kernel import transport_rail
-from schemas.lubricator import Lubricator
 from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -97,7 +98,7 @@ class TwinSnapshot:
             "settings": self.settings,
         }
         buffer = io.BytesIO()
-        arrays = {f"rail_{i}": a for i, a in enumerate(self.rail_mg.values())}
+        arrays: dict[str, Any] = {f"rail_{i}": a for i, a in enumerate(self.rail_mg.values())}
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
         return buffer.getvalue()
 

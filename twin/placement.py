@@ -24,7 +24,7 @@ def place_lubricators(geometry: TrackGeometry, rule: LubricatorPlacement) -> lis
                     id=f"{geometry.track_id}-{curve.id}-{number}",
                     track=geometry.track_id,
                     chainage_m=chainage,
-                    rails=(curve.outer_rail,),  # type: ignore[arg-type]
+                    rails=(curve.outer_rail,),
                     controller=rule.controller,
                     applicator_length_m=rule.applicator_length_m,
                     reservoir=rule.reservoir,

@@ -1,0 +1,424 @@
+"""Requests and responses of the REST API (SPEC §5): state, lubricators, what-if queries.
+
+Families after the full-stack FastAPI template: ``...Change``/``...Update``/``...Override``
+are what a client sends, ``...Public`` what the API returns. Every number carries its unit in
+its name or description and a bound where one exists. Requests are strict about shape:
+unknown fields are errors, NaN and infinities are refused. Times are integer nanoseconds
+since the Unix epoch, UTC, as on the bus (``schemas.events``).
+"""
+
+from typing import Annotated, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schemas.events import EVENT_ID, MAX_TIME_NS
+from schemas.lubricator import Controller, RailSide
+from schemas.summary import LubricatorHealthReport
+
+API_VERSION = "v1"
+MAX_HORIZON_HOURS = 336.0
+"""Longest what-if horizon in hours of traffic (two weeks)."""
+MAX_HORIZON_TRAINS = 100_000
+"""Most trains a what-if request may name; the server's own limit is usually lower."""
+MAX_EXPLICIT_PASSAGES = 10_000
+"""Most explicit passages in one what-if request."""
+
+
+class ApiRequest(BaseModel):
+    """Base of request bodies: no unknown fields, finite floats, immutable."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class ApiResponse(BaseModel):
+    """Base of response bodies."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+# ----- errors ---------------------------------------------------------------------------
+
+
+class FieldError(ApiResponse):
+    """One invalid part of a request."""
+
+    loc: list[str | int] = Field(description="Where: e.g. ['body', 'horizon', 'trains'].")
+    message: str = Field(description="What was wrong and what was expected.")
+    type: str = Field(description="Machine-readable kind of the problem.")
+
+
+class ErrorDetail(ApiResponse):
+    """What went wrong."""
+
+    status: int = Field(ge=400, le=599, description="The HTTP status code.")
+    code: str = Field(description="Machine-readable error kind, e.g. 'validation_error'.")
+    message: str = Field(description="What was wrong and what was expected.")
+    fields: list[FieldError] = Field(default_factory=list, description="Invalid fields, if any.")
+
+
+class ErrorBody(ApiResponse):
+    """Body of every error response."""
+
+    error: ErrorDetail
+
+
+# ----- service ----------------------------------------------------------------------------
+
+
+class HealthPublic(ApiResponse):
+    """Liveness: the process answers."""
+
+    status: Literal["ok"] = "ok"
+
+
+class ReadyPublic(ApiResponse):
+    """Readiness: JIT warmed up and the twin state loaded (or reachable over Zenoh)."""
+
+    ready: bool
+    reason: str | None = Field(None, description="Why not ready, if not.")
+    mode: Literal["in-process", "zenoh", "memory"]
+    lines: list[str]
+
+
+class VersionPublic(ApiResponse):
+    """Build and version information."""
+
+    name: str
+    version: str
+    api_version: str
+    mode: Literal["in-process", "zenoh", "memory"]
+    build_commit: str | None = Field(None, description="From LUBTWIN_BUILD_COMMIT, if set.")
+    python: str
+    numba: str
+    numpy: str
+    fastapi: str
+    zenoh: str
+    lines: list[str]
+
+
+# ----- lines and state --------------------------------------------------------------------
+
+
+class CurveInfo(ApiResponse):
+    """A curve of a track (geometry only)."""
+
+    id: str
+    start_m: float = Field(description="Start of the entry transition (m).")
+    end_m: float = Field(description="End of the exit transition (m).")
+    radius_m: float = Field(description="Radius of the circular part (m).")
+    outer_rail: RailSide
+
+
+class TrackPublic(ApiResponse):
+    """A track of a line."""
+
+    id: str
+    length_m: float = Field(description="Track length (m).")
+    segment_length_m: float = Field(description="Segment length dx (m).")
+    n_segments: int = Field(ge=1)
+    curves: list[CurveInfo]
+    lubricators: list[str] = Field(description="Ids of the lubricators on this track.")
+
+
+class LinePublic(ApiResponse):
+    """A served line and where its state stands."""
+
+    id: str
+    name: str
+    time_zone: str = Field(description="IANA time zone; a service day is a local day.")
+    consists: list[str]
+    tracks: list[TrackPublic]
+    seq: int = Field(ge=0, description="Sequence number of the current state.")
+    event_time_ns: int = Field(ge=0, description="Watermark: latest event time seen (ns UTC).")
+
+
+class LastEventPublic(ApiResponse):
+    """The newest applied event and the state's sequence number."""
+
+    line: str
+    seq: int = Field(ge=0)
+    event_time_ns: int = Field(ge=0, description="Watermark (ns UTC).")
+    last_event_id: str | None
+
+
+class FieldPublic(ApiResponse):
+    """A rail's fields over a chainage range, in track chainage order.
+
+    Values are rounded to 1e-6; ``format=binary`` gives the exact float32 values.
+    """
+
+    line: str
+    track: str
+    rail: RailSide
+    seq: int = Field(ge=0, description="Sequence number of the state the values belong to.")
+    event_time_ns: int = Field(ge=0, description="Event time of that state (ns UTC).")
+    first_chainage_m: float = Field(ge=0.0, description="Start of the first segment (m).")
+    segment_length_m: float = Field(gt=0.0, description="Segment length (m).")
+    count: int = Field(ge=0, description="Number of segments.")
+    mu: list[float] | None = Field(None, description="Published friction coefficient (-).")
+    lubricant_mg: list[float] | None = Field(None, description="Lubricant on the rail (mg/segment).")
+
+
+# ----- lubricators ------------------------------------------------------------------------
+
+
+class LubricatorChange(ApiRequest):
+    """Changes of a lubricator's controller settings; only the given fields change.
+
+    ``controller`` replaces the whole controller first (it may change its type); the other
+    fields then apply to it. ``dose_g`` is the grease per flange-contact wheel of a
+    ``per_wheel`` controller, or per shot (all pulses) of a ``pulses`` controller, whose
+    pulse volume is scaled to give it.
+    """
+
+    controller: Controller | None = Field(None, description="New controller, replacing the old.")
+    dose_g: float | None = Field(
+        None, gt=0.0, le=100.0,
+        description="Dose (g): per flange wheel (per_wheel) or per shot (pulses).",
+    )
+    pulses: int | None = Field(None, ge=1, le=50, description="Pulses per shot (pulses only).")
+    every_n_trains: int | None = Field(
+        None, ge=1, le=1000, description="Fire on every N-th passing train.",
+    )
+    enabled: bool | None = Field(None, description="Switch the lubricator on or off.")
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> Self:
+        if all(
+            getattr(self, name) is None
+            for name in ("controller", "dose_g", "pulses", "every_n_trains", "enabled")
+        ):
+            raise ValueError(
+                "give at least one of controller, dose_g, pulses, every_n_trains, enabled"
+            )
+        return self
+
+
+class LubricatorUpdate(LubricatorChange):
+    """PATCH body: a change of the live lubricator, applied through the command path."""
+
+    command_id: str | None = Field(
+        None, pattern=EVENT_ID,
+        description="Unique id of the command (default: generated); a repeat is refused (409).",
+    )
+    time_ns: int | None = Field(
+        None, ge=0, le=MAX_TIME_NS,
+        description="Event time of the command (ns UTC); default the twin's watermark.",
+    )
+
+
+class LubricatorOverride(LubricatorChange):
+    """A what-if override of one lubricator (the live lubricator is not changed)."""
+
+
+class LubricatorPublic(ApiResponse):
+    """A lubricator: where it is, what it is set to do, and its health."""
+
+    id: str
+    track: str
+    chainage_m: float = Field(ge=0.0, description="Position on its track (m).")
+    rails: list[RailSide]
+    applicator_length_m: float = Field(gt=0.0, description="Rail applicator length (m).")
+    controller: Controller
+    enabled: bool
+    dose_g: float = Field(
+        ge=0.0, description="Grease per flange wheel (per_wheel) or per shot (pulses) (g).",
+    )
+    health: LubricatorHealthReport
+
+
+class LubricatorUpdated(ApiResponse):
+    """The command was stored and applied; the lubricator as it is now."""
+
+    accepted: Literal[True] = True
+    command_id: str
+    seq: int = Field(ge=0, description="Sequence number of the state after the command.")
+    lubricator: LubricatorPublic
+
+
+# ----- what-if ----------------------------------------------------------------------------
+
+
+class TrainsHorizon(ApiRequest):
+    """The next ``trains`` passages of the line's traffic pattern (all tracks, by exit)."""
+
+    type: Literal["trains"]
+    trains: int = Field(ge=1, le=MAX_HORIZON_TRAINS, description="Number of passages.")
+
+
+class HoursHorizon(ApiRequest):
+    """Every passage of the line's traffic pattern entering in the next ``hours``."""
+
+    type: Literal["hours"]
+    hours: float = Field(gt=0.0, le=MAX_HORIZON_HOURS, description="Hours of traffic (h).")
+
+
+class PassageSpec(ApiRequest):
+    """One explicit passage, timed from the horizon start."""
+
+    track: str = Field(min_length=1, max_length=64, description="Track id.")
+    consist: str = Field(min_length=1, max_length=64, description="Consist id.")
+    direction: Literal["forward", "reverse"] | None = Field(
+        None, description="Against (reverse) or with the running direction (default).",
+    )
+    exit_offset_s: float = Field(
+        ge=0.0, le=MAX_HORIZON_HOURS * 3600.0,
+        description="Exit time after the horizon start (s); passages are applied by exit time.",
+    )
+    mean_speed_m_s: float | None = Field(
+        None, gt=0.0, le=150.0, description="Mean speed (m/s); default the speed profile's.",
+    )
+
+
+class PassagesHorizon(ApiRequest):
+    """An explicit list of passages."""
+
+    type: Literal["passages"]
+    passages: list[PassageSpec] = Field(min_length=1, max_length=MAX_EXPLICIT_PASSAGES)
+
+
+Horizon = Annotated[TrainsHorizon | HoursHorizon | PassagesHorizon, Field(discriminator="type")]
+
+
+class WhatIfRequest(ApiRequest):
+    """A what-if dosing query: a horizon of traffic and overrides per lubricator.
+
+    It runs on a copy of the current state; the baseline is what the twin predicts with the
+    lubricators' current settings, the scenario the same with the overrides.
+    """
+
+    horizon: Horizon
+    overrides: dict[str, LubricatorOverride] = Field(
+        default_factory=dict, max_length=500, description="Lubricator id -> settings changes.",
+    )
+    tracks: list[str] | None = Field(
+        None, min_length=1, max_length=64,
+        description="Tracks to simulate and report (default all).",
+    )
+    include_fields: bool = Field(False, description="Add the mu field of every rail at the end.")
+
+
+class CurveFigures(ApiResponse):
+    """A curve's outer rail over the horizon (baseline or scenario)."""
+
+    lubricated_length_m: float = Field(ge=0.0, description="At the end of the horizon (m).")
+    lubricated_length_mean_m: float = Field(
+        ge=0.0, description="Mean over the passages of the horizon, after each (m).",
+    )
+    mu_min: float = Field(description="Published mu at the end, minimum over the curve (-).")
+    mu_mean: float = Field(description="Published mu at the end, mean over the curve (-).")
+    mu_max: float = Field(description="Published mu at the end, maximum over the curve (-).")
+    mu_mean_horizon: float = Field(
+        description="Mean published mu over the curve and the passages of the horizon (-).",
+    )
+    grease_g: float = Field(ge=0.0, description="Grease dispensed by lubricators in it (g).")
+    consumed_g: float = Field(ge=0.0, description="Grease consumed by friction on it (g).")
+    on_rail_g: float = Field(ge=0.0, description="Grease on its outer rail at the end (g).")
+    energy_j: float = Field(ge=0.0, description="Friction energy on its outer rail (J).")
+    dry_energy_j: float = Field(ge=0.0, description="The same if the rail were dry (J).")
+    energy_saving_j: float = Field(description="dry_energy_j - energy_j (J).")
+    wear_ug: float = Field(ge=0.0, description="Wear of thesis eq. 22 (µg).")
+    wear_index_n_mm2: float = Field(
+        ge=0.0, description="Mean T-gamma/A wear index over the horizon's flange contacts (N/mm²).",
+    )
+    wear_regime: str = Field(description="Regime of that index: none, mild, severe, catastrophic.")
+    dry_wear_regime: str = Field(description="Regime if the rail were dry.")
+
+
+class CurveWhatIf(ApiResponse):
+    """One curve, baseline and scenario side by side."""
+
+    curve: str
+    track: str
+    outer_rail: RailSide
+    radius_m: float
+    start_m: float
+    end_m: float
+    lubricators: list[str] = Field(description="Lubricators standing in the curve.")
+    changed: bool = Field(description="The scenario was re-run for this curve's track.")
+    baseline: CurveFigures
+    scenario: CurveFigures
+
+
+class LubricatorFigures(ApiResponse):
+    """A lubricator over the horizon (baseline or scenario)."""
+
+    controller: Controller
+    enabled: bool
+    grease_g: float = Field(ge=0.0, description="Grease dispensed (g).")
+    shots: int = Field(ge=0, description="Dispenses fired.")
+    reservoir_kg: float = Field(ge=0.0, description="Reservoir level at the end (kg).")
+    zone_lubricated_length_m: float = Field(
+        ge=0.0, description="Lubricated length of its zones at the end (m).",
+    )
+    zone_energy_saving_j: float = Field(description="Energy saved against dry in its zones (J).")
+
+
+class LubricatorWhatIf(ApiResponse):
+    """One lubricator, baseline and scenario side by side."""
+
+    id: str
+    track: str
+    overridden: bool
+    baseline: LubricatorFigures
+    scenario: LubricatorFigures
+
+
+class TotalsFigures(ApiResponse):
+    """Every reported track over the horizon (baseline or scenario)."""
+
+    grease_g: float = Field(ge=0.0, description="Grease dispensed (g).")
+    consumed_g: float = Field(ge=0.0, description="Grease consumed by friction (g).")
+    energy_j: float = Field(ge=0.0, description="Friction energy, every rail (J).")
+    dry_energy_j: float = Field(ge=0.0, description="The same if every rail were dry (J).")
+    energy_saving_j: float = Field(description="dry_energy_j - energy_j (J).")
+
+
+class WhatIfTotals(ApiResponse):
+    """Totals side by side."""
+
+    baseline: TotalsFigures
+    scenario: TotalsFigures
+
+
+class FieldWhatIf(ApiResponse):
+    """A rail's published mu at the end of the horizon (rounded to 1e-6)."""
+
+    track: str
+    rail: RailSide
+    first_chainage_m: float
+    segment_length_m: float
+    baseline_mu: list[float]
+    scenario_mu: list[float]
+
+
+class HorizonPublic(ApiResponse):
+    """The traffic the what-if ran."""
+
+    type: Literal["trains", "hours", "passages"]
+    start_time_ns: int = Field(
+        ge=0, description="Start (ns UTC): the watermark, or the next service day's start.",
+    )
+    start_source: Literal["watermark", "next_service_day"]
+    end_time_ns: int = Field(ge=0, description="Exit time of the last passage (ns UTC).")
+    passages: int = Field(ge=0, description="Passages on the reported tracks.")
+    per_track: dict[str, int] = Field(description="Passages per reported track.")
+
+
+class WhatIfResponse(ApiResponse):
+    """Baseline and scenario side by side, per curve, per lubricator and in total."""
+
+    line: str
+    seq: int = Field(ge=0, description="Sequence number of the state the what-if copied.")
+    horizon: HorizonPublic
+    tracks: list[str] = Field(description="Tracks simulated and reported.")
+    rerun_tracks: list[str] = Field(
+        description="Tracks the scenario was run on (an override changes them); the others "
+        "reuse the baseline.",
+    )
+    baseline_cached: bool = Field(description="The baseline came from the cache.")
+    elapsed_ms: float = Field(ge=0.0, description="Server time spent (ms).")
+    curves: list[CurveWhatIf]
+    lubricators: list[LubricatorWhatIf]
+    totals: WhatIfTotals
+    fields: list[FieldWhatIf] | None = None
