@@ -37,8 +37,8 @@ class Curve(ConfigModel):
     def _fits(self) -> Self:
         if not self.end_m > self.start_m + 2.0 * self.transition_m:
             raise ValueError(
-                f"curve {self.id or ''} from {self.start_m} to {self.end_m} m is too short for "
-                f"two transitions of {self.transition_m} m"
+                f"curve {self.id + ' ' if self.id else ''}from {self.start_m} to {self.end_m} m is "
+                f"too short for two transitions of {self.transition_m} m"
             )
         return self
 
@@ -159,31 +159,34 @@ class LineConfig(ConfigModel):
                 base = tracks.get(track.reverse_of)
                 if base is None or base.reverse_of is not None:
                     raise ValueError(
-                        f"track {track.id}: reverse_of {track.reverse_of!r} must name a track "
+                        f"tracks.{track_ids.index(track.id)}.reverse_of: track {track.id}: "
+                        f"reverse_of {track.reverse_of!r} must name a track "
                         "with its own geometry, one of "
                         f"{sorted(t.id for t in self.tracks if t.reverse_of is None)}"
                     )
         consist_ids = {c.id for c in self.consists}
-        for lub in self.lubricators:
+        for k, lub in enumerate(self.lubricators):
             if lub.track not in tracks:
                 raise ValueError(
-                    f"lubricator {lub.id}: unknown track {lub.track!r}, expected one of {track_ids}"
+                    f"lubricators.{k}.track: lubricator {lub.id} names unknown track "
+                    f"{lub.track!r}, expected one of {track_ids}"
                 )
             length = self.track_length_m(lub.track)
             if lub.chainage_m > length:
                 raise ValueError(
-                    f"lubricator {lub.id}: chainage {lub.chainage_m} m lies beyond track "
-                    f"{lub.track}'s length of {length} m"
+                    f"lubricators.{k}.chainage_m: lubricator {lub.id} at {lub.chainage_m} m lies "
+                    f"beyond track {lub.track}'s length of {length} m"
                 )
-        for run in self.traffic.runs:
+        for k, run in enumerate(self.traffic.runs):
             if run.track not in tracks:
                 raise ValueError(
-                    f"traffic run: unknown track {run.track!r}, expected one of {track_ids}"
+                    f"traffic.runs.{k}.track: unknown track {run.track!r}, expected one of "
+                    f"{track_ids}"
                 )
             for consist in run.consists:
                 if consist not in consist_ids:
                     raise ValueError(
-                        f"traffic run on {run.track}: unknown consist {consist!r}, "
+                        f"traffic.runs.{k}.consists: unknown consist {consist!r}, "
                         f"expected one of {sorted(consist_ids)}"
                     )
         return self
