@@ -17,6 +17,7 @@ Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``):
 - liveliness token ``daemon`` while the line is served.
 """
 
+import json
 import logging
 import queue
 import threading
@@ -32,6 +33,7 @@ from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
 from services.codec import encode_field, json_bytes, topic
 from services.handler import (
+    Event,
     HandlerSettings,
     InputError,
     InputKind,
@@ -41,6 +43,7 @@ from services.handler import (
     parse_event,
 )
 from services.journal import Journal
+from services.mcap_log import McapDayLog, event_time_of, read_day
 from services.settings import DaemonSettings
 from services.state_view import line_summary, track_summary
 from twin.controllers import controller_dispenses
@@ -77,6 +80,7 @@ class LineRuntime:
     track_summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
     since_snapshot: int = 0
     journal_pos: int = 0
+    log: McapDayLog | None = None
 
 
 def warm_up(line: LineModel) -> None:
@@ -143,6 +147,8 @@ class Daemon:
         with self._lock:
             for runtime in self.lines.values():
                 self._snapshot(runtime)
+                if runtime.log is not None:
+                    runtime.log.close()
         self._close_session()
         self.journal.close()
         log.info("lubtwin daemon stopped; state saved in %s", self.settings.state_dir)
@@ -179,14 +185,30 @@ class Daemon:
             dispense_wait_s=self.settings.dispense_wait_s,
         )
         saved = self.journal.latest_snapshot(config.id)
-        if saved is None:
+        if self.settings.from_mcap is not None:
+            if saved is not None or self.journal.last_pos(config.id) > 0:
+                raise DaemonError(
+                    f"--from-mcap: {self.settings.state_dir} already holds a state of line "
+                    f"{config.id!r}; use an empty --state-dir to start from a day file"
+                )
+            day = read_day(self.settings.from_mcap)
+            if day.snapshot is None:
+                raise DaemonError(f"--from-mcap: {self.settings.from_mcap} holds no start state")
+            handler = TwinHandler.restore(line, day.snapshot.data, handler_settings)
+            self.journal.save_snapshot(config.id, 0, handler.snapshot())
+            saved = (0, b"")
+            pos = 0
+        elif saved is None:
             handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
         else:
             pos, data = saved
             handler = TwinHandler.restore(line, data, handler_settings)
         replayed = 0
         for entry in self.journal.entries_after(config.id, pos):
-            handler.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
+            try:
+                handler.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
+            except Exception:  # noqa: BLE001 - as live: the event failed then too
+                log.exception("re-applying journal entry %d failed", entry.pos)
             pos = entry.pos
             replayed += 1
         log.info(
@@ -194,6 +216,9 @@ class Daemon:
             config.id, "snapshot" if saved else "empty", replayed,
         )
         runtime = LineRuntime(config.id, line, handler, journal_pos=pos)
+        if self.settings.mcap_log:
+            # recovers unfinished files of an earlier crash; new files start from this state
+            runtime.log = McapDayLog(self.settings.mcap_dir, config, handler)
         for track in line.geometry:
             runtime.track_summaries[track] = track_summary(handler, track)
         return runtime
@@ -260,8 +285,10 @@ class Daemon:
         try:
             command = parse_event("command", payload)
         except InputError as exc:
-            report = error_report(runtime.name, str(query.key_expr), str(exc), payload)
-            self._publish_errors(runtime, [report])
+            # reported and logged by the worker (it owns the log), without any key it carried
+            self._queue.put(_Inbound(
+                runtime.name, "command", str(query.key_expr), redact_key(payload), reason=str(exc)
+            ))
             return {"accepted": False, "reason": str(exc)}
         assert isinstance(command, LubricatorCommand)
         return self.submit_command(runtime.name, command, str(query.key_expr))
@@ -345,6 +372,7 @@ class Daemon:
             try:
                 first = self._queue.get(timeout=0.05)
             except queue.Empty:
+                self._flush_logs()
                 continue
             batch = [first]
             while len(batch) < self.settings.batch_max:
@@ -355,6 +383,7 @@ class Daemon:
             try:
                 with self._lock:
                     self._process(batch)
+                self._flush_logs()
             except Exception:  # noqa: BLE001 - the twin keeps running
                 log.exception("processing a batch of %d messages failed", len(batch))
                 for item in batch:
@@ -362,32 +391,50 @@ class Daemon:
                         item.reply.set_result({"accepted": False, "reason": "internal error"})
 
     def _process(self, batch: list[_Inbound]) -> None:
-        accepted = []
+        # 1. validate: each message is refused (outputs and reason) or accepted (its event)
+        verdicts: list[tuple[_Inbound, LineRuntime, Event | None, Outputs | None, str]] = []
         for item in batch:
             runtime = self.lines[item.line]
             try:
                 if item.reason is not None or item.kind == "invalid":
                     raise InputError(item.reason or "invalid message")
-                event = parse_event(item.kind, item.payload)
+                parsed = parse_event(item.kind, item.payload)
             except InputError as exc:
-                report = error_report(item.line, item.topic, str(exc), item.payload)
                 runtime.handler.counters.rejected += 1
-                self._publish_errors(runtime, [report])
-                self._answer(item, {"accepted": False, "reason": str(exc)})
+                report = error_report(item.line, item.topic, str(exc), item.payload)
+                verdicts.append((item, runtime, None, Outputs(errors=[report]), str(exc)))
                 continue
-            refused = runtime.handler.admit(event, topic=item.topic, payload=item.payload)
+            refused = runtime.handler.admit(parsed, topic=item.topic, payload=item.payload)
             if refused is not None:
-                self._publish(runtime, refused)
                 reason = refused.errors[0].reason if refused.errors else "duplicate"
+                verdicts.append((item, runtime, None, refused, reason))
+            else:
+                verdicts.append((item, runtime, parsed, None, ""))
+        # 2. store the accepted ones durably (one commit) before applying or acking any
+        accepted = [v for v in verdicts if v[2] is not None]
+        positions = iter(self.journal.append(
+            [(item.line, item.kind, item.topic, item.payload) for item, *_ in accepted]
+        ))
+        # 3. log, apply and publish in arrival order
+        changed: set[tuple[str, str]] = set()
+        for item, runtime, event, refused, reason in verdicts:
+            if event is None:
+                assert refused is not None
+                self._log_input(runtime, item, None)
+                self._publish(runtime, refused)
                 self._answer(item, {"accepted": False, "reason": reason})
                 continue
-            accepted.append((item, runtime, event))
-        positions = self.journal.append(
-            [(item.line, item.kind, item.topic, item.payload) for item, _, _ in accepted]
-        )
-        changed: set[tuple[str, str]] = set()
-        for (item, runtime, event), pos in zip(accepted, positions, strict=True):
-            outputs = runtime.handler.handle(event, topic=item.topic, payload=item.payload)
+            pos = next(positions)
+            # logged before it is applied: a new day's file starts from the state it meets
+            self._log_input(runtime, item, event_time_of(event))
+            try:
+                outputs = runtime.handler.handle(event, topic=item.topic, payload=item.payload)
+            except Exception as exc:  # noqa: BLE001 - a bug must not stop the other events
+                log.exception("applying %s failed", item.topic)
+                why = f"internal error applying this event: {exc!r}"
+                self._publish_errors(runtime, [error_report(item.line, item.topic, why, item.payload)])
+                self._answer(item, {"accepted": False, "reason": why})
+                continue
             runtime.journal_pos = pos
             runtime.since_snapshot += 1
             self._publish(runtime, outputs)
@@ -399,8 +446,10 @@ class Daemon:
             runtime.track_summaries[track] = track_summary(runtime.handler, track)
         for name in {name for name, _ in changed}:
             runtime = self.lines[name]
-            summary = line_summary(runtime.handler, runtime.track_summaries)
-            runtime.publishers[topic(name, "summary")].put(json_bytes(summary))
+            summary = json_bytes(line_summary(runtime.handler, runtime.track_summaries))
+            runtime.publishers[topic(name, "summary")].put(summary)
+            if runtime.log is not None:
+                runtime.log.log_output(topic(name, "summary"), summary)
             if runtime.since_snapshot >= self.settings.snapshot_every:
                 self._snapshot(runtime)
 
@@ -413,20 +462,46 @@ class Daemon:
         for update in outputs.fields:
             for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
                 payload, attachment = encode_field(update, name, quantity, runtime.line.dx_m)
-                runtime.publishers[topic(name, word, update.track, update.rail)].put(
-                    payload, attachment=attachment
-                )
+                key = topic(name, word, update.track, update.rail)
+                runtime.publishers[key].put(payload, attachment=attachment)
+                if runtime.log is not None:
+                    runtime.log.log_output(key, payload, attachment, update.event_time_ns)
         for ack in outputs.acks:
-            runtime.publishers[topic(name, "acks")].put(ack.model_dump_json().encode())
+            body = ack.model_dump_json().encode()
+            runtime.publishers[topic(name, "acks")].put(body)
+            if runtime.log is not None:
+                runtime.log.log_output(topic(name, "acks"), body)
         self._publish_errors(runtime, outputs.errors)
 
     def _publish_errors(self, runtime: LineRuntime, errors: list[Any]) -> None:
         for report in errors:
             runtime.publishers[topic(runtime.name, "errors")].put(report.model_dump_json().encode())
+            if runtime.log is not None:
+                runtime.log.log_error(report)
+
+    def _log_input(self, runtime: LineRuntime, item: _Inbound, event_time_ns: int | None) -> None:
+        if runtime.log is not None:
+            runtime.log.log_input(item.kind, item.topic, item.payload, event_time_ns)
+
+    def _flush_logs(self) -> None:
+        for runtime in self.lines.values():
+            if runtime.log is not None:
+                runtime.log.maybe_flush()
 
     def _snapshot(self, runtime: LineRuntime) -> None:
         self.journal.save_snapshot(runtime.name, runtime.journal_pos, runtime.handler.snapshot())
         runtime.since_snapshot = 0
+
+
+def redact_key(payload: bytes) -> bytes:
+    """A command payload fit to publish: its ``api_key`` removed, or withheld if unreadable."""
+    try:
+        body = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return b"(command payload withheld: not JSON, and it may carry a key)"
+    if isinstance(body, dict) and "api_key" in body:
+        body["api_key"] = None
+    return json.dumps(body).encode()
 
 
 def main(settings: DaemonSettings, configs: list[LineConfig], stop: threading.Event) -> None:

@@ -9,6 +9,8 @@ from types import FrameType
 
 from schemas.line import LineConfig
 from schemas.loading import load_line
+from services.api import ApiServer, ApiServerError, LocalSource, create_app, parse_http
+from services.api.server import DEFAULT_HTTP
 from services.daemon import Daemon, DaemonError
 from services.journal import JournalError
 from services.settings import DaemonSettings, ZenohSettings
@@ -38,8 +40,19 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "--as-line", default=None, metavar="NAME",
         help="serve the (single) line config under another name, e.g. beside the live twin",
     )
+    parser.add_argument(
+        "--from-mcap", type=Path, default=None, metavar="FILE",
+        help="start (with an empty --state-dir) from the twin state a day file begins with",
+    )
+    parser.add_argument("--log-dir", type=Path, default=None, help="MCAP logs (default state/mcap)")
+    parser.add_argument("--no-mcap-log", action="store_true", help="do not log to MCAP")
     parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
     parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
+    parser.add_argument(
+        "--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
+        help=f"serve the REST API here, in this process (default {DEFAULT_HTTP}; port 0: free)",
+    )
+    parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
     parser.set_defaults(handler=command)
 
 
@@ -66,6 +79,12 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["reorder_window_s"] = args.reorder_window
     if args.dispense_wait is not None:
         changes["dispense_wait_s"] = args.dispense_wait
+    if args.from_mcap is not None:
+        changes["from_mcap"] = args.from_mcap
+    if args.log_dir is not None:
+        changes["log_dir"] = args.log_dir
+    if args.no_mcap_log:
+        changes["mcap_log"] = False
     return DaemonSettings.model_validate({**base.model_dump(), **changes})
 
 
@@ -91,17 +110,29 @@ def command(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    server: ApiServer | None = None
     try:
         daemon = Daemon(settings, configs)
+        if not args.no_http:
+            # up before the daemon: /health answers and /ready says when the twin is loaded
+            host, port = parse_http(args.http)
+            app = create_app(LocalSource(daemon), open_source=False)
+            server = ApiServer(app, host, port).start()
         daemon.start()
-    except (DaemonError, JournalError) as exc:
+    except (DaemonError, JournalError, ApiServerError, ValueError) as exc:
+        if server is not None:
+            server.stop()
         print(f"lubtwin daemon: error: {exc}", file=sys.stderr)
         return 2
     print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+    if server is not None:
+        print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
     try:
         while not stop.wait(0.5):
             pass
     finally:
+        if server is not None:
+            server.stop()
         daemon.stop()
     print("lubtwin daemon stopped, state saved", flush=True)
     return 0

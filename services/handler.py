@@ -630,6 +630,8 @@ def parse_event(kind: InputKind, payload: bytes) -> Event:
         json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"payload is not UTF-8 JSON ({exc}); expected a JSON object") from None
+    except RecursionError:
+        raise InputError("payload is JSON nested too deeply; expected a flat JSON object") from None
     try:
         return MODELS[kind].model_validate_json(text)
     except ValidationError as exc:

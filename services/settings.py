@@ -66,3 +66,15 @@ class DaemonSettings(BaseSettings):
         description="How long to look for another daemon owning a line at start (s).",
     )
     batch_max: int = Field(256, ge=1, le=100_000, description="Messages per journal commit.")
+    log_dir: Path | None = Field(
+        None, description="Where the MCAP day logs go; default <state_dir>/mcap.",
+    )
+    mcap_log: bool = Field(True, description="Log every input and output to MCAP.")
+    from_mcap: Path | None = Field(
+        None, description="Start a line with no state yet from the state a day file begins with.",
+    )
+
+    @property
+    def mcap_dir(self) -> Path:
+        """Directory of the MCAP day logs."""
+        return self.log_dir if self.log_dir is not None else self.state_dir / "mcap"

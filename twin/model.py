@@ -205,7 +205,8 @@ class TwinModel:
     def restore(cls, line: LineModel, snapshot: TwinSnapshot) -> "TwinModel":
         """A model holding exactly ``snapshot``; refuses a snapshot of another geometry."""
         model = cls(line)
-        if snapshot.geometry_hash != model._hash or snapshot.line_id != line.id:
+        # the line id may differ (a day replayed under --as-line); the geometry may not
+        if snapshot.geometry_hash != model._hash:
             raise TwinError(
                 f"snapshot of line {snapshot.line_id!r} (geometry {snapshot.geometry_hash}) does "
                 f"not fit line {line.id!r} (geometry {model._hash}): tracks, segments or "

@@ -26,6 +26,7 @@ import zenoh
 from schemas.loading import load_line
 from services.codec import dispense_event, passage_event
 from services.handler import TwinHandler
+from services.mcap_log import day_files, is_unfinished, read_day
 from services.settings import ZenohSettings
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
@@ -134,6 +135,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
     with zenoh.open(config.zenoh_config()) as session:
         sender = Sender(session, rate_per_s=150.0)
         kills = 0
+        unfinished = 0  # killed daemons leave MCAP files without a footer
         while kills < KILLS and sender.first_unacked() < len(events()):
             proc = start_daemon(port, state_dir)
             sender.start()
@@ -146,6 +148,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
             stored = journaled_ids(state_dir)
             assert acked <= set(stored), "an ack was sent for an event not in the journal"
             assert len(stored) == len(set(stored)), "an event was stored twice"
+            unfinished += sum(is_unfinished(p) for p in day_files(state_dir / "mcap", "demo"))
         assert kills == KILLS, "the events ran out before every kill point was reached"
         proc = start_daemon(port, state_dir)
         try:
@@ -169,3 +172,15 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
     assert crashed.counters.passages_applied == 250
     assert crashed.seq == reference.seq  # every event applied exactly once
     assert journaled_ids(state_dir) == [event_id for _, event_id, _ in events()]
+    # every day file a killed daemon left unfinished was recovered by the next start
+    assert unfinished > 0
+    files = day_files(state_dir / "mcap", "demo")
+    assert files and not any(is_unfinished(p) for p in files)
+    logged = set()
+    for path in files:
+        log = read_day(path)
+        assert log.config().id == "demo" and log.snapshot is not None
+        logged |= {json.loads(r.payload).get("event_id") for r in log.inputs()}
+    # inputs not flushed before a kill are lost from the log (the journal has them), so the
+    # log holds at most every event
+    assert logged <= {event_id for _, event_id, _ in events()} | {None}

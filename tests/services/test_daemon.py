@@ -24,7 +24,7 @@ from services.settings import DaemonSettings
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
-from twin.model import TwinModel
+from twin.model import TwinModel, TwinSnapshot
 from twin.traffic import passages_for_day
 
 from .zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
@@ -181,6 +181,7 @@ BAD_INPUTS = [
     ("passage", b"not json at all", "not UTF-8 JSON"),
     ("passage", b"\x00\x01\x02", "not UTF-8 JSON"),
     ("passage", b"[" * 20_000, "larger than"),
+    ("passage", b"[" * 15_000, "nested too deeply"),
     ("passage", b'{"event_id":"b1","exit_time_ns":"x","entry_time_ns":1,"track":"T1",'
                 b'"train_id":"t","consist":"metro_3car"}', "valid integer"),
     ("passage", b'{"event_id":"b2","exit_time_ns":5,"entry_time_ns":1,"track":"T1",'
@@ -302,3 +303,100 @@ def test_cli_daemon_runs_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     assert (tmp_path / "journal.sqlite3").exists()
+
+
+def test_every_input_and_output_is_logged_to_mcap_and_replays_to_the_same_state(
+    tmp_path: Path,
+) -> None:
+    from mcap.reader import make_reader
+
+    from services.mcap_log import day_files, read_day
+
+    settings = DaemonSettings(state_dir=tmp_path, zenoh=listen_settings(free_port()))
+    groups, expected = day(12)
+    daemon = Daemon(settings, [load_line("demo")])
+    daemon.start()
+    try:
+        for passage, dispenses in groups:
+            for dispense in dispenses:
+                daemon.submit("demo", "dispense", dispense_event(dispense).model_dump_json().encode())
+            daemon.submit("demo", "passage", passage_event(passage).model_dump_json().encode())
+        daemon.submit("demo", "passage", b"{broken")
+        wait_for(lambda: daemon.lines["demo"].handler.counters.passages_applied == 12, what="12")
+        wait_for(lambda: daemon.lines["demo"].handler.counters.rejected == 1, what="the reject")
+    finally:
+        daemon.stop()
+    files = day_files(settings.mcap_dir, "demo")
+    assert len(files) == 1 and files[0].name == "demo-2026-12-14.mcap"
+    with files[0].open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = summary.schemas
+        for channel in summary.channels.values():
+            assert channel.message_encoding == "json"
+            assert schemas[channel.schema_id].encoding == "jsonschema"
+            json.loads(schemas[channel.schema_id].data)
+        topics = {c.topic for c in summary.channels.values()}
+    assert {"lubtwin/demo/events/passage", "lubtwin/demo/events/dispense",
+            "lubtwin/demo/friction/T1/right", "lubtwin/demo/lubricant/T2/left",
+            "lubtwin/demo/summary", "lubtwin/demo/acks", "lubtwin/demo/errors",
+            "lubtwin/demo/config", "lubtwin/demo/state/snapshot"} <= topics
+    log = read_day(files[0])
+    assert log.snapshot is not None
+    replay = TwinHandler.restore(demo_line(), log.snapshot.data)
+    for record in log.inputs():
+        replay.handle_raw(record.kind, record.payload, record.topic)  # type: ignore[arg-type]
+    for key in demo_line().rails:
+        assert np.array_equal(replay.model.rail_mg(*key), expected.rail_mg(*key))
+    # the logged fields are the published ones, exactly: the newest per rail is the model's
+    newest: dict[tuple[str, str], tuple[int, np.ndarray]] = {}
+    for sample in log.fields():
+        if sample.meta.quantity == "lubricant_mg":
+            k = (sample.meta.track, sample.meta.rail)
+            if k not in newest or sample.meta.seq > newest[k][0]:
+                newest[k] = (sample.meta.seq, sample.values)
+    for (track, rail), (_, values) in newest.items():
+        np.testing.assert_array_equal(values, expected.rail_mg(track, rail).astype(np.float32))
+
+
+def test_from_mcap_starts_from_the_state_a_day_file_begins_with(tmp_path: Path) -> None:
+    from services.mcap_log import day_files
+
+    groups, _ = day(16)
+    first = Daemon(DaemonSettings(state_dir=tmp_path / "a", zenoh=listen_settings(free_port())),
+                   [load_line("demo")])
+    first.start()
+    try:
+        for passage, _ in groups[:8]:  # day one: state before day two
+            first.submit("demo", "passage", passage_event(passage).model_dump_json().encode())
+        wait_for(lambda: first.lines["demo"].handler.counters.passages_applied == 8, what="8")
+        before = first.read("demo", lambda h: h.model.snapshot().to_bytes())
+        # an event of the next service day starts a new file from the state before it
+        later = groups[8][0]
+        shifted = passage_event(later).model_copy(update={
+            "event_id": "next-day", "train_id": "next-day",
+            "entry_time_ns": later.entry_time_ns + 86_400 * 10**9,
+            "exit_time_ns": later.exit_time_ns + 86_400 * 10**9,
+        })
+        first.submit("demo", "passage", shifted.model_dump_json().encode())
+        wait_for(lambda: first.lines["demo"].handler.counters.passages_applied == 9, what="9")
+    finally:
+        first.stop()
+    files = day_files(tmp_path / "a" / "mcap", "demo")
+    assert [f.name for f in files] == ["demo-2026-12-14.mcap", "demo-2026-12-15.mcap"]
+    settings = DaemonSettings(
+        state_dir=tmp_path / "b", zenoh=listen_settings(free_port()), from_mcap=files[1]
+    )
+    replay = Daemon(settings, [load_line("demo").model_copy(update={"id": "demo-replay"})])
+    replay.start()
+    try:
+        after = replay.read("demo-replay", lambda h: h.model.snapshot())
+        expected_rails = TwinSnapshot.from_bytes(before).rail_mg
+        assert after.rail_mg.keys() == expected_rails.keys()
+        assert all(np.array_equal(after.rail_mg[k], expected_rails[k]) for k in expected_rails)
+        assert after.passages_applied == 8
+    finally:
+        replay.stop()
+    with pytest.raises(DaemonError, match="already holds a state"):
+        Daemon(settings, [load_line("demo").model_copy(update={"id": "demo-replay"})]).start()

@@ -217,3 +217,9 @@ def test_published_summary_validates_against_its_schema_model() -> None:
     message = SummaryMessage.model_validate(line_summary(handler, tracks))
     assert message.tracks["T1"].curves[3].curve == "C4"
     assert message.counters.passages_applied == 6
+
+
+def test_deeply_nested_json_under_the_size_limit_is_rejected_not_raised() -> None:
+    handler = TwinHandler(TwinModel(demo()))
+    out = handler.handle_raw("passage", b"[" * 15_000)
+    assert not out.accepted and "nested too deeply" in out.errors[0].reason
