@@ -43,6 +43,8 @@ from twin.traffic import passages_for_day  # noqa: E402
 
 NS = 1_000_000_000
 
+BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
+
 
 def free_port() -> int:
     with socket.socket() as sock:
@@ -69,9 +71,23 @@ def traffic(n: int, start_day: dt.date) -> list[tuple[Passage, list[bytes]]]:
 
 def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "daemon", "--config", "demo",
-         "--state-dir", state_dir, "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "daemon",
+            "--config",
+            "demo",
+            "--state-dir",
+            state_dir,
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--no-multicast",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -101,10 +117,12 @@ def latency_run(
     next_at = time.perf_counter()
     for passage, dispenses in events:
         for payload in dispenses:
-            session.put("lubtwin/demo/events/dispense", payload)
+            session.put("lubtwin/demo/events/dispense", payload, congestion_control=BLOCK)
         key = (passage.track, passage.exit_time_ns)
         sent[key] = time.perf_counter()
-        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+        session.put(
+            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+        )
         next_at += period
         time.sleep(max(0.0, next_at - time.perf_counter()))
     deadline = time.perf_counter() + 10.0
@@ -137,8 +155,10 @@ def throughput_run(session: zenoh.Session, events: list[tuple[Passage, list[byte
     start = time.perf_counter()
     for passage, dispenses in events:
         for payload in dispenses:
-            session.put("lubtwin/demo/events/dispense", payload)
-        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+            session.put("lubtwin/demo/events/dispense", payload, congestion_control=BLOCK)
+        session.put(
+            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+        )
     if not done.wait(120.0):
         print(f"  only {len(seen)} of {len(want)} passages acknowledged within 120 s")
     elapsed = time.perf_counter() - start
@@ -169,10 +189,14 @@ def main() -> None:
     p50, p99 = np.percentile(lat, [50, 99])
     print(f"daemon benchmark, demo line, journal on (SQLite WAL, synchronous=FULL), cpus={os.cpu_count()}")
     print(f"  latency publish passage -> mu field at {args.rate:g} passages/s over {len(lat)} passages:")
-    print(f"    p50 {p50:.2f} ms   p99 {p99:.2f} ms   max {lat.max():.2f} ms   "
-          f"target p99 <= 20 ms: {'met' if p99 <= 20.0 else 'NOT met'}")
-    print(f"  sustained throughput over {args.burst} passages (with their dispenses): "
-          f"{rate:.0f} passages/s   target >= 200: {'met' if rate >= 200 else 'NOT met'}")
+    print(
+        f"    p50 {p50:.2f} ms   p99 {p99:.2f} ms   max {lat.max():.2f} ms   "
+        f"target p99 <= 20 ms: {'met' if p99 <= 20.0 else 'NOT met'}"
+    )
+    print(
+        f"  sustained throughput over {args.burst} passages (with their dispenses): "
+        f"{rate:.0f} passages/s   target >= 200: {'met' if rate >= 200 else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

@@ -38,6 +38,8 @@ from .zenoh_util import free_port, wait_for
 ROOT = Path(__file__).resolve().parents[2]
 KILLS = 20
 
+BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
+
 
 @cache
 def events() -> list[tuple[str, str, bytes]]:
@@ -93,16 +95,29 @@ class Sender:
         for kind, _, payload in events()[start:]:
             if self._stop.is_set():
                 return
-            self.session.put(f"lubtwin/demo/events/{kind}", payload)
+            self.session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
             time.sleep(1.0 / self.rate)
 
 
 def start_daemon(port: int, state_dir: Path) -> subprocess.Popen[str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "daemon", "--config", "demo",
-         "--state-dir", str(state_dir), "--connect", f"tcp/127.0.0.1:{port}",
-         "--no-multicast"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "daemon",
+            "--config",
+            "demo",
+            "--state-dir",
+            str(state_dir),
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--no-multicast",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
         env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
     )
     assert proc.stdout is not None
@@ -153,8 +168,9 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
         proc = start_daemon(port, state_dir)
         try:
             sender.start()
-            wait_for(lambda: sender.first_unacked() == len(events()), timeout=60.0,
-                     what="every event acknowledged")
+            wait_for(
+                lambda: sender.first_unacked() == len(events()), timeout=60.0, what="every event acknowledged"
+            )
             sender.stop()
             replies = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=10.0) if r.ok]
             assert len(replies) == 1

@@ -31,6 +31,8 @@ from .zenoh_util import Collector, client_config, free_port, listen_settings, wa
 
 ROOT = Path(__file__).resolve().parents[2]
 
+BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
+
 
 @cache
 def demo_line() -> LineModel:
@@ -53,7 +55,9 @@ def day(n: int) -> tuple[list[tuple[Passage, list[Dispense]]], TwinModel]:
 def running(tmp_path: Path) -> Iterator[tuple[Daemon, zenoh.Session]]:
     port = free_port()
     settings = DaemonSettings(
-        state_dir=tmp_path / "state", zenoh=listen_settings(port), command_key="secret-key",
+        state_dir=tmp_path / "state",
+        zenoh=listen_settings(port),
+        command_key="secret-key",
     )
     daemon = Daemon(settings, [load_line("demo")])
     daemon.start()
@@ -74,8 +78,14 @@ def subscribe(session: zenoh.Session, key: str) -> Collector:
 def send(session: zenoh.Session, groups: list[tuple[Passage, list[Dispense]]]) -> None:
     for passage, dispenses in groups:
         for dispense in dispenses:
-            session.put("lubtwin/demo/events/dispense", dispense_event(dispense).model_dump_json())
-        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+            session.put(
+                "lubtwin/demo/events/dispense",
+                dispense_event(dispense).model_dump_json(),
+                congestion_control=BLOCK,
+            )
+        session.put(
+            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+        )
 
 
 def test_events_in_fields_summaries_and_acks_out(running: tuple[Daemon, zenoh.Session]) -> None:
@@ -135,9 +145,7 @@ def test_state_and_snapshot_queryables(running: tuple[Daemon, zenoh.Session]) ->
     for reply in replies:
         if "/lubricant/" in str(reply.key_expr):
             meta, values = decode_field(reply.payload.to_bytes(), reply.attachment.to_bytes())
-            np.testing.assert_array_equal(
-                values, expected.rail_mg(meta.track, meta.rail).astype(np.float32)
-            )
+            np.testing.assert_array_equal(values, expected.rail_mg(meta.track, meta.rail).astype(np.float32))
     snapshot = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=5.0) if r.ok]
     assert len(snapshot) == 1
     restored = TwinHandler.restore(demo_line(), snapshot[0].payload.to_bytes())
@@ -146,9 +154,7 @@ def test_state_and_snapshot_queryables(running: tuple[Daemon, zenoh.Session]) ->
 
 
 def command(session: zenoh.Session, body: dict[str, object]) -> dict[str, object]:
-    replies = list(session.get(
-        "lubtwin/demo/command/lubricator", payload=json.dumps(body), timeout=10.0
-    ))
+    replies = list(session.get("lubtwin/demo/command/lubricator", payload=json.dumps(body), timeout=10.0))
     assert len(replies) == 1
     reply = replies[0]
     payload = reply.ok.payload if reply.ok is not None else reply.err.payload
@@ -159,8 +165,12 @@ def test_commands_need_the_key_and_change_settings_in_order(
     running: tuple[Daemon, zenoh.Session],
 ) -> None:
     daemon, session = running
-    body = {"command_id": "cmd-1", "time_ns": 1, "lubricator": "T1-C4-1",
-            "controller": {"type": "pulses", "pulses": 3, "every_n_trains": 2}}
+    body = {
+        "command_id": "cmd-1",
+        "time_ns": 1,
+        "lubricator": "T1-C4-1",
+        "controller": {"type": "pulses", "pulses": 3, "every_n_trains": 2},
+    }
     refused = command(session, {**body, "api_key": "wrong"})
     assert refused["accepted"] is False and "api_key" in str(refused["reason"])
     assert command(session, body)["accepted"] is False
@@ -168,8 +178,16 @@ def test_commands_need_the_key_and_change_settings_in_order(
     assert accepted["accepted"] is True
     settings = daemon.lines["demo"].handler.model.settings["T1-C4-1"]
     assert settings.controller.every_n_trains == 2 and settings.controller.pulses == 3  # type: ignore[union-attr]
-    bad = command(session, {"command_id": "cmd-2", "time_ns": 1, "lubricator": "T1-C4-1",
-                            "enabled": "no", "api_key": "secret-key"})
+    bad = command(
+        session,
+        {
+            "command_id": "cmd-2",
+            "time_ns": 1,
+            "lubricator": "T1-C4-1",
+            "enabled": "no",
+            "api_key": "secret-key",
+        },
+    )
     assert bad["accepted"] is False and "enabled" in str(bad["reason"])
     # the stored command carries no key
     rows = list(daemon.journal.entries_after("demo", 0))
@@ -182,20 +200,33 @@ BAD_INPUTS = [
     ("passage", b"\x00\x01\x02", "not UTF-8 JSON"),
     ("passage", b"[" * 20_000, "larger than"),
     ("passage", b"[" * 15_000, "nested too deeply"),
-    ("passage", b'{"event_id":"b1","exit_time_ns":"x","entry_time_ns":1,"track":"T1",'
-                b'"train_id":"t","consist":"metro_3car"}', "valid integer"),
-    ("passage", b'{"event_id":"b2","exit_time_ns":5,"entry_time_ns":1,"track":"T1",'
-                b'"train_id":"t","consist":"metro_3car","mean_speed_m_s":Infinity}', "finite"),
-    ("passage", b'{"event_id":"b3","exit_time_ns":5,"entry_time_ns":1,"track":"X",'
-                b'"train_id":"t","consist":"metro_3car"}', "unknown track"),
-    ("passage", b'{"event_id":"b4","exit_time_ns":5,"entry_time_ns":1,"track":"T1",'
-                b'"train_id":"t","consist":"unknown"}', "unknown consist"),
-    ("dispense", b'{"event_id":"b5","time_ns":1,"lubricator":"L99","mass_g":1}',
-     "unknown lubricator"),
-    ("dispense", b'{"event_id":"b6","time_ns":1,"lubricator":"T1-C4-1","mass_g":1e9}',
-     "less than or equal"),
-    ("dispense", b'{"event_id":"b7","time_ns":1,"lubricator":"T1-C4-1","mass_g":NaN}',
-     "finite"),
+    (
+        "passage",
+        b'{"event_id":"b1","exit_time_ns":"x","entry_time_ns":1,"track":"T1",'
+        b'"train_id":"t","consist":"metro_3car"}',
+        "valid integer",
+    ),
+    (
+        "passage",
+        b'{"event_id":"b2","exit_time_ns":5,"entry_time_ns":1,"track":"T1",'
+        b'"train_id":"t","consist":"metro_3car","mean_speed_m_s":Infinity}',
+        "finite",
+    ),
+    (
+        "passage",
+        b'{"event_id":"b3","exit_time_ns":5,"entry_time_ns":1,"track":"X",'
+        b'"train_id":"t","consist":"metro_3car"}',
+        "unknown track",
+    ),
+    (
+        "passage",
+        b'{"event_id":"b4","exit_time_ns":5,"entry_time_ns":1,"track":"T1",'
+        b'"train_id":"t","consist":"unknown"}',
+        "unknown consist",
+    ),
+    ("dispense", b'{"event_id":"b5","time_ns":1,"lubricator":"L99","mass_g":1}', "unknown lubricator"),
+    ("dispense", b'{"event_id":"b6","time_ns":1,"lubricator":"T1-C4-1","mass_g":1e9}', "less than or equal"),
+    ("dispense", b'{"event_id":"b7","time_ns":1,"lubricator":"T1-C4-1","mass_g":NaN}', "finite"),
 ]
 
 
@@ -208,8 +239,10 @@ def test_bad_input_is_reported_and_the_next_good_event_applies(
     time.sleep(0.3)
     groups, _ = day(len(BAD_INPUTS))
     for (kind, payload, _), (passage, _) in zip(BAD_INPUTS, groups, strict=True):
-        session.put(f"lubtwin/demo/events/{kind}", payload)
-        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+        session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
+        session.put(
+            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+        )
     wait_for(lambda: errors.count() >= len(BAD_INPUTS), what="an error per bad input")
     wait_for(lambda: acks.count() >= len(BAD_INPUTS), what="the good events' acks")
     reports = [ErrorReport.model_validate(e) for e in errors.json()]
@@ -280,9 +313,23 @@ def test_second_daemon_for_the_same_line_is_refused(
 def test_cli_daemon_runs_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "daemon", "--config", "demo",
-         "--state-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "daemon",
+            "--config",
+            "demo",
+            "--state-dir",
+            str(tmp_path),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--no-multicast",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         env={**os.environ, "LUBTWIN_COMMAND_KEY": "k"},
     )
     try:
@@ -338,10 +385,17 @@ def test_every_input_and_output_is_logged_to_mcap_and_replays_to_the_same_state(
             assert schemas[channel.schema_id].encoding == "jsonschema"
             json.loads(schemas[channel.schema_id].data)
         topics = {c.topic for c in summary.channels.values()}
-    assert {"lubtwin/demo/events/passage", "lubtwin/demo/events/dispense",
-            "lubtwin/demo/friction/T1/right", "lubtwin/demo/lubricant/T2/left",
-            "lubtwin/demo/summary", "lubtwin/demo/acks", "lubtwin/demo/errors",
-            "lubtwin/demo/config", "lubtwin/demo/state/snapshot"} <= topics
+    assert {
+        "lubtwin/demo/events/passage",
+        "lubtwin/demo/events/dispense",
+        "lubtwin/demo/friction/T1/right",
+        "lubtwin/demo/lubricant/T2/left",
+        "lubtwin/demo/summary",
+        "lubtwin/demo/acks",
+        "lubtwin/demo/errors",
+        "lubtwin/demo/config",
+        "lubtwin/demo/state/snapshot",
+    } <= topics
     log = read_day(files[0])
     assert log.snapshot is not None
     replay = TwinHandler.restore(demo_line(), log.snapshot.data)
@@ -364,8 +418,9 @@ def test_from_mcap_starts_from_the_state_a_day_file_begins_with(tmp_path: Path) 
     from services.mcap_log import day_files
 
     groups, _ = day(16)
-    first = Daemon(DaemonSettings(state_dir=tmp_path / "a", zenoh=listen_settings(free_port())),
-                   [load_line("demo")])
+    first = Daemon(
+        DaemonSettings(state_dir=tmp_path / "a", zenoh=listen_settings(free_port())), [load_line("demo")]
+    )
     first.start()
     try:
         for passage, _ in groups[:8]:  # day one: state before day two
@@ -374,11 +429,14 @@ def test_from_mcap_starts_from_the_state_a_day_file_begins_with(tmp_path: Path) 
         before = first.read("demo", lambda h: h.model.snapshot().to_bytes())
         # an event of the next service day starts a new file from the state before it
         later = groups[8][0]
-        shifted = passage_event(later).model_copy(update={
-            "event_id": "next-day", "train_id": "next-day",
-            "entry_time_ns": later.entry_time_ns + 86_400 * 10**9,
-            "exit_time_ns": later.exit_time_ns + 86_400 * 10**9,
-        })
+        shifted = passage_event(later).model_copy(
+            update={
+                "event_id": "next-day",
+                "train_id": "next-day",
+                "entry_time_ns": later.entry_time_ns + 86_400 * 10**9,
+                "exit_time_ns": later.exit_time_ns + 86_400 * 10**9,
+            }
+        )
         first.submit("demo", "passage", shifted.model_dump_json().encode())
         wait_for(lambda: first.lines["demo"].handler.counters.passages_applied == 9, what="9")
     finally:
