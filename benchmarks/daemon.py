@@ -83,6 +83,7 @@ def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
             "--listen",
             f"tcp/127.0.0.1:{port}",
             "--no-multicast",
+            "--no-http",
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,

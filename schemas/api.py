@@ -11,7 +11,7 @@ from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.events import EVENT_ID, MAX_TIME_NS
+from schemas.events import EVENT_ID
 from schemas.lubricator import Controller, RailSide
 from schemas.summary import LubricatorHealthReport
 
@@ -195,15 +195,14 @@ class LubricatorChange(ApiRequest):
 
 
 class LubricatorUpdate(LubricatorChange):
-    """PATCH body: a change of the live lubricator, applied through the command path."""
+    """PATCH body: a change of the live lubricator, applied through the command path.
+
+    The command takes effect at the twin's current event time (its watermark).
+    """
 
     command_id: str | None = Field(
         None, pattern=EVENT_ID,
         description="Unique id of the command (default: generated); a repeat is refused (409).",
-    )
-    time_ns: int | None = Field(
-        None, ge=0, le=MAX_TIME_NS,
-        description="Event time of the command (ns UTC); default the twin's watermark.",
     )
 
 
@@ -409,7 +408,11 @@ class WhatIfResponse(ApiResponse):
     """Baseline and scenario side by side, per curve, per lubricator and in total."""
 
     line: str
-    seq: int = Field(ge=0, description="Sequence number of the state the what-if copied.")
+    seq: int = Field(
+        ge=0,
+        description="Sequence number of the state the what-if copied; under a stream of events "
+        "a copy is reused for a few seconds, so it may lag the live state.",
+    )
     horizon: HorizonPublic
     tracks: list[str] = Field(description="Tracks simulated and reported.")
     rerun_tracks: list[str] = Field(

@@ -49,8 +49,9 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
     parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
     parser.add_argument(
-        "--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
-        help=f"serve the REST API here, in this process (default {DEFAULT_HTTP}; port 0: free)",
+        "--http", default=None, metavar="HOST:PORT",
+        help=f"serve the REST API here, in this process (port 0: a free port); default "
+        f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
     )
     parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
     parser.set_defaults(handler=command)
@@ -99,6 +100,23 @@ def configs_from_args(args: argparse.Namespace) -> list[LineConfig]:
     return configs
 
 
+def _serve_api(daemon: Daemon, http: str | None) -> ApiServer | None:
+    """The API on ``http``, up before the daemon (``/ready`` says when the twin is loaded).
+
+    An address given is served or the daemon does not start; the default address, when it
+    is taken (another daemon on this host), leaves the daemon running without the API.
+    """
+    host, port = parse_http(http or DEFAULT_HTTP)
+    app = create_app(LocalSource(daemon), open_source=False)
+    try:
+        return ApiServer(app, host, port).start()
+    except ApiServerError as exc:
+        if http is not None:
+            raise
+        print(f"lubtwin daemon: warning: {exc}; running without the API", file=sys.stderr)
+        return None
+
+
 def command(args: argparse.Namespace) -> int:
     """Run until SIGINT or SIGTERM; state is saved on the way out."""
     settings = settings_from_args(args)
@@ -114,10 +132,7 @@ def command(args: argparse.Namespace) -> int:
     try:
         daemon = Daemon(settings, configs)
         if not args.no_http:
-            # up before the daemon: /health answers and /ready says when the twin is loaded
-            host, port = parse_http(args.http)
-            app = create_app(LocalSource(daemon), open_source=False)
-            server = ApiServer(app, host, port).start()
+            server = _serve_api(daemon, args.http)
         daemon.start()
     except (DaemonError, JournalError, ApiServerError, ValueError) as exc:
         if server is not None:

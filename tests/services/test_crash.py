@@ -100,30 +100,26 @@ class Sender:
 
 
 def start_daemon(port: int, state_dir: Path) -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "daemon",
-            "--config",
-            "demo",
-            "--state-dir",
-            str(state_dir),
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-            "--no-multicast",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert "ready" in line, f"daemon did not start (exit {proc.poll()}): {line!r}"
-    return proc
+    """Start a daemon; retry while the network still holds the killed one's liveliness token
+    (Zenoh drops it when it notices the dead link, normally at once)."""
+    for _ in range(20):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "daemon", "--config", "demo",
+             "--state-dir", str(state_dir), "--connect", f"tcp/127.0.0.1:{port}",
+             "--no-multicast", "--no-http"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
+        )
+        assert proc.stdout is not None and proc.stderr is not None
+        line = proc.stdout.readline()
+        if "ready" in line:
+            proc.stderr.close()  # not read any further; a full pipe must not block the daemon
+            return proc
+        _, err = proc.communicate(timeout=30)
+        proc.stdout.close()
+        assert "already served" in err, f"daemon did not start (exit {proc.returncode}): {err}"
+        time.sleep(0.3)
+    raise AssertionError("the killed daemon's liveliness token never went away")
 
 
 def end(proc: subprocess.Popen[str], sig: int) -> None:

@@ -325,6 +325,7 @@ def test_cli_daemon_runs_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
             "--listen",
             f"tcp/127.0.0.1:{port}",
             "--no-multicast",
+            "--no-http",
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,

@@ -1,0 +1,240 @@
+"""The FastAPI application: ``create_app(source)`` (SPEC §5 "A FastAPI endpoint").
+
+The lifespan owns the source — the twin (``LocalSource``, a daemon in this process) or the
+Zenoh client (``ZenohSource``) — and opens it in a worker thread *after* the server is up,
+so ``/health`` answers at once and ``/ready`` says when the twin is warmed up and loaded.
+Errors of every kind get one JSON body (``schemas.api.ErrorBody``); OpenAPI docs at
+``/docs``.
+"""
+
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio
+import anyio.to_thread
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from schemas.api import ErrorBody, ErrorDetail, FieldError
+from services.api.errors import ApiError, PayloadTooLarge
+from services.api.routers import health, lines, lubricators, metrics, state, whatif
+from services.api.service import TwinService, TwinSource, package_version
+from services.api.settings import ApiSettings
+
+log = logging.getLogger(__name__)
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+DESCRIPTION = """\
+Current state and what-if dosing queries of the lubtwin flange-lubrication twin.
+
+- **State**: per line, track and rail the published friction (mu) and rail lubricant along a
+  chainage range (JSON or float32), per-curve and per-lubricator summaries, the last event.
+- **Lubricators**: list, one, and change a lubricator's settings (needs `X-API-Key`; goes
+  through the daemon's command path, stored and applied in order like an event).
+- **What-if**: baseline and scenario over a horizon of traffic, on a copy of the state.
+
+Every error has the body `{"error": {"status", "code", "message", "fields"}}`.
+"""
+
+
+def create_app(
+    source: TwinSource,
+    settings: ApiSettings | None = None,
+    *,
+    open_source: bool = True,
+) -> FastAPI:
+    """The API serving ``source``.
+
+    With ``open_source`` the lifespan opens the source (in the background, after start-up)
+    and closes it at shutdown; without, the caller runs it.
+    """
+    settings = settings or ApiSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service = TwinService(source, settings)
+        app.state.service = service
+        opening = None
+        if open_source:
+            opening = threading.Thread(target=service.open, name="lubtwin-api-open", daemon=True)
+            opening.start()
+        yield
+        if opening is not None:
+            # closing while a start or warm-up is still running would race with it
+            await anyio.to_thread.run_sync(opening.join)
+            await anyio.to_thread.run_sync(source.close)
+
+    app = FastAPI(
+        title="lubtwin API",
+        version=package_version("lubtwin"),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    for module in (health, metrics, lines, state, lubricators, whatif):
+        app.include_router(module.router)
+    _add_error_handlers(app)
+    app.add_middleware(_Instrumented, max_body_bytes=settings.max_body_bytes)
+    return app
+
+
+# ----- errors ---------------------------------------------------------------------------
+
+
+def _error_response(
+    status: int, code: str, message: str, fields: list[FieldError] | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    body = ErrorBody(
+        error=ErrorDetail(status=status, code=code, message=message, fields=fields or [])
+    )
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    async def on_api_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, ApiError)
+        return JSONResponse(exc.body().model_dump(), status_code=exc.status, headers=exc.headers)
+
+    async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        fields = [
+            FieldError(
+                loc=[p if isinstance(p, int) else str(p) for p in e.get("loc", ())],
+                message=str(e.get("msg", "invalid")),
+                type=str(e.get("type", "invalid")),
+            )
+            for e in exc.errors()
+        ]
+        listed = "; ".join(
+            f"{'.'.join(str(p) for p in f.loc) or '(request)'}: {f.message}" for f in fields[:10]
+        )
+        more = f" (and {len(fields) - 10} more)" if len(fields) > 10 else ""
+        message = f"{len(fields)} invalid field(s): {listed}{more}"
+        return _error_response(422, "validation_error", message, fields)
+
+    async def on_http_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        codes = {404: "not_found", 405: "method_not_allowed"}
+        if exc.status_code == 404:
+            message = f"no such resource: {request.method} {request.url.path} (see /docs)"
+        elif exc.status_code == 405:
+            message = f"method {request.method} is not allowed on {request.url.path}"
+        else:
+            message = str(exc.detail)
+        return _error_response(
+            exc.status_code, codes.get(exc.status_code, "http_error"), message,
+            headers=dict(exc.headers or {}),
+        )
+
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error answering %s %s", request.method, request.url.path)
+        return _error_response(
+            500, "internal_error",
+            f"internal error ({type(exc).__name__}) answering {request.method} "
+            f"{request.url.path}; the server log has the details",
+        )
+
+    app.add_exception_handler(ApiError, on_api_error)
+    app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)
+    app.add_exception_handler(Exception, on_unexpected)
+
+
+# ----- middleware -----------------------------------------------------------------------
+
+
+class _Instrumented:
+    """Request latency histogram per route, and a bound on request bodies (413)."""
+
+    BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
+
+    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            if scope["method"] in self.BODY_METHODS:
+                body = await self._body(scope, receive)
+                if body is None:
+                    await self._too_large(scope, receive, send_status)
+                    return
+                receive = _replay(body, receive)
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            service = getattr(getattr(scope.get("app"), "state", None), "service", None)
+            if isinstance(service, TwinService):
+                service.metrics.http.observe(
+                    time.perf_counter() - started, scope["method"], path, str(status)
+                )
+
+    async def _body(self, scope: Scope, receive: Receive) -> bytes | None:
+        """The request body, or None if it is larger than allowed."""
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    if int(value) > self.max_body_bytes:
+                        return None
+                except ValueError:
+                    pass
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                break
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_body_bytes:
+                return None
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(chunks)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        error = PayloadTooLarge(
+            f"the request body is larger than the {self.max_body_bytes} bytes accepted"
+        )
+        response = JSONResponse(error.body().model_dump(), status_code=error.status)
+        await response(scope, receive, send)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay

@@ -1,0 +1,1 @@
+"""One router per resource: service health, metrics, lines, state, lubricators, what-if."""

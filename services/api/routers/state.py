@@ -1,0 +1,125 @@
+"""The twin's current state: summaries, the last event, fields along a chainage range."""
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query
+from fastapi.responses import Response
+
+from schemas.api import FieldPublic, LastEventPublic
+from schemas.lubricator import RailSide
+from schemas.summary import SummaryMessage
+from services.api.deps import ServiceDep
+from services.api.errors import InvalidRequest
+from services.api.routers.common import errors
+from twin.summary import CurveSummary, ZoneSummary
+
+router = APIRouter(prefix="/v1/lines/{line}/state", tags=["state"])
+
+FIELD_HEADER = "X-Lubtwin-Field"
+"""Header of a binary field response: its ``schemas.events.FieldMeta`` as JSON."""
+
+TrackQuery = Annotated[
+    str | None, Query(min_length=1, max_length=64, description="Only this track.")
+]
+
+
+@router.get(
+    "", response_model=SummaryMessage, summary="Line state summary", responses=errors(404, 503)
+)
+def get_state(line: str, service: ServiceDep) -> dict[str, Any]:
+    """The line summary, as published on ``lubtwin/<line>/summary``.
+
+    Per track: every curve over its outer rail and every lubricator zone (mu min/mean/max,
+    lubricated length, lubricant, the newest passage's friction energy and saving, wear);
+    lubricator health; counters; sequence number, watermark and the last applied event.
+    """
+    return service.state(line)
+
+
+@router.get(
+    "/last-event", response_model=LastEventPublic, summary="Last applied event",
+    responses=errors(404, 503),
+)
+def get_last_event(line: str, service: ServiceDep) -> LastEventPublic:
+    """The newest applied event's id, the sequence number and the watermark."""
+    return service.last_event(line)
+
+
+@router.get(
+    "/curves", response_model=list[CurveSummary], summary="Per-curve summaries",
+    responses=errors(404, 422, 503),
+)
+def get_curves(line: str, service: ServiceDep, track: TrackQuery = None) -> list[dict[str, Any]]:
+    """Every curve over its outer rail (units in the field names: m, mg, J, µg, N/mm²)."""
+    return service.curves(line, track)
+
+
+@router.get(
+    "/zones", response_model=list[ZoneSummary], summary="Per-lubricator zone summaries",
+    responses=errors(404, 422, 503),
+)
+def get_zones(
+    line: str,
+    service: ServiceDep,
+    track: TrackQuery = None,
+    lubricator: Annotated[
+        str | None, Query(min_length=1, max_length=64, description="Only this lubricator.")
+    ] = None,
+) -> list[dict[str, Any]]:
+    """Every lubricator's zone per rail: from it to the next lubricator downstream."""
+    return service.zones(line, track, lubricator)
+
+
+@router.get(
+    "/fields/{track}/{rail}",
+    response_model=FieldPublic,
+    summary="Fields along a chainage range",
+    responses={
+        200: {
+            "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "JSON arrays; or with format=binary the float32 little-endian "
+            f"values, described by the {FIELD_HEADER} header (JSON FieldMeta).",
+        },
+        **errors(404, 422, 503),
+    },
+)
+def get_field(
+    line: str,
+    track: str,
+    rail: RailSide,
+    service: ServiceDep,
+    start_m: Annotated[
+        float | None, Query(ge=0.0, le=1_000_000.0, description="Range start (m).")
+    ] = None,
+    end_m: Annotated[
+        float | None, Query(gt=0.0, le=1_000_000.0, description="Range end (m), exclusive.")
+    ] = None,
+    quantity: Annotated[
+        Literal["mu", "lubricant_mg"] | None,
+        Query(description="Only this quantity (required for format=binary)."),
+    ] = None,
+    format: Annotated[  # noqa: A002 - the query parameter's public name
+        Literal["json", "binary"], Query(description="JSON arrays, or raw float32 LE.")
+    ] = "json",
+) -> Response | FieldPublic:
+    """A rail's mu and lubricant over ``[start_m, end_m)``.
+
+    mu is the published friction (what a clean flange meets), lubricant the grease on the
+    rail (mg per segment); whole segments, in track chainage order.
+    """
+    if format == "binary" and quantity is None:
+        raise InvalidRequest(
+            "format=binary gives one quantity: add quantity=mu or quantity=lubricant_mg",
+            loc=["query", "quantity"],
+        )
+    meta, values, span = service.field(line, track, rail, start_m, end_m)
+    if format == "json":
+        return service.field_json(meta, values, span, quantity)
+    assert quantity is not None
+    array = values.mu if quantity == "mu" else values.lubricant_mg
+    meta = meta.model_copy(update={"quantity": quantity})
+    return Response(
+        content=array[span].astype("<f4").tobytes(),
+        media_type="application/octet-stream",
+        headers={FIELD_HEADER: meta.model_dump_json()},
+    )

@@ -1,0 +1,61 @@
+"""Runtime settings of the REST API (``LUBTWIN_API_...``), separate from the physics.
+
+The API key that authorises mutations is the daemon's configured command key,
+``LUBTWIN_COMMAND_KEY``; there is no built-in default, and without one mutations are refused.
+In-process the API uses the daemon's key; an API process (``lubtwin api``) reads its own
+environment and must be given the same key as the daemon.
+"""
+
+from pydantic import AliasChoices, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ApiSettings(BaseSettings):
+    """Limits and timeouts of the REST API."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="LUBTWIN_API_", extra="forbid", populate_by_name=True
+    )
+
+    whatif_max_passages: int = Field(
+        5000, ge=1, le=1_000_000, description="Most passages one what-if may run.",
+    )
+    whatif_time_budget_s: float = Field(
+        20.0, gt=0.0, le=600.0, description="Time one what-if may take, queueing included (s).",
+    )
+    whatif_concurrency: int = Field(2, ge=1, le=64, description="What-ifs running at once.")
+    whatif_queue: int = Field(
+        8, ge=0, le=10_000, description="What-ifs waiting beyond those running; more get 429.",
+    )
+    whatif_state_max_age_s: float = Field(
+        5.0, ge=0.0, le=3600.0,
+        description="How long a copy of the live state is reused by later what-ifs (s); under "
+        "a stream of events this keeps the cached baseline useful. 0: a fresh copy every time.",
+    )
+    whatif_cache_entries: int = Field(
+        32, ge=1, le=10_000, description="Baselines (per state, horizon and track) kept.",
+    )
+    max_body_bytes: int = Field(
+        2_000_000, ge=1024, le=1_000_000_000, description="Largest request body accepted (bytes).",
+    )
+    zenoh_timeout_s: float = Field(
+        5.0, gt=0.0, le=120.0, description="How long to wait for the daemon over Zenoh (s).",
+    )
+    command_timeout_s: float = Field(
+        35.0, gt=0.0, le=600.0, description="How long to wait for a command's answer (s).",
+    )
+    command_key: SecretStr | None = Field(
+        None,
+        validation_alias=AliasChoices("command_key", "LUBTWIN_COMMAND_KEY"),
+        description="API key of mutations: the daemon's command key (LUBTWIN_COMMAND_KEY).",
+    )
+    reorder_window_s: float = Field(
+        120.0, ge=0.0, le=86_400.0,
+        validation_alias=AliasChoices("reorder_window_s", "LUBTWIN_REORDER_WINDOW_S"),
+        description="The daemon's reorder window, for what-if copies read over Zenoh (s).",
+    )
+    dispense_wait_s: float = Field(
+        1800.0, ge=0.0, le=86_400.0,
+        validation_alias=AliasChoices("dispense_wait_s", "LUBTWIN_DISPENSE_WAIT_S"),
+        description="The daemon's dispense wait, for what-if copies read over Zenoh (s).",
+    )
