@@ -154,6 +154,7 @@ class TwinHandler:
         self._history: dict[str, list[_Item]] = {track: [] for track in model.line.geometry}
         self._applied_trains: dict[str, tuple[str, _Item]] = {}
         self._past_trains: dict[str, int] = {}  # train id -> exit time, after the window
+        self._past_order: deque[tuple[int, str]] = deque()  # the same, oldest first
         self._order = 0
         window = self.settings.health_window_trains
         self.health: dict[str, LubricatorHealth] = {
@@ -372,15 +373,20 @@ class TwinHandler:
                 for item in history[:cut]:
                     if item.passage is not None:
                         self._applied_trains.pop(item.passage.train_id, None)
-                        self._past_trains[item.passage.train_id] = item.passage.exit_time_ns
+                        self._remember_train(item.passage.train_id, item.passage.exit_time_ns)
                 del history[:cut]
             # the newest item stays so a late event still finds its place after it
             del track
         # trains whose dispenses can still come late: a day of event time
         forget = self.watermark_ns - PAST_TRAINS_NS
-        for train, exit_ns in list(self._past_trains.items()):
-            if exit_ns < forget:
+        while self._past_order and self._past_order[0][0] < forget:
+            exit_ns, train = self._past_order.popleft()
+            if self._past_trains.get(train) == exit_ns:  # not remembered again since
                 del self._past_trains[train]
+
+    def _remember_train(self, train_id: str, exit_ns: int) -> None:
+        self._past_trains[train_id] = exit_ns
+        self._past_order.append((exit_ns, train_id))
 
     def _window_start_ns(self) -> int:
         return self.watermark_ns - int(self.settings.reorder_window_s * NS)
@@ -547,7 +553,8 @@ class TwinHandler:
             train: (track, handler._history[track][index])
             for train, (track, index) in meta["applied_trains"].items()
         }
-        handler._past_trains = {k: int(v) for k, v in meta["past_trains"].items()}
+        for train, exit_ns in meta["past_trains"].items():
+            handler._remember_train(train, int(exit_ns))
         for lub, rows in meta["health"].items():
             handler.health[lub].trains.extend(tuple(r) for r in rows)
         handler.reported_reservoir = set(meta["reported_reservoir"])
