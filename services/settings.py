@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Literal
 
 import zenoh
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -73,6 +73,15 @@ class DaemonSettings(BaseSettings):
     from_mcap: Path | None = Field(
         None, description="Start a line with no state yet from the state a day file begins with.",
     )
+
+    @field_validator("command_key")
+    @classmethod
+    def _key_not_blank(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and not value.get_secret_value().strip():
+            raise ValueError(
+                "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
+            )
+        return value
 
     @property
     def mcap_dir(self) -> Path:

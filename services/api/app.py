@@ -23,7 +23,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from schemas.api import ErrorBody, ErrorDetail, FieldError
 from services.api.errors import ApiError, PayloadTooLarge
-from services.api.routers import health, lines, lubricators, metrics, state, whatif
+from services.api.live import LiveHub
+from services.api.routers import health, lines, live, lubricators, metrics, state, whatif
 from services.api.service import TwinService, TwinSource, package_version
 from services.api.settings import ApiSettings
 
@@ -43,6 +44,8 @@ Current state and what-if dosing queries of the lubtwin flange-lubrication twin.
 - **Lubricators**: list, one, and change a lubricator's settings (needs `X-API-Key`; goes
   through the daemon's command path, stored and applied in order like an event).
 - **What-if**: baseline and scenario over a horizon of traffic, on a copy of the state.
+- **Live**: the web page at `/` (plots along chainage, curve table, what-if form) and its
+  server-sent event stream `/v1/lines/{line}/live`.
 
 Every error has the body `{"error": {"status", "code", "message", "fields"}}`.
 """
@@ -65,11 +68,13 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service = TwinService(source, settings)
         app.state.service = service
+        app.state.live = LiveHub()
         opening = None
         if open_source:
             opening = threading.Thread(target=service.open, name="lubtwin-api-open", daemon=True)
             opening.start()
         yield
+        app.state.live.close()  # end the live streams and leave the bus before the source
         if opening is not None:
             # closing while a start or warm-up is still running would race with it
             await anyio.to_thread.run_sync(opening.join)
@@ -83,8 +88,9 @@ def create_app(
         docs_url="/docs",
         redoc_url=None,
     )
-    for module in (health, metrics, lines, state, lubricators, whatif):
+    for module in (health, metrics, lines, state, lubricators, whatif, live):
         app.include_router(module.router)
+    live.mount_page(app)
     _add_error_handlers(app)
     app.add_middleware(_Instrumented, max_body_bytes=settings.max_body_bytes)
     return app

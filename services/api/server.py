@@ -41,6 +41,7 @@ class ApiServer:
 
     def __init__(self, app: FastAPI, host: str, port: int, *, log_level: str = "warning") -> None:
         self.host = host
+        self.app = app
         self.config = uvicorn.Config(
             app,
             host=host,
@@ -101,6 +102,9 @@ class ApiServer:
 
     def stop(self, timeout_s: float = 30.0) -> None:
         """Finish open requests, run the app's shutdown, release the port."""
+        live = getattr(self.app.state, "live", None)
+        if live is not None:
+            live.close()  # end the live streams first: shutdown would wait for them
         self.server.should_exit = True
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)

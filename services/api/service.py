@@ -163,6 +163,10 @@ class TwinSource(ABC):
     def close(self) -> None:  # noqa: B027
         """Release what ``open`` took."""
 
+    def bus(self) -> zenoh.Session | None:
+        """The open Zenoh session the twin's outputs can be subscribed on (None: no bus)."""
+        return None
+
     @abstractmethod
     def readiness(self) -> str | None:
         """None when ready (JIT warmed up, state loaded or reachable), else why not."""
@@ -332,6 +336,10 @@ class LocalSource(TwinSource):
                 self._started = False
 
     @override
+    def bus(self) -> zenoh.Session | None:
+        return self.daemon.session
+
+    @override
     def readiness(self) -> str | None:
         if self.daemon.ready.is_set():
             return None
@@ -427,6 +435,10 @@ class ZenohSource(TwinSource):
             if self.session is not None:
                 self.session.close()  # type: ignore[no-untyped-call]
                 self.session = None
+
+    @override
+    def bus(self) -> zenoh.Session | None:
+        return self.session
 
     @override
     def readiness(self) -> str | None:

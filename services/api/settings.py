@@ -6,7 +6,7 @@ In-process the API uses the daemon's key; an API process (``lubtwin api``) reads
 environment and must be given the same key as the daemon.
 """
 
-from pydantic import AliasChoices, Field, SecretStr
+from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -59,3 +59,12 @@ class ApiSettings(BaseSettings):
         validation_alias=AliasChoices("dispense_wait_s", "LUBTWIN_DISPENSE_WAIT_S"),
         description="The daemon's dispense wait, for what-if copies read over Zenoh (s).",
     )
+    @field_validator("command_key")
+    @classmethod
+    def _key_not_blank(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and not value.get_secret_value().strip():
+            raise ValueError(
+                "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
+            )
+        return value
+

@@ -1,0 +1,100 @@
+# lubtwin on one host: a Zenoh router (the official zenohd image), the twin daemon and the
+# API (with the live page) as a separate process, all on one Zenoh network.
+#
+#   export LUBTWIN_COMMAND_KEY=$(openssl rand -hex 16)   # authorises lubricator changes
+#   docker compose -f docker/compose.yaml up --build      # page and API: http://127.0.0.1:8000
+#   docker compose -f docker/compose.yaml --profile demo up replay   # feed the bundled demo day
+#   docker compose -f docker/compose.yaml down            # the twin's state stays in its volume
+#
+# TLS and access control: docker/compose.secure.yaml on top of this file (see README).
+name: lubtwin
+
+x-lubtwin: &lubtwin
+  image: lubtwin:${LUBTWIN_TAG:-latest}
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  init: true
+  restart: unless-stopped
+  volumes:
+    - ./zenoh/client.json5:/etc/lubtwin/zenoh.json5:ro
+  depends_on:
+    - zenoh-router
+
+services:
+  zenoh-router:
+    # keep the router's version in step with the eclipse-zenoh package lubtwin installs
+    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
+    command: ["--config", "/etc/zenoh/router.json5"]
+    restart: unless-stopped
+    environment:
+      RUST_LOG: ${ZENOH_LOG:-info}
+    volumes:
+      - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      # for feeders and daemons on other hosts publish it on an interface they reach
+      - "127.0.0.1:7447:7447"
+
+  twin:
+    <<: *lubtwin
+    command:
+      - daemon
+      - --config=demo
+      - --state-dir=/var/lib/lubtwin
+      - --zenoh-config=/etc/lubtwin/zenoh.json5
+      - --mode=client
+      - --connect=tcp/zenoh-router:7447
+      - --no-multicast
+      - --no-http
+    environment:
+      LUBTWIN_COMMAND_KEY: ${LUBTWIN_COMMAND_KEY:?set LUBTWIN_COMMAND_KEY (the key that authorises lubricator changes)}
+    volumes:
+      - ./zenoh/client.json5:/etc/lubtwin/zenoh.json5:ro
+      - twin-state:/var/lib/lubtwin
+    # SIGTERM: the daemon finishes its queue and saves the state; give it the time
+    stop_grace_period: 45s
+
+  api:
+    <<: *lubtwin
+    command:
+      - api
+      - --config=demo
+      - --zenoh-config=/etc/lubtwin/zenoh.json5
+      - --mode=client
+      - --connect=tcp/zenoh-router:7447
+      - --no-multicast
+      - --http=0.0.0.0:8000
+    environment:
+      LUBTWIN_COMMAND_KEY: ${LUBTWIN_COMMAND_KEY:?set LUBTWIN_COMMAND_KEY (the key that authorises lubricator changes)}
+    ports:
+      - "127.0.0.1:8000:8000"
+    depends_on:
+      - zenoh-router
+      - twin
+    healthcheck:
+      # ready: JIT warmed up and a daemon answers for every line
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/ready', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
+
+  replay:
+    # the bundled demo day onto the bus at 60x (a day in 20 min); the daemon acks every event
+    <<: *lubtwin
+    profiles: ["demo"]
+    restart: "no"
+    command:
+      - replay
+      - /app/configs/days/demo-2026-12-14.mcap
+      - --speed=60
+      - --zenoh-config=/etc/lubtwin/zenoh.json5
+      - --mode=client
+      - --connect=tcp/zenoh-router:7447
+      - --no-multicast
+    depends_on:
+      - zenoh-router
+      - twin
+
+volumes:
+  twin-state: {}

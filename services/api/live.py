@@ -1,0 +1,294 @@
+"""Live updates of a line for the web page: field and summary samples as server-sent events.
+
+``LiveHub`` subscribes, once per line and on the first stream of it, to the line's
+``friction/**``, ``lubricant/**`` and ``summary`` keys on the source's Zenoh session (the
+daemon's own session in-process, the API's session in ``lubtwin api``) and fans the samples
+out to every open stream. A stream begins with the current state — every rail's fields and
+the summary — and then sends what changed, at most once per interval: between two sends the
+samples of one rail and quantity coalesce to the newest, so a browser never falls behind a
+replay running at high speed, and an older sample than the one sent is never sent after it.
+A source without a bus (``MemorySource``) is polled by sequence number instead.
+
+Events (``event:`` names; ``data:`` is JSON):
+
+- ``status``: ``{"state": "waiting" | "live" | "closing", "reason": str | null}``;
+- ``field``: a rail's ``FieldMeta`` plus ``values``, the little-endian float32 values in
+  base64 (exactly what the bus carries);
+- ``summary``: the summary message as published on ``lubtwin/<line>/summary``.
+"""
+
+import asyncio
+import base64
+import contextlib
+import json
+import logging
+import threading
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import anyio.to_thread
+import numpy as np
+import zenoh
+from fastapi.sse import ServerSentEvent
+
+from schemas.events import FieldMeta
+from services.api.errors import ApiError
+from services.api.service import TwinService
+from services.codec import json_bytes, topic
+
+log = logging.getLogger(__name__)
+
+RETRY_MS = 2000
+"""How long a browser waits before reconnecting a dropped stream (ms)."""
+POLL_S = 0.5
+"""How often a source without a bus is polled for a new sequence number (s)."""
+WAIT_S = 1.0
+"""How often a stream that waits for the twin says why (s)."""
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """One bus sample, kept as it came: rendered only if a stream sends it."""
+
+    key: str  # "mu/<track>/<rail>", "lubricant_mg/<track>/<rail>" or "summary"
+    payload: bytes
+    attachment: bytes | None = None
+
+
+@dataclass(eq=False)  # hashed by identity: kept in sets
+class _Stream:
+    """One open stream: the newest unsent sample per key, and how to wake it."""
+
+    loop: asyncio.AbstractEventLoop
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    pending: dict[str, _Sample] = field(default_factory=dict)
+    flagged: bool = False  # a wake-up is scheduled; guarded by the hub's lock
+
+
+@dataclass
+class _Subscription:
+    session: zenoh.Session
+    subscribers: list[Any]
+
+
+QUANTITY_OF_WORD = {"friction": "mu", "lubricant": "lubricant_mg"}
+
+
+def _sample_key(line: str, key_expr: str) -> str | None:
+    """The coalescing key of a sample on ``key_expr``, None if it is not one of ours."""
+    parts = key_expr.split("/")
+    if parts[:2] != ["lubtwin", line]:
+        return None
+    if parts[2:] == ["summary"]:
+        return "summary"
+    if len(parts) == 5 and parts[2] in QUANTITY_OF_WORD:
+        return f"{QUANTITY_OF_WORD[parts[2]]}/{parts[3]}/{parts[4]}"
+    return None
+
+
+def _render(sample: _Sample) -> tuple[int, ServerSentEvent]:
+    """(seq, event) of a sample; ``ValueError`` if it cannot be read."""
+    if sample.key == "summary":
+        seq = int(json.loads(sample.payload)["seq"])
+        return seq, ServerSentEvent(event="summary", raw_data=sample.payload.decode(), id=str(seq))
+    if sample.attachment is None:
+        raise ValueError(f"field sample {sample.key} has no metadata attachment")
+    meta = FieldMeta.model_validate_json(sample.attachment)
+    if len(sample.payload) != 4 * meta.count:
+        raise ValueError(f"field sample {sample.key} holds {len(sample.payload)} bytes, not 4 x {meta.count}")
+    body = meta.model_dump(mode="json")
+    body["values"] = base64.b64encode(sample.payload).decode("ascii")
+    return meta.seq, ServerSentEvent(event="field", raw_data=json.dumps(body), id=str(meta.seq))
+
+
+def _status(state: str, reason: str | None = None) -> ServerSentEvent:
+    return ServerSentEvent(event="status", data={"state": state, "reason": reason}, retry=RETRY_MS)
+
+
+def current_samples(service: TwinService, line: str) -> list[_Sample]:
+    """The line's state now, as the samples the daemon would publish (blocking)."""
+    source = service.source
+    model = source.line_model(line)
+    samples = []
+    for track, rail in model.rails:
+        values = source.field(line, track, rail)
+        for quantity, array in (("mu", values.mu), ("lubricant_mg", values.lubricant_mg)):
+            meta = FieldMeta(
+                line=line, track=track, rail=rail, quantity=quantity,
+                first_chainage_m=0.0, segment_length_m=model.dx_m, count=int(array.shape[0]),
+                seq=values.seq, event_time_ns=values.event_time_ns,
+            )
+            payload = np.ascontiguousarray(array, dtype="<f4").tobytes()
+            samples.append(_Sample(f"{quantity}/{track}/{rail}", payload, meta.model_dump_json().encode()))
+    samples.append(_Sample("summary", json_bytes(source.summary(line))))
+    return samples
+
+
+class LiveHub:
+    """Bus samples of every line fanned out to the open streams, coalesced per key."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._streams: dict[str, set[_Stream]] = {}
+        self._subscriptions: dict[str, _Subscription] = {}
+        self._closed = threading.Event()
+
+    @property
+    def closed(self) -> bool:
+        """True once ``close`` ran: open streams end, new ones end at once."""
+        return self._closed.is_set()
+
+    # ----- the bus side (Zenoh callback threads) ----------------------------------------
+    def _subscribe(self, service: TwinService, line: str) -> bool:
+        """Subscribe to the line on the source's bus (blocking); False if there is none."""
+        session = service.source.bus()
+        if session is None:
+            return False
+        with self._lock:
+            found = self._subscriptions.get(line)
+            if found is not None and found.session is session:
+                return True
+        callback = self._on_sample(line)
+        subscribers = [
+            session.declare_subscriber(topic(line, word, "**"), callback)
+            for word in QUANTITY_OF_WORD
+        ]
+        subscribers.append(session.declare_subscriber(topic(line, "summary"), callback))
+        with self._lock:
+            old = self._subscriptions.get(line)
+            self._subscriptions[line] = _Subscription(session, subscribers)
+        if old is not None:
+            self._undeclare(old)
+        return True
+
+    def _on_sample(self, line: str) -> Any:
+        def callback(sample: zenoh.Sample) -> None:
+            key = _sample_key(line, str(sample.key_expr))
+            if key is None:
+                return
+            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+            self._deliver(line, _Sample(key, sample.payload.to_bytes(), attachment))
+
+        return callback
+
+    def _deliver(self, line: str, sample: _Sample) -> None:
+        with self._lock:
+            for stream in self._streams.get(line, ()):
+                stream.pending[sample.key] = sample
+                if not stream.flagged:
+                    stream.flagged = True
+                    self._wake(stream)
+
+    @staticmethod
+    def _wake(stream: _Stream) -> None:
+        with contextlib.suppress(RuntimeError):  # a closed loop: the stream is gone
+            stream.loop.call_soon_threadsafe(stream.wake.set)
+
+    @staticmethod
+    def _undeclare(subscription: _Subscription) -> None:
+        for subscriber in subscription.subscribers:
+            try:
+                subscriber.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed already
+                log.debug("undeclaring a live subscriber failed", exc_info=True)
+
+    def close(self) -> None:
+        """End every stream and leave the bus (thread-safe, idempotent).
+
+        Called before the server shuts down, so that open streams do not hold it up.
+        """
+        self._closed.set()
+        with self._lock:
+            subscriptions = list(self._subscriptions.values())
+            self._subscriptions.clear()
+            for streams in self._streams.values():
+                for stream in streams:
+                    self._wake(stream)
+        for subscription in subscriptions:
+            self._undeclare(subscription)
+
+    # ----- the stream side (event loop) ---------------------------------------------------
+    def _register(self, line: str, stream: _Stream) -> None:
+        with self._lock:
+            self._streams.setdefault(line, set()).add(stream)
+
+    def _unregister(self, line: str, stream: _Stream) -> None:
+        with self._lock:
+            self._streams.get(line, set()).discard(stream)
+
+    def _take(self, stream: _Stream) -> list[_Sample]:
+        with self._lock:
+            stream.wake.clear()
+            stream.flagged = False
+            taken = list(stream.pending.values())
+            stream.pending.clear()
+        return taken
+
+    async def stream(
+        self, service: TwinService, line: str, interval_s: float
+    ) -> AsyncIterator[ServerSentEvent]:
+        """The events of one client: the state now, then what changed, at most every interval."""
+        reason = await anyio.to_thread.run_sync(self._not_ready, service)
+        while reason is not None:
+            yield _status("waiting", reason)
+            if self.closed:
+                return
+            await asyncio.sleep(WAIT_S)
+            reason = await anyio.to_thread.run_sync(self._not_ready, service)
+        stream = _Stream(asyncio.get_running_loop())
+        self._register(line, stream)  # before reading the state: no sample is missed
+        try:
+            bus = await anyio.to_thread.run_sync(self._subscribe, service, line)
+            sent: dict[str, int] = {}
+            samples = await self._read(service, line)
+            while samples is None:
+                yield _status("waiting", "the twin's state could not be read; retrying")
+                await asyncio.sleep(WAIT_S)
+                samples = await self._read(service, line)
+            yield _status("live")
+            while not self.closed:
+                for sample in samples:
+                    try:
+                        seq, event = _render(sample)
+                    except (ValueError, KeyError) as exc:
+                        log.warning("live: skipping an unreadable sample of %s: %s", line, exc)
+                        continue
+                    if seq > sent.get(sample.key, -1):
+                        sent[sample.key] = seq
+                        yield event
+                await asyncio.sleep(interval_s)  # meanwhile newer samples replace older ones
+                if bus:
+                    await stream.wake.wait()
+                    samples = self._take(stream)
+                else:
+                    samples = await self._poll(service, line, sent)
+            yield _status("closing", "the server is shutting down")
+        finally:
+            self._unregister(line, stream)
+
+    async def _read(self, service: TwinService, line: str) -> list[_Sample] | None:
+        """The line's current samples, or None (logged) if the twin could not be read."""
+        try:
+            return await anyio.to_thread.run_sync(current_samples, service, line)
+        except ApiError as exc:
+            log.warning("live: reading line %s failed: %s", line, exc.message)
+            return None
+
+    @staticmethod
+    def _not_ready(service: TwinService) -> str | None:
+        return service.readiness().reason
+
+    async def _poll(self, service: TwinService, line: str, sent: dict[str, int]) -> list[_Sample]:
+        """Wait until a source without a bus has a newer state, then read it."""
+        newest = sent.get("summary", -1)
+        while not self.closed:
+            try:
+                view = await anyio.to_thread.run_sync(service.source.view, line)
+            except ApiError as exc:
+                log.warning("live: polling line %s failed: %s", line, exc.message)
+            else:
+                if view.seq > newest:
+                    return await self._read(service, line) or []
+            await asyncio.sleep(POLL_S)
+        return []

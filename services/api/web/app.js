@@ -1,0 +1,921 @@
+// lubtwin live view. Plain JavaScript, no build step, no library, nothing from the network.
+//
+// Reads the API beside the page (../v1/...): the line (tracks, curves), its lubricators, and
+// the server-sent event stream /v1/lines/<line>/live (status, field, summary events). Fields
+// come as float32 little-endian in base64, exactly as on the bus. Redraws are throttled: a
+// replay at high speed updates the plots a few times per second, never queues them.
+"use strict";
+
+(() => {
+  const API_ROOT = new URL("../", window.location.href);
+  const api = (path) => new URL(path, API_ROOT).toString();
+  const RAILS = ["left", "right"];
+  const COLORS = { left: "#0072b2", right: "#d55e00" };
+  const DRAW_EVERY_MS = 150;
+  const TABLE_EVERY_MS = 400;
+  const STREAM_INTERVAL_MS = 250;
+  const MU_RANGE = [0.1, 0.47];
+  const SHARP_RADIUS_M = 1000;
+
+  // Everything the page knows; window.lubtwin for tests and the curious.
+  const state = {
+    line: null, // LinePublic
+    lubricators: [], // LubricatorPublic[]
+    fields: {}, // "T1/left" -> {mu, lubricant_mg: Float32Array, seq, dx}
+    summary: null,
+    seq: null,
+    eventTimeNs: null,
+    lastMessageAt: 0,
+    messages: 0,
+    draws: 0,
+    zoom: {}, // track -> [x0, x1] (m)
+    dirtyTracks: new Set(),
+    tableDirty: false,
+    headerDirty: false,
+    whatif: null, // the last WhatIfResponse
+    stream: null,
+    connection: "connecting",
+  };
+  window.lubtwin = {
+    state,
+    stats(track) {
+      const out = { seq: null, muMin: {}, lubMaxMg: {} };
+      for (const rail of RAILS) {
+        const f = state.fields[`${track}/${rail}`];
+        if (!f || !f.mu) continue;
+        out.seq = Math.max(out.seq ?? -1, f.seq);
+        out.muMin[rail] = Math.min(...f.mu);
+        out.lubMaxMg[rail] = f.lubricant_mg ? Math.max(...f.lubricant_mg) : null;
+      }
+      return out;
+    },
+  };
+
+  const $ = (sel, root = document) => root.querySelector(sel);
+  const el = (tag, attrs = {}, ...children) => {
+    const node = document.createElement(tag);
+    for (const [k, v] of Object.entries(attrs)) {
+      if (v === undefined || v === null || v === false) continue;
+      if (k === "class") node.className = v;
+      else if (k === "text") node.textContent = v;
+      else if (k === "html") node.innerHTML = v;
+      else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+      else node.setAttribute(k, v === true ? "" : v);
+    }
+    for (const c of children) if (c !== null && c !== undefined) node.append(c);
+    return node;
+  };
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  const fmt = (x, digits = 1) =>
+    x === null || x === undefined || Number.isNaN(x) ? "–"
+      : Number(x).toLocaleString("en-US", { minimumFractionDigits: digits, maximumFractionDigits: digits });
+  const km = (m) => (m >= 1000 ? `${fmt(m / 1000, m % 1000 ? 2 : 0)} km` : `${fmt(m, 0)} m`);
+
+  async function getJSON(path, options) {
+    const response = await fetch(api(path), options);
+    let body = null;
+    try { body = await response.json(); } catch (_) { /* not JSON */ }
+    if (!response.ok) {
+      const message = body?.error?.message || body?.reason || `${response.status} ${response.statusText}`;
+      const error = new Error(message);
+      error.status = response.status;
+      error.body = body;
+      throw error;
+    }
+    return body;
+  }
+
+  // ----- time ----------------------------------------------------------------------------
+  let timeFormat = null;
+  function formatEventTime(ns) {
+    if (!ns) return "–";
+    if (!timeFormat) {
+      try {
+        timeFormat = new Intl.DateTimeFormat("en-GB", {
+          timeZone: state.line?.time_zone || "UTC", year: "numeric", month: "short", day: "2-digit",
+          hour: "2-digit", minute: "2-digit", second: "2-digit", timeZoneName: "short",
+        });
+      } catch (_) {
+        timeFormat = new Intl.DateTimeFormat("en-GB", { dateStyle: "medium", timeStyle: "long" });
+      }
+    }
+    return timeFormat.format(new Date(ns / 1e6));
+  }
+
+  // ----- header --------------------------------------------------------------------------
+  function setConnection(kind, reason) {
+    state.connection = kind;
+    const badge = $("#conn");
+    badge.className = `badge ${kind}`;
+    badge.textContent = kind;
+    const note = $("#conn-reason");
+    note.hidden = !reason;
+    note.textContent = reason || "";
+  }
+
+  function renderHeader() {
+    $("#seq").textContent = state.seq === null ? "–" : `#${state.seq}`;
+    $("#event-time").textContent = formatEventTime(state.eventTimeNs);
+    const c = state.summary?.counters;
+    if (c) {
+      $("#passages").textContent = c.passages_applied.toLocaleString("en-US");
+      const extra = [];
+      if (c.rejected) extra.push(`${c.rejected} rejected`);
+      if (c.duplicates) extra.push(`${c.duplicates} duplicate`);
+      if (c.late_dispenses + c.late_passages) extra.push(`${c.late_dispenses + c.late_passages} late`);
+      $("#events").textContent = `${c.accepted.toLocaleString("en-US")} accepted${extra.length ? ", " + extra.join(", ") : ""}`;
+    }
+  }
+
+  function tickAge() {
+    if (!state.lastMessageAt) return;
+    const s = Math.round((Date.now() - state.lastMessageAt) / 1000);
+    $("#age").textContent = s < 2 ? "just now" : s < 120 ? `${s} s ago` : `${Math.round(s / 60)} min ago`;
+  }
+
+  function noteSeq(seq, eventTimeNs) {
+    if (state.seq === null || seq >= state.seq) {
+      state.seq = seq;
+      state.eventTimeNs = eventTimeNs;
+    }
+    state.lastMessageAt = Date.now();
+    state.messages += 1;
+    state.headerDirty = true;
+  }
+
+  // ----- the stream ----------------------------------------------------------------------
+  function decodeFloat32(b64) {
+    const bin = atob(b64);
+    const bytes = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+    const view = new DataView(bytes.buffer);
+    const out = new Float32Array(bytes.length / 4);
+    for (let i = 0; i < out.length; i++) out[i] = view.getFloat32(4 * i, true);
+    return out;
+  }
+
+  function onField(message) {
+    const key = `${message.track}/${message.rail}`;
+    const field = (state.fields[key] ||= { seq: -1, seqs: {} });
+    if ((field.seqs[message.quantity] ?? -1) > message.seq) return; // older than what we have
+    field.seqs[message.quantity] = message.seq;
+    field[message.quantity] = decodeFloat32(message.values);
+    field.dx = message.segment_length_m;
+    field.first = message.first_chainage_m;
+    field.seq = Math.max(field.seq, message.seq);
+    state.dirtyTracks.add(message.track);
+    noteSeq(message.seq, message.event_time_ns);
+  }
+
+  function onSummary(summary) {
+    if (state.summary && summary.seq < state.summary.seq) return;
+    state.summary = summary;
+    state.tableDirty = true;
+    noteSeq(summary.seq, summary.event_time_ns);
+    for (const track of Object.keys(summary.tracks)) state.dirtyTracks.add(track); // lubricator health
+  }
+
+  function connect() {
+    const url = api(`v1/lines/${encodeURIComponent(state.line.id)}/live?interval_ms=${STREAM_INTERVAL_MS}`);
+    $("#stream-url").textContent = new URL(url).pathname + new URL(url).search;
+    const source = new EventSource(url);
+    state.stream = source;
+    source.addEventListener("status", (ev) => {
+      const status = JSON.parse(ev.data);
+      setConnection(status.state, status.reason);
+    });
+    source.addEventListener("field", (ev) => onField(JSON.parse(ev.data)));
+    source.addEventListener("summary", (ev) => onSummary(JSON.parse(ev.data)));
+    source.addEventListener("error", () => {
+      if (source.readyState === EventSource.CLOSED) {
+        setConnection("offline", "the stream was refused or closed; retrying in 2 s");
+        setTimeout(() => { if (state.stream === source) connect(); }, 2000);
+      } else {
+        setConnection("reconnecting", "lost the stream; the browser reconnects by itself");
+      }
+    });
+  }
+
+  // ----- plots ---------------------------------------------------------------------------
+  const PLOT = { left: 58, right: 14, top: 30, gap: 22, bottom: 28 };
+
+  function niceStep(span, target) {
+    const raw = span / Math.max(1, target);
+    const p = 10 ** Math.floor(Math.log10(raw));
+    for (const m of [1, 2, 2.5, 5, 10]) if (m * p >= raw) return m * p;
+    return 10 * p;
+  }
+
+  function niceMax(value) {
+    if (!(value > 0)) return 1;
+    const p = 10 ** Math.floor(Math.log10(value));
+    for (const m of [1, 1.5, 2, 3, 4, 5, 6, 8, 10]) if (m * p >= value) return m * p;
+    return 10 * p;
+  }
+
+  // Draw stacked panels sharing a chainage axis. spec: {x0, x1, panels: [{height, yMin, yMax,
+  // ticks, label, format, series: [{values, dx, first, color, width, dash}]}], bands, markers}
+  function drawPlot(canvas, spec) {
+    const dpr = window.devicePixelRatio || 1;
+    const width = canvas.clientWidth;
+    const height = canvas.clientHeight;
+    if (width === 0 || height === 0) return null;
+    if (canvas.width !== Math.round(width * dpr) || canvas.height !== Math.round(height * dpr)) {
+      canvas.width = Math.round(width * dpr);
+      canvas.height = Math.round(height * dpr);
+    }
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, width, height);
+    ctx.font = "11px system-ui, sans-serif";
+    const px0 = PLOT.left;
+    const pxW = Math.max(10, width - PLOT.left - PLOT.right);
+    const { x0, x1 } = spec;
+    const xOf = (x) => px0 + ((x - x0) / (x1 - x0)) * pxW;
+    const fixed = spec.panels.reduce((s, p) => s + (p.height || 0), 0);
+    const flexible = spec.panels.filter((p) => !p.height).length;
+    const room = height - PLOT.top - PLOT.bottom - PLOT.gap * (spec.panels.length - 1) - fixed;
+    let y = PLOT.top;
+    const layout = spec.panels.map((panel) => {
+      const h = panel.height || room / Math.max(1, flexible);
+      const box = { panel, top: y, height: h };
+      y += h + PLOT.gap;
+      return box;
+    });
+    const plotBottom = layout[layout.length - 1].top + layout[layout.length - 1].height;
+
+    // curve bands over every panel
+    for (const band of spec.bands || []) {
+      if (band.end < x0 || band.start > x1) continue;
+      const a = Math.max(px0, xOf(band.start));
+      const b = Math.min(px0 + pxW, xOf(band.end));
+      ctx.fillStyle = band.sharp ? "rgba(214, 154, 31, 0.20)" : "rgba(120, 128, 140, 0.10)";
+      for (const box of layout) ctx.fillRect(a, box.top, b - a, box.height);
+      ctx.fillStyle = band.edge;
+      ctx.fillRect(a, layout[0].top, b - a, 3); // the outer rail's colour along the top
+      if (b - a > ctx.measureText(band.label).width + 4) {
+        ctx.fillStyle = "#3b4452";
+        ctx.textAlign = "center";
+        ctx.fillText(band.label, (a + b) / 2, layout[0].top - 15);
+      }
+    }
+
+    for (const box of layout) {
+      const { panel, top, height: h } = box;
+      const yOf = (v) => top + h - ((v - panel.yMin) / (panel.yMax - panel.yMin)) * h;
+      ctx.strokeStyle = "#e3e6ea";
+      ctx.fillStyle = "#5f6b7a";
+      ctx.lineWidth = 1;
+      ctx.textAlign = "right";
+      ctx.textBaseline = "middle";
+      for (const t of panel.ticks) {
+        const ty = Math.round(yOf(t)) + 0.5;
+        ctx.beginPath();
+        ctx.moveTo(px0, ty);
+        ctx.lineTo(px0 + pxW, ty);
+        ctx.stroke();
+        ctx.fillText(panel.format(t), px0 - 6, ty);
+      }
+      ctx.save();
+      ctx.translate(13, top + h / 2);
+      ctx.rotate(-Math.PI / 2);
+      ctx.textAlign = "center";
+      ctx.fillStyle = "#3b4452";
+      ctx.fillText(panel.label, 0, 0);
+      ctx.restore();
+      ctx.strokeStyle = "#b8c0cc";
+      ctx.strokeRect(px0 + 0.5, top + 0.5, pxW - 1, h - 1);
+
+      ctx.save();
+      ctx.beginPath();
+      ctx.rect(px0, top, pxW, h);
+      ctx.clip();
+      for (const s of panel.series) drawSeries(ctx, s, x0, x1, px0, pxW, yOf);
+      ctx.restore();
+    }
+
+    // lubricators: triangles on top of the first panel
+    for (const m of spec.markers || []) {
+      if (m.x < x0 || m.x > x1) continue;
+      const mx = xOf(m.x);
+      const my = layout[0].top;
+      ctx.fillStyle = m.color;
+      ctx.beginPath();
+      ctx.moveTo(mx - 5, my - 10);
+      ctx.lineTo(mx + 5, my - 10);
+      ctx.lineTo(mx, my - 1);
+      ctx.closePath();
+      ctx.fill();
+    }
+
+    // chainage axis
+    ctx.fillStyle = "#5f6b7a";
+    ctx.strokeStyle = "#b8c0cc";
+    ctx.textAlign = "center";
+    ctx.textBaseline = "top";
+    const step = niceStep(x1 - x0, Math.max(2, Math.floor(pxW / 90)));
+    for (let t = Math.ceil(x0 / step) * step; t <= x1 + 1e-9; t += step) {
+      const tx = Math.round(xOf(t)) + 0.5;
+      ctx.beginPath();
+      ctx.moveTo(tx, plotBottom);
+      ctx.lineTo(tx, plotBottom + 4);
+      ctx.stroke();
+      ctx.fillText(t >= 1000 || step >= 1000 ? `${fmt(t / 1000, step < 1000 ? 1 : 0)} km` : `${fmt(t, 0)} m`, tx, plotBottom + 6);
+    }
+    return { xOf, px0, pxW, layout, toX: (px) => x0 + ((px - px0) / pxW) * (x1 - x0) };
+  }
+
+  // One series, min/max per pixel column where several segments share one.
+  function drawSeries(ctx, s, x0, x1, px0, pxW, yOf) {
+    const v = s.values;
+    if (!v || !v.length) return;
+    const dx = s.dx;
+    const first = s.first || 0;
+    const i0 = Math.max(0, Math.floor((x0 - first) / dx));
+    const i1 = Math.min(v.length, Math.ceil((x1 - first) / dx));
+    if (i1 <= i0) return;
+    ctx.strokeStyle = s.color;
+    ctx.lineWidth = s.width || 1.5;
+    ctx.setLineDash(s.dash || []);
+    ctx.lineJoin = "round";
+    ctx.beginPath();
+    const perPx = (i1 - i0) / pxW;
+    if (perPx <= 1.5) {
+      for (let i = i0; i < i1; i++) {
+        const x = px0 + ((first + (i + 0.5) * dx - x0) / (x1 - x0)) * pxW;
+        if (i === i0) ctx.moveTo(x, yOf(v[i]));
+        else ctx.lineTo(x, yOf(v[i]));
+      }
+    } else {
+      let started = false;
+      for (let p = 0; p < pxW; p++) {
+        const a = i0 + Math.floor(p * perPx);
+        const b = Math.min(i1, i0 + Math.floor((p + 1) * perPx));
+        let lo = Infinity;
+        let hi = -Infinity;
+        for (let i = a; i < b; i++) {
+          const value = v[i];
+          if (value < lo) lo = value;
+          if (value > hi) hi = value;
+        }
+        if (lo === Infinity) continue;
+        const x = px0 + p + 0.5;
+        if (!started) { ctx.moveTo(x, yOf(hi)); started = true; } else ctx.lineTo(x, yOf(hi));
+        if (hi !== lo) ctx.lineTo(x, yOf(lo));
+      }
+    }
+    ctx.stroke();
+    ctx.setLineDash([]);
+  }
+
+  function trackInfo(trackId) {
+    return state.line.tracks.find((t) => t.id === trackId);
+  }
+
+  function curveBands(track) {
+    return track.curves.map((c) => ({
+      start: c.start_m, end: c.end_m, label: c.id, sharp: c.radius_m < SHARP_RADIUS_M,
+      edge: COLORS[c.outer_rail],
+    }));
+  }
+
+  function lubricatorColor(lub) {
+    const health = state.summary?.lubricators?.[lub.id] || lub.health;
+    if (!lub.enabled) return "#9aa3ad";
+    if (health && (health.low_level || !["ok", "no trains yet"].includes(health.status))) return "#b3261e";
+    return "#1b7f3b";
+  }
+
+  function lubricatorMarkers(trackId) {
+    return state.lubricators
+      .filter((l) => l.track === trackId)
+      .map((l) => ({ x: l.chainage_m, color: lubricatorColor(l), lub: l }));
+  }
+
+  function muPanel(series) {
+    return {
+      label: "μ (–)", yMin: MU_RANGE[0], yMax: MU_RANGE[1], ticks: [0.15, 0.25, 0.35, 0.45],
+      format: (t) => t.toFixed(2), series,
+    };
+  }
+
+  function drawTrack(trackId) {
+    const track = trackInfo(trackId);
+    const card = document.getElementById(`track-${trackId}`);
+    if (!track || !card) return;
+    const canvas = $("canvas", card);
+    const [x0, x1] = state.zoom[trackId] || [0, track.length_m];
+    const muSeries = [];
+    const lubSeries = [];
+    let lubMax = 0;
+    let seq = -1;
+    for (const rail of RAILS) {
+      const f = state.fields[`${trackId}/${rail}`];
+      if (!f) continue;
+      seq = Math.max(seq, f.seq);
+      const width = rail === "left" ? 2.6 : 1.4; // the left rail shows under the right one
+      if (f.mu) muSeries.push({ values: f.mu, dx: f.dx, first: f.first, color: COLORS[rail], width });
+      if (f.lubricant_mg) {
+        lubSeries.push({ values: f.lubricant_mg, dx: f.dx, first: f.first, color: COLORS[rail], width });
+        const i0 = Math.max(0, Math.floor(x0 / f.dx));
+        const i1 = Math.min(f.lubricant_mg.length, Math.ceil(x1 / f.dx));
+        for (let i = i0; i < i1; i++) if (f.lubricant_mg[i] > lubMax) lubMax = f.lubricant_mg[i];
+      }
+    }
+    const yMax = niceMax(lubMax * 1.05);
+    const plot = drawPlot(canvas, {
+      x0, x1, bands: curveBands(track), markers: lubricatorMarkers(trackId),
+      panels: [
+        muPanel(muSeries),
+        {
+          label: `grease (mg/${fmt(track.segment_length_m, track.segment_length_m % 1 ? 1 : 0)} m)`,
+          height: 78, yMin: 0, yMax, ticks: [0, yMax / 2, yMax],
+          format: (t) => (yMax >= 10 ? fmt(t, 0) : fmt(t, 1)), series: lubSeries,
+        },
+      ],
+    });
+    if (!plot) return;
+    card.plot = plot;
+    canvas.dataset.seq = String(seq);
+    canvas.dataset.draws = String((Number(canvas.dataset.draws) || 0) + 1);
+    state.draws += 1;
+    const meta = $(".track-seq", card);
+    meta.textContent = seq >= 0 ? `fields of state #${seq}` : "no field yet";
+  }
+
+  function buildTrack(track) {
+    const sharp = track.curves.filter((c) => c.radius_m < SHARP_RADIUS_M).length;
+    const card = el("article", { class: "track", id: `track-${track.id}` },
+      el("header", { class: "track-head" },
+        el("h2", { text: `Track ${track.id}` }),
+        el("span", {
+          class: "track-meta",
+          text: `${km(track.length_m)} · ${track.curves.length} curves (${sharp} under ${SHARP_RADIUS_M} m) · ${track.lubricators.length} lubricators`,
+        }),
+        el("span", { class: "legend" },
+          el("span", {}, el("i", { class: "left" }), "left rail"),
+          el("span", {}, el("i", { class: "right" }), "right rail"),
+          el("span", {}, el("i", { class: "curve" }), "curve (top edge: outer rail)"),
+          el("span", {}, el("i", { class: "lub" }), "lubricator")),
+        el("span", { class: "hint track-seq", text: "no field yet" }),
+        el("button", { type: "button", class: "link reset", hidden: true, text: "reset zoom" })),
+      el("div", { class: "plot" },
+        el("canvas", { "data-track": track.id, "aria-label": `mu and grease along track ${track.id}` }),
+        el("div", { class: "selection", hidden: true }),
+        el("div", { class: "tooltip", hidden: true })));
+    $("#tracks").append(card);
+    attachPlotInteraction(card, track, () => drawTrack(track.id));
+  }
+
+  // Hover read-out and drag-to-zoom (double-click or "reset zoom" to go back).
+  function attachPlotInteraction(card, track, redraw, valuesAt) {
+    const canvas = $("canvas", card);
+    const tip = $(".tooltip", card);
+    const selection = $(".selection", card);
+    const reset = $(".reset", card);
+    let dragFrom = null;
+    const inside = (px) => card.plot && px >= card.plot.px0 && px <= card.plot.px0 + card.plot.pxW;
+    const setZoom = (range) => {
+      if (range) state.zoom[track.id] = range;
+      else delete state.zoom[track.id];
+      if (reset) reset.hidden = !range;
+      redraw();
+    };
+    canvas.addEventListener("mousedown", (ev) => { if (inside(ev.offsetX)) dragFrom = ev.offsetX; });
+    window.addEventListener("mouseup", (ev) => {
+      if (dragFrom === null) return;
+      const rect = canvas.getBoundingClientRect();
+      const to = Math.min(Math.max(ev.clientX - rect.left, card.plot.px0), card.plot.px0 + card.plot.pxW);
+      selection.hidden = true;
+      if (Math.abs(to - dragFrom) > 6) {
+        const a = card.plot.toX(Math.min(dragFrom, to));
+        const b = card.plot.toX(Math.max(dragFrom, to));
+        if (b - a >= 5 * track.segment_length_m) setZoom([a, b]);
+      }
+      dragFrom = null;
+    });
+    canvas.addEventListener("dblclick", () => setZoom(null));
+    if (reset) reset.addEventListener("click", () => setZoom(null));
+    canvas.addEventListener("mouseleave", () => { tip.hidden = true; });
+    canvas.addEventListener("mousemove", (ev) => {
+      if (!card.plot) return;
+      if (dragFrom !== null) {
+        selection.hidden = false;
+        selection.style.left = `${Math.min(dragFrom, ev.offsetX)}px`;
+        selection.style.width = `${Math.abs(ev.offsetX - dragFrom)}px`;
+      }
+      if (!inside(ev.offsetX)) { tip.hidden = true; return; }
+      const x = card.plot.toX(ev.offsetX);
+      const lines = [`<b>${fmt(x, 0)} m</b>`];
+      const curve = track.curves.find((c) => x >= c.start_m && x <= c.end_m);
+      if (curve) lines.push(`curve ${curve.id}, R ${fmt(curve.radius_m, 0)} m, outer rail ${curve.outer_rail}`);
+      lines.push(...(valuesAt ? valuesAt(x) : liveValuesAt(track, x)));
+      const lub = state.lubricators.find((l) => l.track === (track.lubTrack || track.id) && Math.abs(card.plot.xOf(l.chainage_m) - ev.offsetX) < 6);
+      if (lub) lines.push(`lubricator ${lub.id} (${lub.enabled ? "on" : "off"}, ${fmt(lub.dose_g, 2)} g)`);
+      tip.innerHTML = lines.join("<br>");
+      tip.hidden = false;
+      const left = ev.offsetX + 14;
+      tip.style.left = `${Math.min(left, canvas.clientWidth - tip.offsetWidth - 4)}px`;
+      tip.style.top = `${Math.max(0, ev.offsetY - 10)}px`;
+    });
+  }
+
+  function liveValuesAt(track, x) {
+    const lines = [];
+    for (const rail of RAILS) {
+      const f = state.fields[`${track.id}/${rail}`];
+      if (!f || !f.mu) continue;
+      const i = Math.min(f.mu.length - 1, Math.max(0, Math.floor((x - (f.first || 0)) / f.dx)));
+      const grease = f.lubricant_mg ? `, grease ${fmt(f.lubricant_mg[i], 2)} mg` : "";
+      lines.push(`<span style="color:${rail === "left" ? "#8fd0ff" : "#ffb27a"}">${rail}</span>: μ ${f.mu[i].toFixed(3)}${grease}`);
+    }
+    return lines;
+  }
+
+  // ----- curve table ---------------------------------------------------------------------
+  function muCell(mu) {
+    // from lubricated (green) to dry (red)
+    const t = Math.min(1, Math.max(0, (mu - 0.127) / (0.45 - 0.127)));
+    const hue = 130 - 125 * t;
+    return el("span", { class: "mu", style: `background:hsl(${hue} 65% 88%)`, text: mu.toFixed(3) });
+  }
+
+  function regime(name, dry) {
+    const span = el("span", { class: `regime ${name}`, text: name });
+    return dry && dry !== name ? el("span", {}, span, ` (${dry})`) : span;
+  }
+
+  function renderCurves() {
+    const tbody = $("#curves tbody");
+    const only = $("#curves-track").value;
+    const sharp = $("#curves-sharp").checked;
+    const rows = [];
+    if (state.summary) {
+      for (const [trackId, figures] of Object.entries(state.summary.tracks)) {
+        if (only && trackId !== only) continue;
+        for (const c of figures.curves) {
+          if (sharp && c.radius_m >= SHARP_RADIUS_M) continue;
+          const length = c.end_m - c.start_m;
+          const share = length > 0 ? Math.min(1, c.lubricated_length_m / length) : 0;
+          rows.push(el("tr", { "data-curve": `${trackId}/${c.curve}` },
+            el("td", { text: trackId }),
+            el("td", { class: "text", text: c.curve }),
+            el("td", { text: fmt(c.radius_m, 0) }),
+            el("td", { class: `text rail-${c.outer_rail}`, text: c.outer_rail }),
+            el("td", {}, muCell(c.mu_min), " ", muCell(c.mu_mean), " ", muCell(c.mu_max)),
+            el("td", {}, `${fmt(c.lubricated_length_m, 0)} / ${fmt(length, 0)} m`,
+              el("span", { class: "bar" }, el("b", { style: `width:${(share * 100).toFixed(1)}%` }))),
+            el("td", { text: fmt(c.on_rail_mg / 1000, 2) }),
+            el("td", { text: fmt(c.energy_j / 1000, 1) }),
+            el("td", { class: c.energy_saving_j > 0 ? "better" : "", text: fmt(c.energy_saving_j / 1000, 1) }),
+            el("td", { class: "text" }, regime(c.wear_regime, c.dry_wear_regime))));
+        }
+      }
+    }
+    if (!rows.length) rows.push(el("tr", {}, el("td", { colspan: 10, class: "text hint", text: state.summary ? "no curve matches" : "waiting for the first summary…" })));
+    tbody.replaceChildren(...rows);
+  }
+
+  // ----- lubricator table ------------------------------------------------------------------
+  function controllerText(c) {
+    if (!c) return "–";
+    if (c.type === "pulses") return `${c.pulses} × ${fmt(c.pulse_volume_cm3, 1)} cm³ every ${c.every_n_trains} train${c.every_n_trains > 1 ? "s" : ""}`;
+    if (c.type === "per_wheel") return `per wheel${c.every_n_trains ? `, every ${c.every_n_trains} trains` : ""}`;
+    return c.type;
+  }
+
+  function renderLubricators() {
+    const ordered = state.lubricators.slice().sort((a, b) => a.track.localeCompare(b.track) || a.chainage_m - b.chainage_m);
+    const rows = ordered.map((l) => {
+      const health = state.summary?.lubricators?.[l.id] || l.health;
+      const ok = health.status === "ok" || health.status === "no trains yet";
+      return el("tr", {},
+        el("td", { class: "text", text: l.id }),
+        el("td", { text: l.track }),
+        el("td", { text: fmt(l.chainage_m, 0) }),
+        el("td", { class: "text", text: l.rails.join(", ") }),
+        el("td", { class: "text", text: l.enabled ? controllerText(l.controller) : "disabled" }),
+        el("td", { text: fmt(l.dose_g, 2) }),
+        el("td", { class: health.low_level ? "status-bad" : "", text: fmt(health.reservoir_kg, 2) }),
+        el("td", { class: `text ${ok ? "status-ok" : "status-bad"}`, text: health.status }));
+    });
+    $("#lubricators tbody").replaceChildren(...rows);
+  }
+
+  // ----- what-if ---------------------------------------------------------------------------
+  function lubricatorOptions(selected) {
+    const select = el("select", { class: "wi-lub", "aria-label": "lubricator" });
+    for (const track of state.line.tracks) {
+      const group = el("optgroup", { label: `track ${track.id}` });
+      for (const l of state.lubricators.filter((x) => x.track === track.id)) {
+        group.append(el("option", { value: l.id, selected: l.id === selected, text: `${l.id} (${fmt(l.chainage_m, 0)} m)` }));
+      }
+      select.append(group);
+    }
+    return select;
+  }
+
+  function addOverrideRow(lubId, enabled = "") {
+    const row = el("tr", {},
+      el("td", {}, lubricatorOptions(lubId)),
+      el("td", {}, el("select", { class: "wi-enabled", "aria-label": "on or off" },
+        el("option", { value: "", text: "as set", selected: enabled === "" }),
+        el("option", { value: "on", text: "on", selected: enabled === "on" }),
+        el("option", { value: "off", text: "off", selected: enabled === "off" }))),
+      el("td", {}, el("input", { type: "number", class: "wi-dose", min: "0.01", max: "100", step: "any", "aria-label": "dose g" })),
+      el("td", {}, el("input", { type: "number", class: "wi-pulses", min: "1", max: "50", step: "1", "aria-label": "pulses" })),
+      el("td", {}, el("input", { type: "number", class: "wi-every", min: "1", max: "1000", step: "1", "aria-label": "every N trains" })),
+      el("td", {}, el("button", { type: "button", class: "link", title: "remove", text: "✕", onclick: () => row.remove() })));
+    const placeholders = () => {
+      const l = state.lubricators.find((x) => x.id === $(".wi-lub", row).value);
+      if (!l) return;
+      $(".wi-dose", row).placeholder = fmt(l.dose_g, 2);
+      $(".wi-pulses", row).placeholder = l.controller.pulses ?? "–";
+      $(".wi-pulses", row).disabled = l.controller.type !== "pulses";
+      $(".wi-every", row).placeholder = l.controller.every_n_trains ?? "1";
+    };
+    $(".wi-lub", row).addEventListener("change", placeholders);
+    placeholders();
+    $("#wi-overrides tbody").append(row);
+  }
+
+  function whatifRequest() {
+    const count = Number($("#wi-count").value);
+    const unit = $("#wi-unit").value;
+    const body = {
+      horizon: unit === "hours" ? { type: "hours", hours: count } : { type: "trains", trains: Math.round(count) },
+      overrides: {},
+      include_fields: $("#wi-fields").checked,
+    };
+    const tracks = $("#wi-tracks").value;
+    if (tracks) body.tracks = [tracks];
+    for (const row of document.querySelectorAll("#wi-overrides tbody tr")) {
+      const change = {};
+      const enabled = $(".wi-enabled", row).value;
+      if (enabled) change.enabled = enabled === "on";
+      const number = (sel) => ($(sel, row).value === "" || $(sel, row).disabled ? null : Number($(sel, row).value));
+      if (number(".wi-dose") !== null) change.dose_g = number(".wi-dose");
+      if (number(".wi-pulses") !== null) change.pulses = number(".wi-pulses");
+      if (number(".wi-every") !== null) change.every_n_trains = number(".wi-every");
+      if (Object.keys(change).length) {
+        const id = $(".wi-lub", row).value;
+        body.overrides[id] = { ...(body.overrides[id] || {}), ...change };
+      }
+    }
+    return body;
+  }
+
+  async function runWhatif(ev) {
+    ev.preventDefault();
+    const button = $("#wi-run");
+    const status = $("#wi-status");
+    const out = $("#whatif-result");
+    button.disabled = true;
+    status.textContent = "running…";
+    const body = whatifRequest();
+    try {
+      const answer = await getJSON(`v1/lines/${encodeURIComponent(state.line.id)}/whatif`, {
+        method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+      });
+      state.whatif = answer;
+      status.textContent = `done in ${fmt(answer.elapsed_ms, 0)} ms${answer.baseline_cached ? " (baseline cached)" : ""}`;
+      renderWhatif(answer, body);
+    } catch (error) {
+      status.textContent = "";
+      const fields = (error.body?.error?.fields || []).map((f) => `\n• ${f.loc.join(".")}: ${f.message}`).join("");
+      out.replaceChildren(el("div", { class: "error", text: `${error.message}${fields}` }));
+    } finally {
+      button.disabled = false;
+    }
+  }
+
+  function deltaCell(base, scen, digits, higherIsBetter) {
+    const d = scen - base;
+    const cls = Math.abs(d) < 10 ** -digits / 2 ? "" : (d > 0) === higherIsBetter ? "better" : "worse";
+    return el("td", { class: cls, text: `${d > 0 ? "+" : ""}${fmt(d, digits)}` });
+  }
+
+  function renderWhatif(answer, request) {
+    const out = $("#whatif-result");
+    const h = answer.horizon;
+    const perTrack = Object.entries(h.per_track).map(([t, n]) => `${t}: ${n}`).join(", ");
+    const changed = Object.keys(request.overrides);
+    const children = [
+      el("p", { class: "meta", text:
+        `On state #${answer.seq}: ${h.passages} passages (${perTrack}) from ${formatEventTime(h.start_time_ns)}` +
+        `${h.start_source === "next_service_day" ? " (next service day)" : ""} to ${formatEventTime(h.end_time_ns)}. ` +
+        `Scenario: ${changed.length ? changed.map((id) => `${id} ${JSON.stringify(request.overrides[id]).replace(/[{}"]/g, "").replace(/,/g, ", ")}`).join("; ") : "no override (same as baseline)"}; ` +
+        `re-run on ${answer.rerun_tracks.length ? answer.rerun_tracks.join(", ") : "no track"}.` }),
+    ];
+
+    // totals: rows baseline, scenario, difference
+    const T = answer.totals;
+    const metrics = [
+      ["grease dispensed (g)", (x) => x.grease_g, 1, false],
+      ["consumed (g)", (x) => x.consumed_g, 1, false],
+      ["friction energy (MJ)", (x) => x.energy_j / 1e6, 2, false],
+      ["saving vs dry (MJ)", (x) => x.energy_saving_j / 1e6, 2, true],
+    ];
+    children.push(el("h3", { text: "Totals" }), el("table", { class: "data", id: "wi-totals" },
+      el("thead", {}, el("tr", {}, el("th", { text: "" }), ...metrics.map(([name]) => el("th", { text: name })))),
+      el("tbody", {},
+        el("tr", { class: "baseline" }, el("td", { text: "baseline" }), ...metrics.map(([, f, d]) => el("td", { text: fmt(f(T.baseline), d) }))),
+        el("tr", { class: "scenario" }, el("td", { text: "scenario" }), ...metrics.map(([, f, d]) => el("td", { text: fmt(f(T.scenario), d) }))),
+        el("tr", { class: "delta" }, el("td", { text: "difference" }), ...metrics.map(([, f, d, up]) => deltaCell(f(T.baseline), f(T.scenario), d, up))))));
+
+    // curves the scenario changes (or the first sharp ones), baseline and scenario rows
+    const tables = [];
+    const plots = [];
+    const differs = (c) => ["lubricated_length_m", "mu_mean_horizon", "grease_g", "on_rail_g", "energy_j"]
+      .some((k) => Math.abs(c.scenario[k] - c.baseline[k]) > 1e-9 * Math.max(1, Math.abs(c.baseline[k])));
+    const curves = answer.curves.filter((c) => c.changed && differs(c));
+    const shown = curves.length ? curves : answer.curves.filter((c) => c.radius_m < SHARP_RADIUS_M).slice(0, 6);
+    const curveMetrics = [
+      ["lubricated (m)", (x) => x.lubricated_length_m, 0, true],
+      ["mean μ over horizon", (x) => x.mu_mean_horizon, 3, false],
+      ["grease (g)", (x) => x.grease_g, 1, false],
+      ["on rail (g)", (x) => x.on_rail_g, 2, false],
+      ["saving (MJ)", (x) => x.energy_saving_j / 1e6, 2, true],
+    ];
+    const curveRows = [];
+    for (const c of shown) {
+      const head = `${c.track} ${c.curve}`;
+      curveRows.push(
+        el("tr", { class: "baseline", "data-curve": `${c.track}/${c.curve}` },
+          el("td", { class: "text", rowspan: 2 }, el("b", { text: head }), el("br"), el("span", { class: "hint", text: `R ${fmt(c.radius_m, 0)} m · ${c.lubricators.join(", ") || "no lubricator"}` })),
+          el("td", { class: "text", text: "baseline" }),
+          ...curveMetrics.map(([, f, d]) => el("td", { text: fmt(f(c.baseline), d) })),
+          el("td", { class: "text" }, regime(c.baseline.wear_regime))),
+        el("tr", { class: "scenario", "data-curve": `${c.track}/${c.curve}` },
+          el("td", { class: "text", text: "scenario" }),
+          ...curveMetrics.map(([, f, d, up]) => {
+            const cell = deltaCell(f(c.baseline), f(c.scenario), d, up);
+            cell.textContent = fmt(f(c.scenario), d);
+            return cell;
+          }),
+          el("td", { class: "text" }, regime(c.scenario.wear_regime))));
+    }
+    tables.push(el("h3", { text: curves.length ? "Curves the scenario changes" : "Curves (the scenario changes none)" }),
+      el("div", { class: "table-wrap" }, el("table", { class: "data", id: "wi-curves" },
+        el("thead", {}, el("tr", {}, el("th", { class: "text", text: "curve" }), el("th", { class: "text", text: "" }),
+          ...curveMetrics.map(([name]) => el("th", { text: name })), el("th", { class: "text", text: "wear" }))),
+        el("tbody", {}, ...curveRows))));
+
+    // overridden lubricators
+    const lubs = answer.lubricators.filter((l) => l.overridden);
+    if (lubs.length) {
+      const rows = [];
+      for (const l of lubs) {
+        for (const side of ["baseline", "scenario"]) {
+          const x = l[side];
+          rows.push(el("tr", { class: side },
+            el("td", { class: "text", text: side === "baseline" ? l.id : "" }),
+            el("td", { class: "text", text: side }),
+            el("td", { class: "text", text: x.enabled ? controllerText(x.controller) : "off" }),
+            el("td", { text: String(x.shots) }),
+            el("td", { text: fmt(x.grease_g, 1) }),
+            el("td", { text: fmt(x.reservoir_kg, 3) }),
+            el("td", { text: fmt(x.zone_lubricated_length_m, 0) })));
+        }
+      }
+      tables.push(el("h3", { text: "Lubricators overridden" }), el("table", { class: "data", id: "wi-lubricators" },
+        el("thead", {}, el("tr", {}, ...["lubricator", "", "settings", "shots", "grease (g)", "reservoir (kg)", "zone lubricated (m)"].map((t, i) => el("th", { class: i < 3 ? "text" : "", text: t })))),
+        el("tbody", {}, ...rows)));
+    }
+
+    // mu at the end of the horizon, baseline dashed and scenario solid, on re-run tracks
+    for (const trackId of answer.rerun_tracks) {
+      const fields = (answer.fields || []).filter((f) => f.track === trackId);
+      if (!fields.length) continue;
+      const track = trackInfo(trackId);
+      const card = el("div", { class: "plot" },
+        el("canvas", { class: "small", "data-whatif-track": trackId }),
+        el("div", { class: "selection", hidden: true }),
+        el("div", { class: "tooltip", hidden: true }));
+      plots.push(el("h3", {}, `μ along ${trackId} at the end of the horizon `,
+        el("span", { class: "legend" }, el("span", {}, el("i", { class: "left", style: "background:repeating-linear-gradient(90deg,#0072b2 0 4px,transparent 4px 7px)" }), "baseline (dashed)"),
+          el("span", {}, el("i", { class: "left" }), "scenario (solid)"),
+          el("span", {}, "Δμ = scenario − baseline"))), card);
+      const series = [];
+      const deltas = [];
+      let deltaMax = 0;
+      for (const f of fields) {
+        const common = { dx: f.segment_length_m, first: f.first_chainage_m, color: COLORS[f.rail] };
+        const base = Float32Array.from(f.baseline_mu);
+        const scen = Float32Array.from(f.scenario_mu);
+        const delta = scen.map((v, i) => v - base[i]);
+        for (const d of delta) deltaMax = Math.max(deltaMax, Math.abs(d));
+        series.push({ ...common, values: base, width: 1.2, dash: [4, 3] });
+        series.push({ ...common, values: scen, width: 1.6 });
+        deltas.push({ ...common, values: delta, width: 1.4 });
+      }
+      const span = niceMax(Math.max(deltaMax, 0.01) * 1.05);
+      const deltaPanel = {
+        label: "Δμ", height: 70, yMin: -span, yMax: span, ticks: [-span, 0, span],
+        format: (t) => (t > 0 ? "+" : "") + t.toFixed(2), series: deltas,
+      };
+      const redraw = () => {
+        const [x0, x1] = state.zoom[`whatif-${trackId}`] || [0, track.length_m];
+        card.plot = drawPlot($("canvas", card), {
+          x0, x1, bands: curveBands(track), markers: lubricatorMarkers(trackId),
+          panels: [muPanel(series), deltaPanel],
+        });
+      };
+      card.redraw = redraw;
+      const valuesAt = (x) => fields.map((f) => {
+        const i = Math.min(f.baseline_mu.length - 1, Math.max(0, Math.floor((x - f.first_chainage_m) / f.segment_length_m)));
+        return `${f.rail}: μ ${f.baseline_mu[i].toFixed(3)} → ${f.scenario_mu[i].toFixed(3)}`;
+      });
+      attachPlotInteraction(card, { ...track, id: `whatif-${trackId}`, lubTrack: trackId }, redraw, valuesAt);
+    }
+    children.push(el("div", { class: "whatif-grid" }, el("div", {}, ...tables), el("div", {}, ...plots)));
+    out.replaceChildren(...children);
+    for (const card of out.querySelectorAll(".plot")) card.redraw();
+  }
+
+  function buildWhatifForm() {
+    for (const track of state.line.tracks) {
+      $("#wi-tracks").append(el("option", { value: track.id, text: track.id }));
+      $("#curves-track").append(el("option", { value: track.id, text: track.id }));
+    }
+    // a first scenario to try: switch off the lubricator of the first sharp curve
+    const first = state.lubricators.slice().sort((a, b) => a.track.localeCompare(b.track) || a.chainage_m - b.chainage_m)[0];
+    if (first) addOverrideRow(first.id, "off");
+    $("#wi-add").addEventListener("click", () => addOverrideRow(first?.id));
+    $("#whatif-form").addEventListener("submit", runWhatif);
+    $("#curves-track").addEventListener("change", renderCurves);
+    $("#curves-sharp").addEventListener("change", renderCurves);
+  }
+
+  // ----- the frame loop --------------------------------------------------------------------
+  let lastDraw = 0;
+  let lastTable = 0;
+  function frame(now) {
+    if (now - lastDraw >= DRAW_EVERY_MS && state.dirtyTracks.size) {
+      lastDraw = now;
+      const tracks = [...state.dirtyTracks];
+      state.dirtyTracks.clear();
+      for (const t of tracks) drawTrack(t);
+    }
+    if (state.headerDirty) {
+      state.headerDirty = false;
+      renderHeader();
+    }
+    if (state.tableDirty && now - lastTable >= TABLE_EVERY_MS) {
+      lastTable = now;
+      state.tableDirty = false;
+      renderCurves();
+      renderLubricators();
+    }
+    requestAnimationFrame(frame);
+  }
+
+  async function refreshLubricators() {
+    try {
+      state.lubricators = await getJSON(`v1/lines/${encodeURIComponent(state.line.id)}/lubricators`);
+      state.tableDirty = true;
+      for (const t of state.line.tracks) state.dirtyTracks.add(t.id);
+    } catch (_) { /* shown by the stream's status */ }
+  }
+
+  async function boot() {
+    const wanted = new URLSearchParams(window.location.search).get("line");
+    for (;;) {
+      try {
+        const lines = await getJSON("v1/lines");
+        if (!lines.length) throw new Error("the API serves no line");
+        state.line = lines.find((l) => l.id === wanted) || lines[0];
+        state.lubricators = await getJSON(`v1/lines/${encodeURIComponent(state.line.id)}/lubricators`);
+        if (lines.length > 1) {
+          const select = $("#line-select");
+          for (const l of lines) select.append(el("option", { value: l.id, selected: l.id === state.line.id, text: l.id }));
+          select.hidden = false;
+          select.addEventListener("change", () => { window.location.search = `?line=${encodeURIComponent(select.value)}`; });
+        }
+        break;
+      } catch (error) {
+        setConnection("waiting", `waiting for the twin: ${error.message}`);
+        await sleep(1000);
+      }
+    }
+    $("#line-name").textContent = `${state.line.name} (${state.line.id})`;
+    document.title = `lubtwin · ${state.line.id} · live friction`;
+    state.seq = state.line.seq;
+    state.eventTimeNs = state.line.event_time_ns;
+    renderHeader();
+    for (const track of state.line.tracks) buildTrack(track);
+    buildWhatifForm();
+    renderCurves();
+    renderLubricators();
+    connect();
+    window.addEventListener("resize", () => {
+      for (const t of state.line.tracks) state.dirtyTracks.add(t.id);
+      for (const card of document.querySelectorAll("#whatif-result .plot")) card.redraw?.();
+    });
+    setInterval(tickAge, 1000);
+    setInterval(refreshLubricators, 15000);
+    requestAnimationFrame(frame);
+  }
+
+  boot();
+})();

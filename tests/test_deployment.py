@@ -1,0 +1,205 @@
+"""The deployment files in ``docker/``, checked without Docker (no engine runs here).
+
+- every Zenoh config parses with Zenoh's own parser (unknown keys are errors);
+- the compose files name the lubtwin commands with options the CLI takes, mount files that
+  exist, and pin the zenohd image to the eclipse-zenoh version lubtwin runs on;
+- the secure router config does what it says, run in this process (the same Zenoh core as
+  zenohd): certificates from ``make-certs.sh``, a daemon, an API source, a feeder and a viewer
+  each with its role's certificate; the roles get what they need, and no more.
+"""
+
+import datetime as dt
+import importlib.metadata
+import json
+import shutil
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+import zenoh
+
+from schemas.events import LubricatorCommand
+from schemas.loading import load_line
+from services.api import ZenohSource
+from services.cli import build_parser
+from services.codec import dispense_event, passage_event
+from services.daemon import Daemon
+from services.settings import DaemonSettings, ZenohSettings
+from twin.controllers import controller_dispenses
+from twin.line_model import LineModel
+from twin.model import TwinModel
+from twin.traffic import passages_for_day
+
+from .services.zenoh_util import Collector, free_port, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+KEY = "deploy-key"
+DAY = dt.date(2026, 12, 14)
+
+
+def compose(name: str) -> dict[str, Any]:
+    loaded: dict[str, Any] = yaml.safe_load((DOCKER / name).read_text())
+    return loaded
+
+
+def test_zenoh_configs_are_valid_for_zenoh() -> None:
+    configs = sorted((DOCKER / "zenoh").glob("*.json5"))
+    assert {p.name for p in configs} >= {"router.json5", "router-secure.json5", "client.json5",
+                                         "client-secure.json5"}
+    for path in configs:
+        zenoh.Config.from_file(str(path))  # raises on an unknown key or a bad value
+
+
+def test_compose_runs_lubtwin_commands_the_cli_takes() -> None:
+    base, secure = compose("compose.yaml"), compose("compose.secure.yaml")
+    assert set(base["services"]) == {"zenoh-router", "twin", "api", "replay"}
+    assert set(secure["services"]) <= set(base["services"])
+    router = base["services"]["zenoh-router"]["image"]
+    pinned = router.rsplit(":-", 1)[1].rstrip("}")
+    assert router.startswith("eclipse/zenoh:") and pinned == importlib.metadata.version("eclipse-zenoh")
+    parser = build_parser()
+    for name, service in [*base["services"].items(), *secure["services"].items()]:
+        if "command" in service and name != "zenoh-router":
+            args = parser.parse_args(service["command"])  # exits (fails the test) on a bad option
+            assert args.command == name.replace("twin", "daemon"), name
+            if args.command in ("daemon", "api"):
+                assert args.no_multicast and args.mode == "client"
+        for volume in service.get("volumes", []):
+            source = volume.split(":", 1)[0]
+            if source.startswith("./") and "/certs/" not in source:
+                assert (DOCKER / source).exists(), f"{name} mounts {source}, which is missing"
+    daemon = parser.parse_args(base["services"]["twin"]["command"])
+    assert daemon.no_http  # the API runs as its own process
+    replay_file = base["services"]["replay"]["command"][1]
+    assert (ROOT / replay_file.removeprefix("/app/")).exists(), replay_file
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    assert dockerfile.count("\nFROM ") + dockerfile.startswith("FROM ") >= 2  # multi-stage
+    assert "libgomp1" in dockerfile and "\nUSER lubtwin" in dockerfile
+
+
+# ----- the secure router, run in this process ------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: make-certs.sh needs it")
+    where = tmp_path_factory.mktemp("certs")
+    subprocess.run(["bash", str(DOCKER / "zenoh" / "make-certs.sh"), str(where)], check=True,
+                   capture_output=True)
+    return where
+
+
+def client_file(tmp: Path, certs: Path, role: str, port: int) -> Path:
+    """client-secure.json5 for ``role``, with its certificate, pointed at the test router."""
+    home = tmp / role
+    home.mkdir()
+    shutil.copy(certs / "ca.pem", home / "ca.pem")
+    shutil.copy(certs / f"{role}.pem", home / "client.pem")
+    shutil.copy(certs / f"{role}.key", home / "client.key")
+    text = (DOCKER / "zenoh" / "client-secure.json5").read_text()
+    text = text.replace("/etc/lubtwin/certs/", f"{home}/")
+    text = text.replace("tls/zenoh-router:7447", f"tls/127.0.0.1:{port}")
+    path = home / "zenoh.json5"
+    path.write_text(text)
+    return path
+
+
+def settings(path: Path, port: int) -> ZenohSettings:
+    return ZenohSettings(config_file=path, mode="client", connect=(f"tls/127.0.0.1:{port}",),
+                         multicast_scouting=False)
+
+
+def router_config(certs: Path, port: int) -> zenoh.Config:
+    config = zenoh.Config.from_file(str(DOCKER / "zenoh" / "router-secure.json5"))
+    config.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    for key, name in (("root_ca_certificate", "ca.pem"), ("listen_private_key", "router.key"),
+                      ("listen_certificate", "router.pem"), ("connect_private_key", "router.key"),
+                      ("connect_certificate", "router.pem")):
+        config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(certs / name)))
+    return config
+
+
+def put(session: zenoh.Session, kind: str, body: str) -> None:
+    session.put(f"lubtwin/demo/events/{kind}", body, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def test_the_secure_router_gives_each_role_what_it_needs(certs: Path, tmp_path: Path) -> None:
+    port = free_port()
+    line = LineModel(load_line("demo"))
+    model = TwinModel(line)
+    groups = []
+    for passage in passages_for_day(line, DAY)[:6]:
+        dispenses = controller_dispenses(model, passage)
+        model.apply_passage(passage, dispenses)
+        groups.append((passage, dispenses))
+    with zenoh.open(router_config(certs, port)):
+        daemon = Daemon(DaemonSettings(
+            state_dir=tmp_path / "state", command_key=KEY, mcap_log=False,
+            zenoh=settings(client_file(tmp_path, certs, "lubtwin-daemon", port), port),
+        ), [load_line("demo")])
+        daemon.start()
+        api = ZenohSource(settings(client_file(tmp_path, certs, "lubtwin-api", port), port),
+                          [load_line("demo")])
+        feeder_conf = settings(client_file(tmp_path, certs, "lubtwin-feeder", port), port)
+        viewer_conf = settings(client_file(tmp_path, certs, "lubtwin-viewer", port), port)
+        try:
+            with zenoh.open(feeder_conf.zenoh_config()) as feeder, \
+                    zenoh.open(viewer_conf.zenoh_config()) as viewer:
+                acks, summaries, seen_by_viewer = Collector(), Collector(), Collector()
+                feeder.declare_subscriber("lubtwin/demo/acks", acks)
+                viewer.declare_subscriber("lubtwin/demo/summary", summaries)
+                viewer.declare_subscriber("lubtwin/demo/events/**", seen_by_viewer)
+                time.sleep(0.5)
+                # a feeder sends events and gets their acks
+                for passage, dispenses in groups[:5]:
+                    for dispense in dispenses:
+                        put(feeder, "dispense", dispense_event(dispense).model_dump_json())
+                    put(feeder, "passage", passage_event(passage).model_dump_json())
+                sent = sum(1 + len(d) for _, d in groups[:5])
+                wait_for(lambda: acks.count() == sent, what="the feeder's acks")
+                # a viewer watches the outputs but cannot send events nor see others'
+                wait_for(lambda: summaries.count() >= 1, what="a summary at the viewer")
+                late, _ = groups[5]
+                put(viewer, "passage", passage_event(late).model_dump_json())
+                time.sleep(1.0)
+                assert daemon.lines["demo"].handler.counters.passages_applied == 5
+                # the viewer's session hands its own put to its own subscriber, but the
+                # feeder's events never reach it
+                assert [e["event_id"] for e in seen_by_viewer.json()] == [late.event_id]
+                # nor can a feeder or a viewer send lubricator commands
+                command = LubricatorCommand(command_id="deploy-1", time_ns=late.exit_time_ns,
+                                            lubricator="T1-C4-1", enabled=False, api_key=KEY)
+                for session in (feeder, viewer):
+                    replies = list(session.get("lubtwin/demo/command/lubricator",
+                                               payload=command.model_dump_json(), timeout=1.0))
+                    assert [r for r in replies if r.ok is not None] == []
+                # both read the state
+                for session in (feeder, viewer):
+                    answers = [r.ok for r in session.get("lubtwin/demo/state/summary", timeout=5.0)]
+                    assert answers[0] is not None
+                    assert json.loads(answers[0].payload.to_bytes())["seq"] == sent
+            # the API process reads the state, sees the daemon and sends commands
+            api.open()
+            wait_for(lambda: api.readiness() is None, what="the API to see the daemon")
+            assert api.summary("demo")["counters"]["passages_applied"] == 5
+            assert api.field("demo", "T1", "right").seq == sent
+            assert api.command("demo", command)["accepted"] is True
+            assert daemon.lines["demo"].handler.model.settings["T1-C4-1"].enabled is False
+            # without a certificate the router is not reached at all
+            anonymous = zenoh.Config.from_json5(json.dumps({
+                "mode": "client",
+                "connect": {"endpoints": [f"tls/127.0.0.1:{port}"], "timeout_ms": 1000,
+                            "exit_on_failure": True},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {"link": {"tls": {"root_ca_certificate": str(certs / "ca.pem")}}},
+            }))
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(anonymous).close()  # type: ignore[no-untyped-call]
+        finally:
+            api.close()
+            daemon.stop()
