@@ -13,11 +13,12 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from schemas.loading import ConfigError
-from services import api_cli, daemon_cli, simulate
+from services import api_cli, daemon_cli, demo, simulate, traffic_cli
 from twin.model import TwinError
 
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
-    simulate.add_parser, daemon_cli.add_parser, api_cli.add_parser,
+    demo.add_parser, simulate.add_parser, daemon_cli.add_parser, api_cli.add_parser,
+    traffic_cli.add_parser,
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 

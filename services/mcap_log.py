@@ -8,13 +8,16 @@ started again for a day that already has one (a daemon restart, or after a write
 is a new *part*: ``<line>-<YYYY-MM-DD>.2.mcap``, ``.3.mcap``, ... (``day_files`` lists them
 in order). Every part stands alone: it begins with the line config and the exact twin state
 it started from, so a replay of a part from its snapshot reproduces the twin.
+``write_day_file`` writes a whole file of given inputs in the same layout in one go
+(generated traffic days, ``services.traffic_day``).
 
 Channels (all ``message_encoding="json"`` with a ``jsonschema`` schema, so Foxglove decodes
 them; each schema and channel is registered once per file):
 
 - ``lubtwin/<line>/config``: the ``LineConfig`` (first message of every file);
 - ``lubtwin/<line>/state/snapshot``: ``{seq, watermark_ns, format: "npz", data}``, the
-  ``TwinHandler.snapshot()`` bytes in base64 (second message);
+  ``TwinHandler.snapshot()`` bytes in base64 (second message; absent where no state was
+  known, e.g. a recorder no twin answered);
 - inputs, under the key they arrived on: ``events/passage``, ``events/dispense``,
   ``command/lubricator``, each with its pydantic schema; the payload is stored verbatim
   (a command's ``api_key`` is blanked). A payload that is not a JSON object goes to
@@ -90,7 +93,7 @@ import os
 import re
 import struct
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -147,8 +150,12 @@ class SnapshotSource(Protocol):
     def watermark_ns(self) -> int:
         """Event time of the state (ns UTC)."""
 
-    def snapshot(self) -> bytes:
-        """The exact full state (``.npz`` bytes)."""
+    def snapshot(self) -> bytes | None:
+        """The exact full state (``.npz`` bytes); None if no state is known.
+
+        A file opened without a state (a recorder that no twin answered) has no snapshot
+        message; ``read_day`` gives ``snapshot=None`` for it.
+        """
 
 
 # ----- service days ------------------------------------------------------------------------
@@ -410,14 +417,11 @@ class McapDayLog:
         state_ns = self._state.watermark_ns
         self._add("config", "lubtwin.LineConfig", self._prefix + "config", {"role": "config"},
                   now, state_ns, self._config_json.encode())
-        snapshot = json.dumps({
-            "seq": self._state.seq,
-            "watermark_ns": state_ns,
-            "format": "npz",
-            "data": base64.b64encode(self._state.snapshot()).decode("ascii"),
-        }, separators=(",", ":")).encode()
-        self._add("snapshot", "lubtwin.StateSnapshot", self._prefix + "state/snapshot",
-                  {"role": "snapshot"}, now, state_ns, snapshot)
+        data = self._state.snapshot()
+        if data is not None:
+            snapshot = _snapshot_body(StartSnapshot(self._state.seq, state_ns, data))
+            self._add("snapshot", "lubtwin.StateSnapshot", self._prefix + "state/snapshot",
+                      {"role": "snapshot"}, now, state_ns, snapshot)
         self.flush(durable=True)
         _fsync_dir(self.line_dir)
         log.info("day log %s started (state seq %d)", path, self._state.seq)
@@ -805,6 +809,95 @@ def _decode_field_sample(data: bytes) -> tuple[FieldMeta, npt.NDArray[np.float32
             f"field sample holds {values.shape[0]} values, its metadata says {meta.count}"
         )
     return meta, values
+
+
+def _snapshot_body(snapshot: StartSnapshot) -> bytes:
+    """The ``lubtwin.StateSnapshot`` message of a start state."""
+    return json.dumps({
+        "seq": snapshot.seq,
+        "watermark_ns": snapshot.watermark_ns,
+        "format": "npz",
+        "data": base64.b64encode(snapshot.data).decode("ascii"),
+    }, separators=(",", ":")).encode()
+
+
+# ----- a whole file in one go --------------------------------------------------------------
+def write_day_file(
+    out: Path | IO[bytes],
+    config: LineConfig,
+    inputs: Sequence[InputRecord],
+    *,
+    snapshot: StartSnapshot | None,
+    line: str | None = None,
+    day: dt.date | None = None,
+    metadata: dict[str, str] | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> dt.date:
+    """Write a finished day file (generated traffic, a rewrite) in the day-log format.
+
+    The same layout as ``McapDayLog``: metadata ``lubtwin`` (line, service_day, time_zone,
+    part "1", plus ``metadata``), the config, the start ``snapshot`` (none if None), then the
+    ``inputs`` in the order given, under their own topics (which must lie below
+    ``lubtwin/<line>/``), ``publish_time`` their event time and ``log_time`` their
+    ``receive_time_ns`` (when they were, or would be, sent). Inputs must be JSON objects.
+    The config and snapshot are logged at the start of the service day (``day``, default:
+    that of the first input's event time, else of the snapshot's watermark). The same
+    arguments give the same bytes. Returns the service day.
+    """
+    name = line or config.id
+    prefix = f"lubtwin/{name}/"
+    zone = config.traffic.zone
+    if day is None:
+        first_ns = inputs[0].event_time_ns if inputs else (
+            snapshot.watermark_ns if snapshot is not None else 0
+        )
+        day = service_day(first_ns, zone)
+    start_ns = day_bounds_ns(day, zone)[0]
+    state_ns = 0 if snapshot is None else snapshot.watermark_ns
+    with contextlib.ExitStack() as stack:
+        file: IO[bytes] = (
+            stack.enter_context(open(out, "wb")) if isinstance(out, Path) else out
+        )
+        writer = Writer(file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=LIBRARY)
+        writer.add_metadata(METADATA_NAME, {
+            "line": name, "service_day": day.isoformat(), "time_zone": zone.key, "part": "1",
+            **(metadata or {}),
+        })
+        schemas: dict[str, int] = {}
+        channels: dict[tuple[str, str], int] = {}
+        sequence = 0
+
+        def add(key: str, schema_name: str, topic: str, meta: dict[str, str],
+                log_time: int, publish_time: int, data: bytes) -> None:
+            nonlocal sequence
+            channel = channels.get((key, topic))
+            if channel is None:
+                if schema_name not in schemas:
+                    schemas[schema_name] = writer.register_schema(
+                        schema_name, "jsonschema", schema_bytes(schema_name)
+                    )
+                channel = writer.register_channel(topic, "json", schemas[schema_name], meta)
+                channels[(key, topic)] = channel
+            writer.add_message(channel, log_time, data, publish_time, sequence & 0xFFFFFFFF)
+            sequence += 1
+
+        add("config", "lubtwin.LineConfig", prefix + "config", {"role": "config"},
+            start_ns, state_ns, config.model_dump_json().encode())
+        if snapshot is not None:
+            add("snapshot", "lubtwin.StateSnapshot", prefix + "state/snapshot",
+                {"role": "snapshot"}, start_ns, state_ns, _snapshot_body(snapshot))
+        for record in inputs:
+            if not record.topic.startswith(prefix):
+                raise ValueError(f"input on {record.topic} is not below {prefix}")
+            if _as_json_object(record.payload) is None:
+                raise ValueError(f"input on {record.topic} is not a JSON object")
+            add(f"input:{record.kind}", _input_schema_name(record.kind), record.topic,
+                {"role": "input", "kind": record.kind}, record.receive_time_ns,
+                record.event_time_ns, record.payload)
+        writer.finish()  # type: ignore[no-untyped-call]
+        file.flush()
+    return day
 
 
 # ----- crashed files -----------------------------------------------------------------------
