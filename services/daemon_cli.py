@@ -13,7 +13,8 @@ from services.api import ApiServer, ApiServerError, LocalSource, create_app, par
 from services.api.server import DEFAULT_HTTP
 from services.daemon import Daemon, DaemonError
 from services.journal import JournalError
-from services.settings import DaemonSettings, ZenohSettings
+from services.settings import DaemonSettings
+from services.zenoh_args import add_zenoh_arguments, zenoh_settings
 
 
 def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -29,13 +30,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         help="line config (path or name in configs/lines/); repeat for several lines",
     )
     parser.add_argument("--state-dir", type=Path, default=None, help="journal and snapshots")
-    parser.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
-    parser.add_argument("--mode", choices=("peer", "client", "router"), default=None)
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument(
-        "--no-multicast", action="store_true", help="turn off multicast scouting",
-    )
+    add_zenoh_arguments(parser)
     parser.add_argument(
         "--as-line", default=None, metavar="NAME",
         help="serve the (single) line config under another name, e.g. beside the live twin",
@@ -60,20 +55,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
 def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
     """Environment settings overridden by the command line."""
     base = DaemonSettings()
-    zenoh_changes: dict[str, object] = {}
-    if args.zenoh_config is not None:
-        zenoh_changes["config_file"] = args.zenoh_config
-    if args.mode is not None:
-        zenoh_changes["mode"] = args.mode
-    if args.listen:
-        zenoh_changes["listen"] = tuple(args.listen)
-    if args.connect:
-        zenoh_changes["connect"] = tuple(args.connect)
-    if args.no_multicast:
-        zenoh_changes["multicast_scouting"] = False
-    changes: dict[str, object] = {
-        "zenoh": ZenohSettings.model_validate({**base.zenoh.model_dump(), **zenoh_changes})
-    }
+    changes: dict[str, object] = {"zenoh": zenoh_settings(args)}
     if args.state_dir is not None:
         changes["state_dir"] = args.state_dir
     if args.reorder_window is not None:

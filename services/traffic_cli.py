@@ -43,7 +43,7 @@ from services.replay import (
     service_day_of,
     write_offline_outputs,
 )
-from services.settings import DaemonSettings, ZenohSettings
+from services.settings import DaemonSettings
 from services.traffic_day import (
     TrafficError,
     TrafficSettings,
@@ -52,6 +52,7 @@ from services.traffic_day import (
     start_state,
     write_traffic_day,
 )
+from services.zenoh_args import add_zenoh_arguments, zenoh_settings
 from twin.line_model import LineModel
 
 EXIT_ERROR = 2
@@ -65,32 +66,6 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     _add_traffic(subparsers)
     _add_record(subparsers)
     _add_replay(subparsers)
-
-
-def _add_zenoh(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("Zenoh")
-    group.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
-    group.add_argument("--mode", choices=("peer", "client", "router"), default=None)
-    group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    group.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
-
-
-def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
-    """Environment Zenoh settings overridden by the command line."""
-    base = ZenohSettings()
-    changes: dict[str, object] = {}
-    if args.zenoh_config is not None:
-        changes["config_file"] = args.zenoh_config
-    if args.mode is not None:
-        changes["mode"] = args.mode
-    if args.listen:
-        changes["listen"] = tuple(args.listen)
-    if args.connect:
-        changes["connect"] = tuple(args.connect)
-    if args.no_multicast:
-        changes["multicast_scouting"] = False
-    return ZenohSettings.model_validate({**base.model_dump(), **changes})
 
 
 def _progress(day: DayLog, selection: Selection, desc: str) -> Any:
@@ -201,7 +176,7 @@ def _add_record(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]
                         help="how long to wait for the twin's state for a new file (default 2)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after this many seconds (default: at SIGINT/SIGTERM)")
-    _add_zenoh(parser)
+    add_zenoh_arguments(parser)
     parser.set_defaults(handler=record_command)
 
 
@@ -286,7 +261,7 @@ def _add_replay(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]
                         help="publish on timing alone, without a twin to acknowledge")
     parser.add_argument("--force", action="store_true",
                         help="send even when the twin already holds every event")
-    _add_zenoh(parser)
+    add_zenoh_arguments(parser)
     parser.set_defaults(handler=replay_command)
 
 
