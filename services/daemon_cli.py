@@ -99,10 +99,8 @@ def _serve_api(daemon: Daemon, http: str | None) -> ApiServer | None:
         return None
 
 
-def command(args: argparse.Namespace) -> int:
-    """Run until SIGINT or SIGTERM; state is saved on the way out."""
-    settings = settings_from_args(args)
-    configs = configs_from_args(args)
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main loop waits on it and shuts down)."""
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -110,15 +108,38 @@ def command(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def start_with_api(
+    settings: DaemonSettings, configs: list[LineConfig], http: str | None, *, serve: bool = True
+) -> tuple[Daemon, ApiServer | None]:
+    """Start a daemon and (if ``serve``) its API on ``http``; nothing left running on error."""
     server: ApiServer | None = None
     try:
         daemon = Daemon(settings, configs)
-        if not args.no_http:
-            server = _serve_api(daemon, args.http)
+        if serve:
+            server = _serve_api(daemon, http)
         daemon.start()
-    except (DaemonError, JournalError, ApiServerError, ValueError) as exc:
+    except BaseException:
         if server is not None:
             server.stop()
+        raise
+    return daemon, server
+
+
+START_ERRORS = (DaemonError, JournalError, ApiServerError, ValueError)
+"""Why a daemon may not start: reported as one message, exit code 2."""
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run until SIGINT or SIGTERM; state is saved on the way out."""
+    settings = settings_from_args(args)
+    configs = configs_from_args(args)
+    stop = stop_on_signals()
+    try:
+        daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
+    except START_ERRORS as exc:
         print(f"lubtwin daemon: error: {exc}", file=sys.stderr)
         return 2
     print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)

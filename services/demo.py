@@ -9,20 +9,15 @@ every run unless ``--keep`` is given. Ctrl-C stops it.
 
 import argparse
 import shutil
-import signal
 import socket
 import sys
 import threading
 from pathlib import Path
-from types import FrameType
 
 import zenoh
 
 from schemas.loading import CONFIG_DIR, load_line
-from services.api.server import ApiServer, ApiServerError
-from services.daemon import Daemon, DaemonError
-from services.daemon_cli import _serve_api
-from services.journal import JournalError
+from services.daemon_cli import START_ERRORS, start_with_api, stop_on_signals
 from services.replay import ReplayError, open_day, replay_to_bus
 from services.settings import DaemonSettings, ZenohSettings
 
@@ -77,21 +72,10 @@ def command(args: argparse.Namespace) -> int:
         state_dir=args.state_dir,
         zenoh=ZenohSettings(listen=(endpoint,), multicast_scouting=False),
     )
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    server: ApiServer | None = None
+    stop = stop_on_signals()
     try:
-        daemon = Daemon(settings, [load_line("demo")])
-        server = _serve_api(daemon, args.http)
-        daemon.start()
-    except (DaemonError, JournalError, ApiServerError, ValueError) as exc:
-        if server is not None:
-            server.stop()
+        daemon, server = start_with_api(settings, [load_line("demo")], args.http)
+    except START_ERRORS as exc:
         print(f"lubtwin demo: error: {exc}", file=sys.stderr)
         return 2
     url = server.url if server is not None else f"http://{args.http}"
