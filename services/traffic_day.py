@@ -43,7 +43,7 @@ from schemas.lubricator import PulseController
 from services.codec import passage_event, topic
 from services.handler import TwinHandler
 from services.mcap_log import InputRecord, StartSnapshot, read_day, write_day_file
-from twin.controllers import lubricator_dispenses
+from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
 from twin.model import TwinError, TwinModel
@@ -219,29 +219,28 @@ def fire_lubricators(
     are ``model``'s, which is not changed. ``TwinError`` for a passage the line cannot take.
     """
     line = model.line
-    contact = model.passage_contact(passage)
     length_m = line.geometry[passage.track].length_m
     fired: list[Dispense] = []
-    for lub_id, lub in model.settings.items():
-        if lub.track != passage.track or (only is not None and lub_id not in only):
-            continue
-        shots = lubricator_dispenses(
-            lub, passage, model.trains_seen[lub_id], contact, model.reservoir_g[lub_id]
-        )
+    shots_of: dict[str, int] = {}  # shots so far per lubricator, to number them
+    level_of: dict[str, float] = {}  # reservoir after the shots so far (g)
+    for shot in controller_dispenses(model, passage, only):
+        lub_id = shot.lubricator
+        lub = model.settings[lub_id]
         along_m = lub.chainage_m if passage.direction == "forward" else length_m - lub.chainage_m
         fraction = min(1.0, max(0.0, along_m / length_m))
         time_ns = passage.entry_time_ns + round(
             fraction * (passage.exit_time_ns - passage.entry_time_ns) / MS
         ) * MS
-        level_g = model.reservoir_g[lub_id]
-        for number, shot in enumerate(shots):
-            level_g = max(0.0, level_g - shot.mass_g)
-            fired.append(replace(
-                shot,
-                event_id=f"{line.id}/dispense/{passage.train_id}/{lub_id}/{number}{id_tag}",
-                time_ns=time_ns,
-                reservoir_kg=round(level_g / 1000.0, 4),
-            ))
+        number = shots_of.get(lub_id, 0)
+        shots_of[lub_id] = number + 1
+        level_g = max(0.0, level_of.get(lub_id, model.reservoir_g[lub_id]) - shot.mass_g)
+        level_of[lub_id] = level_g
+        fired.append(replace(
+            shot,
+            event_id=f"{line.id}/dispense/{passage.train_id}/{lub_id}/{number}{id_tag}",
+            time_ns=time_ns,
+            reservoir_kg=round(level_g / 1000.0, 4),
+        ))
     return fired
 
 

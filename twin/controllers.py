@@ -5,6 +5,8 @@ what a lubricator is set to do. These functions turn settings into the dispenses
 would get, for the offline simulator, traffic days and what-if queries alike.
 """
 
+from collections.abc import Collection
+
 from schemas.lubricator import Lubricator, PerWheelController, PulseController
 from twin.contact import PassageContact
 from twin.events import Dispense, Passage
@@ -57,14 +59,38 @@ def lubricator_dispenses(
     return dispenses
 
 
-def controller_dispenses(model: TwinModel, passage: Passage) -> list[Dispense]:
-    """Dispenses every lubricator of the passage's track would fire for it, by its settings."""
+def controller_dispenses(
+    model: TwinModel, passage: Passage, only: Collection[str] | None = None
+) -> list[Dispense]:
+    """Dispenses the lubricators of the passage's track would fire for it, by their settings.
+
+    ``only`` restricts it to those lubricators; ``model``'s counters and reservoirs are read,
+    not changed.
+    """
     contact = model.passage_contact(passage)
     dispenses: list[Dispense] = []
     for lub in model.settings.values():
+        if only is not None and lub.id not in only:
+            continue
         dispenses.extend(
             lubricator_dispenses(
                 lub, passage, model.trains_seen[lub.id], contact, model.reservoir_g[lub.id]
             )
         )
     return dispenses
+
+
+def apply_with_controllers(
+    model: TwinModel, passages: list[Passage]
+) -> list[tuple[Passage, list[Dispense]]]:
+    """Apply passages in order, each with the dispenses the lubricators' settings give it.
+
+    What a line does when its lubricators do what they are set to do (the offline
+    simulator's loop); returns every passage with its dispenses.
+    """
+    applied = []
+    for passage in passages:
+        dispenses = controller_dispenses(model, passage)
+        model.apply_passage(passage, dispenses)
+        applied.append((passage, dispenses))
+    return applied
