@@ -15,9 +15,7 @@ Run: ``.venv/bin/python benchmarks/api.py [--whatifs 30] [--queries 200] [--rate
 """
 
 import argparse
-import datetime as dt
 import os
-import socket
 import sys
 import tempfile
 import threading
@@ -31,42 +29,19 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.loading import load_line  # noqa: E402
 from services.api import ApiServer, LocalSource, create_app  # noqa: E402
-from services.codec import dispense_event, passage_event  # noqa: E402
+from services.codec import passage_event  # noqa: E402
 from services.daemon import Daemon  # noqa: E402
+from services.ports import free_loopback_port  # noqa: E402
 from services.settings import DaemonSettings, ZenohSettings  # noqa: E402
-from twin.controllers import controller_dispenses  # noqa: E402
 from twin.events import Passage  # noqa: E402
-from twin.line_model import LineModel  # noqa: E402
-from twin.model import TwinModel  # noqa: E402
-from twin.traffic import passages_for_day  # noqa: E402
 
-DAY = dt.date(2026, 12, 14)
 OVERRIDE = {"T1-C4-1": {"dose_g": 3.0, "every_n_trains": 2}}
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
-
-def traffic(n: int) -> list[tuple[Passage, list[bytes]]]:
-    """The first n passages of consecutive demo days, with their dispenses encoded."""
-    line = LineModel(load_line("demo"))
-    model = TwinModel(line)
-    out: list[tuple[Passage, list[bytes]]] = []
-    day = DAY
-    while len(out) < n:
-        for passage in passages_for_day(line, day):
-            dispenses = controller_dispenses(model, passage)
-            model.apply_passage(passage, dispenses)
-            out.append((passage, [dispense_event(d).model_dump_json().encode() for d in dispenses]))
-            if len(out) == n:
-                break
-        day += dt.timedelta(days=1)
-    return out
 
 
 def submit(daemon: Daemon, groups: list[tuple[Passage, list[bytes]]], rate: float = 0.0) -> None:
@@ -105,11 +80,13 @@ def main() -> None:
     parser.add_argument("--preload", type=int, default=150, help="passages applied first")
     parser.add_argument("--rate", type=float, default=10.0, help="passages/s during the load run")
     args = parser.parse_args()
-    groups = traffic(args.preload + 400)
+    groups = demo_traffic(args.preload + 400)
     with tempfile.TemporaryDirectory() as state_dir:
         settings = DaemonSettings(
             state_dir=Path(state_dir),
-            zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",), multicast_scouting=False),
+            zenoh=ZenohSettings(
+                listen=(f"tcp/127.0.0.1:{free_loopback_port()}",), multicast_scouting=False
+            ),
         )
         daemon = Daemon(settings, [load_line("demo")])
         server = ApiServer(create_app(LocalSource(daemon), open_source=False), "127.0.0.1", 0)

@@ -14,10 +14,8 @@ Run: ``.venv/bin/python benchmarks/daemon.py [--rate 10] [--passages 300] [--bur
 """
 
 import argparse
-import datetime as dt
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,42 +29,16 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.events import FieldMeta  # noqa: E402
-from schemas.loading import load_line  # noqa: E402
-from services.codec import dispense_event, passage_event  # noqa: E402
+from services.codec import passage_event  # noqa: E402
+from services.ports import free_loopback_port  # noqa: E402
 from services.settings import ZenohSettings  # noqa: E402
-from twin.controllers import controller_dispenses  # noqa: E402
 from twin.events import Passage  # noqa: E402
-from twin.line_model import LineModel  # noqa: E402
-from twin.model import TwinModel  # noqa: E402
-from twin.traffic import passages_for_day  # noqa: E402
 
 NS = 1_000_000_000
 
 BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def traffic(n: int, start_day: dt.date) -> list[tuple[Passage, list[bytes]]]:
-    """n passages of consecutive demo days, with their dispenses encoded, in order."""
-    line = LineModel(load_line("demo"))
-    model = TwinModel(line)
-    out: list[tuple[Passage, list[bytes]]] = []
-    day = start_day
-    while len(out) < n:
-        for passage in passages_for_day(line, day):
-            dispenses = controller_dispenses(model, passage)
-            model.apply_passage(passage, dispenses)
-            out.append((passage, [dispense_event(d).model_dump_json().encode() for d in dispenses]))
-            if len(out) == n:
-                break
-        day += dt.timedelta(days=1)
-    return out
 
 
 def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
@@ -173,8 +145,8 @@ def main() -> None:
     parser.add_argument("--passages", type=int, default=300, help="passages in the latency run")
     parser.add_argument("--burst", type=int, default=1000, help="passages in the burst run")
     args = parser.parse_args()
-    events = traffic(args.passages + args.burst, dt.date(2026, 12, 14))
-    port = free_port()
+    events = demo_traffic(args.passages + args.burst)
+    port = free_loopback_port()
     with tempfile.TemporaryDirectory() as state_dir:
         proc = start_daemon(port, state_dir)
         try:

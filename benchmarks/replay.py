@@ -19,7 +19,6 @@ Run: ``.venv/bin/python benchmarks/replay.py [--runs 3] [--bus]``.
 
 import argparse
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from services.ports import free_loopback_port  # noqa: E402
 
 DAY_FILE = ROOT / "configs" / "days" / "demo-2026-12-14.mcap"
 TARGET_WALL_S = 5.0
@@ -75,11 +76,6 @@ def phases() -> dict[str, float]:
     }
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
 
 def bus_replay() -> None:
     """The day onto the bus into a daemon process; its end state against offline."""
@@ -89,7 +85,7 @@ def bus_replay() -> None:
     from services.settings import ZenohSettings
 
     day = open_day(DAY_FILE)
-    port = free_port()
+    port = free_loopback_port()
     with tempfile.TemporaryDirectory() as state_dir:
         daemon = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "daemon", "--config", "demo", "--as-line",

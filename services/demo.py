@@ -9,7 +9,6 @@ every run unless ``--keep`` is given. Ctrl-C stops it.
 
 import argparse
 import shutil
-import socket
 import sys
 import threading
 from pathlib import Path
@@ -18,6 +17,7 @@ import zenoh
 
 from schemas.loading import CONFIG_DIR, load_line
 from services.daemon_cli import START_ERRORS, start_with_api, stop_on_signals
+from services.ports import free_loopback_port
 from services.replay import ReplayError, open_day, replay_to_bus
 from services.settings import DaemonSettings, ZenohSettings
 
@@ -52,12 +52,6 @@ class _Stopped(Exception):
     """The demo was asked to stop during the replay."""
 
 
-def _free_loopback_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def command(args: argparse.Namespace) -> int:
     """Run the demo until Ctrl-C (or the end of the replay with ``--exit-after-replay``)."""
     if not args.keep and args.state_dir.exists():
@@ -67,7 +61,7 @@ def command(args: argparse.Namespace) -> int:
     except (ReplayError, OSError, ValueError) as exc:
         print(f"lubtwin demo: error: cannot read the demo day {args.day}: {exc}", file=sys.stderr)
         return 2
-    endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     settings = DaemonSettings(
         state_dir=args.state_dir,
         zenoh=ZenohSettings(listen=(endpoint,), multicast_scouting=False),

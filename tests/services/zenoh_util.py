@@ -1,7 +1,6 @@
 """Helpers for tests with real Zenoh sessions on loopback (multicast off, explicit ports)."""
 
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -10,14 +9,10 @@ from typing import Any
 
 import zenoh
 
+from services.ports import free_loopback_port
 from services.settings import ZenohSettings
 
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+free_port = free_loopback_port
 
 
 def listen_settings(port: int) -> ZenohSettings:
