@@ -1,6 +1,5 @@
 """The daemon end to end, with real Zenoh sessions on loopback."""
 
-import datetime as dt
 import json
 import os
 import signal
@@ -8,7 +7,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +19,10 @@ from services.codec import decode_field, dispense_event, passage_event
 from services.daemon import Daemon, DaemonError
 from services.handler import TwinHandler
 from services.settings import DaemonSettings
-from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
-from twin.line_model import LineModel
 from twin.model import TwinModel, TwinSnapshot
-from twin.traffic import passages_for_day
 
+from .demo_day import controlled_day, demo_line
 from .zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,21 +30,8 @@ ROOT = Path(__file__).resolve().parents[2]
 BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
 
 
-@cache
-def demo_line() -> LineModel:
-    return LineModel(load_line("demo"))
-
-
-@cache
 def day(n: int) -> tuple[list[tuple[Passage, list[Dispense]]], TwinModel]:
-    line = demo_line()
-    model = TwinModel(line)
-    groups = []
-    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:n]:
-        dispenses = controller_dispenses(model, passage)
-        model.apply_passage(passage, dispenses)
-        groups.append((passage, dispenses))
-    return groups, model
+    return controlled_day(n)
 
 
 @pytest.fixture

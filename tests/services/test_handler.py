@@ -1,40 +1,28 @@
 """The one handler: pairing, event-time windows, roll-back, idempotence, bad input."""
 
-import datetime as dt
 import json
-from functools import cache
 
 import numpy as np
 import pytest
 
-from schemas.loading import load_line
 from services.codec import dispense_event, passage_event
 from services.handler import HandlerSettings, TwinHandler
-from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
 from twin.model import TwinModel
-from twin.traffic import passages_for_day
+
+from .demo_day import controlled_day, demo_line
 
 NS = 1_000_000_000
 
 
-@cache
 def demo() -> LineModel:
-    return LineModel(load_line("demo"))
+    return demo_line()
 
 
-@cache
 def reference(n: int) -> tuple[list[tuple[Passage, list[Dispense]]], TwinModel]:
     """The first n passages of a demo day with their controller dispenses, applied in order."""
-    line = demo()
-    model = TwinModel(line)
-    groups = []
-    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:n]:
-        dispenses = controller_dispenses(model, passage)
-        model.apply_passage(passage, dispenses)
-        groups.append((passage, dispenses))
-    return groups, model
+    return controlled_day(n)
 
 
 def same_rails(a: TwinModel, b: TwinModel) -> bool:

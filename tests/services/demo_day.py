@@ -1,0 +1,26 @@
+"""The demo line and the first passages of a demo day with their controller dispenses."""
+
+import datetime as dt
+from functools import cache
+
+from schemas.loading import load_line
+from twin.controllers import apply_with_controllers
+from twin.events import Dispense, Passage
+from twin.line_model import LineModel
+from twin.model import TwinModel
+from twin.traffic import passages_for_day
+
+DEMO_DAY = dt.date(2026, 12, 14)
+
+
+@cache
+def demo_line() -> LineModel:
+    return LineModel(load_line("demo"))
+
+
+@cache
+def controlled_day(n: int) -> tuple[list[tuple[Passage, list[Dispense]]], TwinModel]:
+    """The first n passages of a demo day with their dispenses, and the model after them."""
+    model = TwinModel(demo_line())
+    groups = apply_with_controllers(model, passages_for_day(demo_line(), DEMO_DAY)[:n])
+    return groups, model
