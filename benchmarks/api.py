@@ -32,10 +32,11 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.loading import load_line  # noqa: E402
 from services.api import ApiServer, LocalSource, create_app  # noqa: E402
-from services.codec import passage_event  # noqa: E402
-from services.daemon import Daemon  # noqa: E402
-from services.ports import free_loopback_port  # noqa: E402
-from services.settings import DaemonSettings, ZenohSettings  # noqa: E402
+from services.bus.codec import passage_event  # noqa: E402
+from services.bus.ports import free_loopback_port  # noqa: E402
+from services.bus.settings import ZenohSettings  # noqa: E402
+from services.daemon.daemon import Daemon  # noqa: E402
+from services.daemon.settings import DaemonSettings  # noqa: E402
 from twin.events import Passage  # noqa: E402
 
 OVERRIDE = {"T1-C4-1": {"dose_g": 3.0, "every_n_trains": 2}}

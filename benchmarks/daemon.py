@@ -31,9 +31,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.events import FieldMeta  # noqa: E402
-from services.codec import passage_event  # noqa: E402
-from services.ports import free_loopback_port  # noqa: E402
-from services.settings import ZenohSettings  # noqa: E402
+from services.bus.codec import passage_event  # noqa: E402
+from services.bus.ports import free_loopback_port  # noqa: E402
+from services.bus.settings import ZenohSettings  # noqa: E402
 from twin.events import Passage  # noqa: E402
 
 NS = 1_000_000_000
@@ -46,7 +46,7 @@ def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "services.cli.main",
             "daemon",
             "--config",
             "demo",

@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.ports import free_loopback_port  # noqa: E402
+from services.bus.ports import free_loopback_port  # noqa: E402
 
 DAY_FILE = ROOT / "configs" / "days" / "demo-2026-12-14.mcap"
 TARGET_WALL_S = 5.0
@@ -40,7 +40,7 @@ def cli_wall_s(out_dir: Path, *extra: str) -> float:
     """Wall time of one ``lubtwin replay --offline`` process, start to exit (s)."""
     started = time.perf_counter()
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "replay", str(DAY_FILE), "--offline",
+        [sys.executable, "-m", "services.cli.main", "replay", str(DAY_FILE), "--offline",
          "--out", str(out_dir), *extra],
         cwd=ROOT, capture_output=True, text=True, check=False,
     )
@@ -53,7 +53,7 @@ def cli_wall_s(out_dir: Path, *extra: str) -> float:
 def phases() -> dict[str, float]:
     """Times of the phases in this process (s), and the day's event span."""
     t0 = time.perf_counter()
-    from services.replay import open_day, replay_offline, write_offline_outputs
+    from services.tools.replay import open_day, replay_offline, write_offline_outputs
 
     t1 = time.perf_counter()
     day = open_day(DAY_FILE)
@@ -81,14 +81,15 @@ def bus_replay() -> None:
     """The day onto the bus into a daemon process; its end state against offline."""
     import zenoh
 
-    from services.replay import open_day, replay_offline, replay_to_bus
-    from services.settings import ZenohSettings
+    from services.bus.settings import ZenohSettings
+    from services.tools.bus_replay import replay_to_bus
+    from services.tools.replay import open_day, replay_offline
 
     day = open_day(DAY_FILE)
     port = free_loopback_port()
     with tempfile.TemporaryDirectory() as state_dir:
         daemon = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "daemon", "--config", "demo", "--as-line",
+            [sys.executable, "-m", "services.cli.main", "daemon", "--config", "demo", "--as-line",
              "demo-bench", "--from-mcap", str(DAY_FILE), "--state-dir", state_dir,
              "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast", "--no-http"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -32,7 +32,7 @@ ENV LUBTWIN_CONFIG_DIR=/app/configs \
 USER lubtwin
 # compile the numba kernels once at build time: containers start warm (cache=True)
 RUN python -c "from schemas.loading import load_line; from twin.line_model import LineModel; \
-from services.daemon import warm_up; warm_up(LineModel(load_line('demo')))"
+from services.daemon.daemon import warm_up; warm_up(LineModel(load_line('demo')))"
 VOLUME ["/var/lib/lubtwin"]
 # 8000: the API and the live page; the daemon speaks Zenoh (7447 on the router)
 EXPOSE 8000

@@ -24,10 +24,11 @@ import zenoh
 from schemas.events import LubricatorCommand
 from schemas.loading import load_line
 from services.api import ZenohSource
-from services.cli import build_parser
-from services.codec import dispense_event, passage_event
-from services.daemon import Daemon
-from services.settings import DaemonSettings, ZenohSettings
+from services.bus.codec import dispense_event, passage_event
+from services.bus.settings import ZenohSettings
+from services.cli.main import build_parser
+from services.daemon.daemon import Daemon
+from services.daemon.settings import DaemonSettings
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel

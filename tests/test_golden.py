@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from schemas.loading import CONFIG_DIR, load_line
-from services.cli import main
+from services.cli.main import main
 
 GOLDEN = Path(__file__).parent / "golden"
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,7 +48,7 @@ def _whatif_answer(out: Path) -> Path:
     from fastapi.testclient import TestClient
 
     from services.api import MemorySource, create_app
-    from services.handler import TwinHandler
+    from services.core.handler import TwinHandler
     from twin.line_model import LineModel
 
     line = LineModel(load_line("demo"))

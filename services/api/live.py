@@ -35,7 +35,7 @@ from fastapi.sse import ServerSentEvent
 from schemas.events import FieldMeta
 from services.api.errors import ApiError
 from services.api.service import TwinService
-from services.codec import json_bytes, topic
+from services.bus.codec import json_bytes, topic
 
 log = logging.getLogger(__name__)
 

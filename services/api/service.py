@@ -11,7 +11,7 @@ A *source* is where the twin lives:
 - ``MemorySource``: handlers held in memory, no bus (tests, notebooks).
 
 ``TwinService`` is what the routers call: it checks names and readiness, shapes the answers
-(``schemas.api``) and runs what-ifs (``services.whatif``) off the event loop, bounded in
+(``schemas.api``) and runs what-ifs (``services.tools.whatif``) off the event loop, bounded in
 number and time. Every failure is an ``ApiError`` that says what was wrong.
 """
 
@@ -69,12 +69,13 @@ from services.api.errors import (
 )
 from services.api.prometheus import ApiMetrics, sample_lines
 from services.api.settings import ApiSettings
-from services.codec import decode_field, topic
-from services.daemon import Daemon, warm_up
-from services.handler import HandlerSettings, TwinHandler
-from services.settings import DaemonSettings, ZenohSettings
-from services.state_view import line_summary, track_summary
-from services.whatif import (
+from services.bus.codec import decode_field, topic
+from services.bus.settings import ZenohSettings
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.summaries import line_summary, track_summary
+from services.daemon.daemon import Daemon, warm_up
+from services.daemon.settings import DaemonSettings
+from services.tools.whatif import (
     StateCopy,
     WhatIfEngine,
     WhatIfError,

@@ -9,8 +9,8 @@ from typing import Any
 
 import zenoh
 
-from services.ports import free_loopback_port
-from services.settings import ZenohSettings
+from services.bus.ports import free_loopback_port
+from services.bus.settings import ZenohSettings
 
 free_port = free_loopback_port
 

@@ -1,0 +1,156 @@
+"""``lubtwin daemon``: argument parsing and signal handling around ``services.daemon.daemon``."""
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+from schemas.line import LineConfig
+from schemas.loading import load_line
+from services.api import ApiServer, ApiServerError, LocalSource, create_app, parse_http
+from services.api.server import DEFAULT_HTTP
+from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
+from services.daemon.daemon import Daemon, DaemonError
+from services.daemon.journal import JournalError
+from services.daemon.settings import DaemonSettings
+
+
+def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    """Register ``daemon``."""
+    parser = subparsers.add_parser(
+        "daemon",
+        help="run the live twin: events in over Zenoh, friction field out",
+        description="Run the twin daemon. The command key that authorises lubricator "
+        "commands is read from the environment (LUBTWIN_COMMAND_KEY), never from arguments.",
+    )
+    parser.add_argument(
+        "--config", action="append", required=True, metavar="LINE",
+        help="line config (path or name in configs/lines/); repeat for several lines",
+    )
+    parser.add_argument("--state-dir", type=Path, default=None, help="journal and snapshots")
+    add_zenoh_arguments(parser)
+    parser.add_argument(
+        "--as-line", default=None, metavar="NAME",
+        help="serve the (single) line config under another name, e.g. beside the live twin",
+    )
+    parser.add_argument(
+        "--from-mcap", type=Path, default=None, metavar="FILE",
+        help="start (with an empty --state-dir) from the twin state a day file begins with",
+    )
+    parser.add_argument("--log-dir", type=Path, default=None, help="MCAP logs (default state/mcap)")
+    parser.add_argument("--no-mcap-log", action="store_true", help="do not log to MCAP")
+    parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
+    parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
+    parser.add_argument(
+        "--http", default=None, metavar="HOST:PORT",
+        help=f"serve the REST API here, in this process (port 0: a free port); default "
+        f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
+    )
+    parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
+    parser.set_defaults(handler=command)
+
+
+def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
+    """Environment settings overridden by the command line."""
+    base = DaemonSettings()
+    changes: dict[str, object] = {"zenoh": zenoh_settings(args)}
+    if args.state_dir is not None:
+        changes["state_dir"] = args.state_dir
+    if args.reorder_window is not None:
+        changes["reorder_window_s"] = args.reorder_window
+    if args.dispense_wait is not None:
+        changes["dispense_wait_s"] = args.dispense_wait
+    if args.from_mcap is not None:
+        changes["from_mcap"] = args.from_mcap
+    if args.log_dir is not None:
+        changes["log_dir"] = args.log_dir
+    if args.no_mcap_log:
+        changes["mcap_log"] = False
+    return DaemonSettings.model_validate({**base.model_dump(), **changes})
+
+
+def configs_from_args(args: argparse.Namespace) -> list[LineConfig]:
+    """The line configs, renamed with ``--as-line`` where asked."""
+    configs = [load_line(name) for name in args.config]
+    if args.as_line is not None:
+        if len(configs) != 1:
+            raise DaemonError("--as-line renames one line: give exactly one --config with it")
+        configs = [configs[0].model_copy(update={"id": args.as_line})]
+        LineConfig.model_validate(configs[0].model_dump())  # the new name must be valid too
+    return configs
+
+
+def _serve_api(daemon: Daemon, http: str | None) -> ApiServer | None:
+    """The API on ``http``, up before the daemon (``/ready`` says when the twin is loaded).
+
+    An address given is served or the daemon does not start; the default address, when it
+    is taken (another daemon on this host), leaves the daemon running without the API.
+    """
+    host, port = parse_http(http or DEFAULT_HTTP)
+    app = create_app(LocalSource(daemon), open_source=False)
+    try:
+        return ApiServer(app, host, port).start()
+    except ApiServerError as exc:
+        if http is not None:
+            raise
+        print(f"lubtwin daemon: warning: {exc}; running without the API", file=sys.stderr)
+        return None
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main loop waits on it and shuts down)."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def start_with_api(
+    settings: DaemonSettings, configs: list[LineConfig], http: str | None, *, serve: bool = True
+) -> tuple[Daemon, ApiServer | None]:
+    """Start a daemon and (if ``serve``) its API on ``http``; nothing left running on error."""
+    server: ApiServer | None = None
+    try:
+        daemon = Daemon(settings, configs)
+        if serve:
+            server = _serve_api(daemon, http)
+        daemon.start()
+    except BaseException:
+        if server is not None:
+            server.stop()
+        raise
+    return daemon, server
+
+
+START_ERRORS = (DaemonError, JournalError, ApiServerError, ValueError)
+"""Why a daemon may not start: reported as one message, exit code 2."""
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run until SIGINT or SIGTERM; state is saved on the way out."""
+    settings = settings_from_args(args)
+    configs = configs_from_args(args)
+    stop = stop_on_signals()
+    try:
+        daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
+    except START_ERRORS as exc:
+        print(f"lubtwin daemon: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+    if server is not None:
+        print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        if server is not None:
+            server.stop()
+        daemon.stop()
+    print("lubtwin daemon stopped, state saved", flush=True)
+    return 0

@@ -1,0 +1,33 @@
+"""The Zenoh options every networked subcommand shares (daemon, record, replay)."""
+
+import argparse
+from pathlib import Path
+
+from services.bus.settings import ZenohSettings
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``."""
+    group = parser.add_argument_group("Zenoh")
+    group.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
+    group.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    group.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
+
+
+def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
+    """Environment Zenoh settings (``LUBTWIN_ZENOH_*``) overridden by the command line."""
+    base = ZenohSettings()
+    changes: dict[str, object] = {}
+    if args.zenoh_config is not None:
+        changes["config_file"] = args.zenoh_config
+    if args.mode is not None:
+        changes["mode"] = args.mode
+    if args.listen:
+        changes["listen"] = tuple(args.listen)
+    if args.connect:
+        changes["connect"] = tuple(args.connect)
+    if args.no_multicast:
+        changes["multicast_scouting"] = False
+    return ZenohSettings.model_validate({**base.model_dump(), **changes})

@@ -1,0 +1,44 @@
+"""Read-only views of a handler's state: the published summary (SPEC §3, §5)."""
+
+from typing import Any
+
+from services.core.handler import TwinHandler
+from twin.summary import curve_summaries, zone_summaries
+
+
+def track_summary(handler: TwinHandler, track: str) -> dict[str, Any]:
+    """Curves and lubricator zones of one track, with the newest passage's figures.
+
+    Per curve over its outer rail: min/mean/max published mu (-), lubricated length (m),
+    lubricant on the rail (mg), friction energy and the saving against dry of the newest
+    passage (J), wear (µg) and its regime. Per zone: the same over the lubricator's zone.
+    """
+    result = handler.last_results.get(track)
+    return {
+        "curves": [c.to_dict() for c in curve_summaries(handler.model, track, result)],
+        "zones": [z.to_dict() for z in zone_summaries(handler.model, track, result)],
+        "last_passage": None if result is None else result.passage.event_id,
+    }
+
+
+def line_summary(handler: TwinHandler, tracks: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The summary message of a line: per-track figures, lubricator health and counters."""
+    counters = handler.counters
+    return {
+        "line": handler.line_id,
+        "seq": handler.seq,
+        "event_time_ns": handler.watermark_ns,
+        "last_event_id": handler.last_event_id,
+        "tracks": tracks,
+        "lubricators": handler.lubricator_health(),
+        "counters": {
+            "accepted": counters.accepted,
+            "rejected": counters.rejected,
+            "duplicates": counters.duplicates,
+            "passages_applied": counters.passages_applied,
+            "reapplied": counters.reapplied,
+            "late_dispenses": counters.late_dispenses,
+            "orphan_dispenses": counters.orphan_dispenses,
+            "late_passages": counters.late_passages,
+        },
+    }

@@ -1,0 +1,514 @@
+"""The twin daemon: events in over Zenoh, friction field out (SPEC §5).
+
+One worker thread owns every line's handler. Zenoh callbacks only enqueue; the worker
+takes messages in batches, validates them, stores the accepted ones in the journal (one
+commit per batch), applies them through the one handler and publishes fields, acks, errors
+and summaries. Queries read the state under the same lock.
+
+Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``):
+
+- in: ``events/passage``, ``events/dispense`` (JSON, ``schemas.events``);
+- out: ``friction/<track>/<rail>``, ``lubricant/<track>/<rail>`` (float32 LE + JSON
+  attachment ``FieldMeta``), ``summary`` (JSON), ``errors`` (``ErrorReport``), ``acks``
+  (``Ack``);
+- queryables: ``state/summary``, ``state/friction/<track>/<rail>``,
+  ``state/lubricant/<track>/<rail>``, ``state/snapshot`` (the exact state, ``.npz``);
+  ``command/lubricator`` (``LubricatorCommand``; needs the configured command key);
+- liveliness token ``daemon`` while the line is served.
+"""
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+import zenoh
+
+from schemas.events import LubricatorCommand
+from schemas.line import LineConfig
+from services.bus.codec import encode_field, json_bytes, topic
+from services.core.handler import (
+    Event,
+    HandlerSettings,
+    InputError,
+    InputKind,
+    Outputs,
+    TwinHandler,
+    error_report,
+    parse_event,
+)
+from services.core.summaries import line_summary, track_summary
+from services.daemon.journal import Journal
+from services.daemon.settings import DaemonSettings
+from services.log.day_log import McapDayLog, event_time_of, read_day
+from twin.controllers import controller_dispenses
+from twin.events import Passage
+from twin.line_model import LineModel
+from twin.model import TwinModel, geometry_hash
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class DaemonError(RuntimeError):
+    """The daemon cannot start as asked; the message says why."""
+
+
+@dataclass
+class _Inbound:
+    line: str
+    kind: InputKind | Literal["invalid"]
+    topic: str
+    payload: bytes
+    reply: Future[dict[str, Any]] | None = None
+    reason: str | None = None  # set for a message refused before parsing
+
+
+@dataclass
+class LineRuntime:
+    """One served line: its handler and publishers."""
+
+    name: str
+    line: LineModel
+    handler: TwinHandler
+    publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    track_summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    since_snapshot: int = 0
+    journal_pos: int = 0
+    log: McapDayLog | None = None
+
+
+def warm_up(line: LineModel) -> None:
+    """Compile the kernel and fill the contact cache before the daemon says it is ready."""
+    model = TwinModel(line)
+    for run in line.config.traffic.runs:
+        for consist in run.consists:
+            passage = Passage("warm-up", run.track, consist, "warm-up", 0, 0, run.direction)
+            model.apply_passage(passage, controller_dispenses(model, passage))
+
+
+class Daemon:
+    """Serves one or more lines on one Zenoh session."""
+
+    def __init__(
+        self,
+        settings: DaemonSettings,
+        configs: list[LineConfig],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        names = [c.id for c in configs]
+        if len(set(names)) != len(names):
+            raise DaemonError(f"line names {names} must be unique (use --as-line to rename)")
+        self.settings = settings
+        self.configs = configs
+        self.clock = clock
+        self.lines: dict[str, LineRuntime] = {}
+        self.session: zenoh.Session | None = None
+        self._queue: queue.Queue[_Inbound] = queue.Queue()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._declared: list[Any] = []
+        self.journal = Journal(settings.state_dir / "journal.sqlite3")
+        self.ready = threading.Event()
+
+    # ----- life cycle --------------------------------------------------------------------
+    def start(self) -> None:
+        """Open Zenoh, claim the lines, load state, warm up, subscribe; then ready."""
+        self.session = zenoh.open(self.settings.zenoh.zenoh_config())
+        try:
+            for config in self.configs:
+                self._claim(config.id)
+            for config in self.configs:
+                self.lines[config.id] = self._load_line(config)
+            for runtime in self.lines.values():
+                warm_up(runtime.line)
+                self._declare(runtime)
+            self._worker = threading.Thread(target=self._work, name="lubtwin-worker", daemon=True)
+            self._worker.start()
+        except BaseException:
+            self._close_session()
+            self.journal.close()
+            raise
+        self.ready.set()
+        log.info("lubtwin daemon ready: lines %s", sorted(self.lines))
+
+    def stop(self) -> None:
+        """Finish queued work, save every line's state, leave the network."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+        with self._lock:
+            for runtime in self.lines.values():
+                self._snapshot(runtime)
+                if runtime.log is not None:
+                    runtime.log.close()
+        self._close_session()
+        self.journal.close()
+        log.info("lubtwin daemon stopped; state saved in %s", self.settings.state_dir)
+
+    def _close_session(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()  # type: ignore[no-untyped-call]
+            self.session = None
+
+    def _claim(self, name: str) -> None:
+        """Refuse a line another daemon on the network already serves."""
+        assert self.session is not None
+        key = topic(name, "daemon")
+        replies = self.session.liveliness().get(key, timeout=self.settings.liveliness_timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                raise DaemonError(
+                    f"line {name!r} is already served by another daemon on this Zenoh network "
+                    f"(liveliness token {reply.ok.key_expr}); stop it, or run this config "
+                    "under another name with --as-line"
+                )
+
+    def _load_line(self, config: LineConfig) -> LineRuntime:
+        line = LineModel(config)
+        self.journal.bind_line(config.id, geometry_hash(line), config.model_dump_json())
+        handler_settings = HandlerSettings(
+            reorder_window_s=self.settings.reorder_window_s,
+            dispense_wait_s=self.settings.dispense_wait_s,
+        )
+        saved = self.journal.latest_snapshot(config.id)
+        if self.settings.from_mcap is not None:
+            if saved is not None or self.journal.last_pos(config.id) > 0:
+                raise DaemonError(
+                    f"--from-mcap: {self.settings.state_dir} already holds a state of line "
+                    f"{config.id!r}; use an empty --state-dir to start from a day file"
+                )
+            day = read_day(self.settings.from_mcap)
+            if day.snapshot is None:
+                raise DaemonError(f"--from-mcap: {self.settings.from_mcap} holds no start state")
+            handler = TwinHandler.restore(line, day.snapshot.data, handler_settings)
+            self.journal.save_snapshot(config.id, 0, handler.snapshot())
+            saved = (0, b"")
+            pos = 0
+        elif saved is None:
+            handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
+        else:
+            pos, data = saved
+            handler = TwinHandler.restore(line, data, handler_settings)
+        replayed = 0
+        for entry in self.journal.entries_after(config.id, pos):
+            try:
+                handler.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
+            except Exception:  # noqa: BLE001 - as live: the event failed then too
+                log.exception("re-applying journal entry %d failed", entry.pos)
+            pos = entry.pos
+            replayed += 1
+        log.info(
+            "line %s: state from %s, %d journal entries re-applied",
+            config.id, "snapshot" if saved else "empty", replayed,
+        )
+        runtime = LineRuntime(config.id, line, handler, journal_pos=pos)
+        if self.settings.mcap_log:
+            # recovers unfinished files of an earlier crash; new files start from this state
+            runtime.log = McapDayLog(self.settings.mcap_dir, config, handler)
+        for track in line.geometry:
+            runtime.track_summaries[track] = track_summary(handler, track)
+        return runtime
+
+    def _declare(self, runtime: LineRuntime) -> None:
+        assert self.session is not None
+        session, name = self.session, runtime.name
+        block = zenoh.CongestionControl.BLOCK
+        keys = [topic(name, "summary"), topic(name, "errors"), topic(name, "acks")]
+        for track in runtime.line.geometry:
+            for rail in ("left", "right"):
+                keys += [topic(name, "friction", track, rail), topic(name, "lubricant", track, rail)]
+        for key in keys:
+            publisher = session.declare_publisher(key, congestion_control=block, express=True)
+            runtime.publishers[key] = publisher
+            self._declared.append(publisher)
+        # One subscriber for both event kinds: its callbacks run on one thread, in the order
+        # the events arrived; two subscribers would let a burst of passages overtake the
+        # dispenses sent before them.
+        self._declared.append(
+            session.declare_subscriber(topic(name, "events", "*"), self._on_sample(runtime))
+        )
+        self._declared.append(
+            session.declare_queryable(topic(name, "state", "**"), self._on_state_query(runtime))
+        )
+        self._declared.append(
+            session.declare_queryable(topic(name, "command", "**"), self._on_command(runtime))
+        )
+        self._declared.append(session.liveliness().declare_token(topic(name, "daemon")))
+
+    # ----- inbound -----------------------------------------------------------------------
+    def _on_sample(self, runtime: LineRuntime) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            kind = key.rsplit("/", 1)[-1]
+            payload = sample.payload.to_bytes()
+            if kind not in ("passage", "dispense"):
+                reason = f"unknown event kind {kind!r} in {key}: expected events/passage or events/dispense"
+                self._queue.put(_Inbound(runtime.name, "invalid", key, payload, reason=reason))
+                return
+            self._queue.put(_Inbound(runtime.name, kind, key, payload))  # type: ignore[arg-type]
+
+        return callback
+
+    def submit(self, line: str, kind: InputKind, payload: bytes, key: str = "") -> None:
+        """Queue a message as if it had arrived on the bus (in-process drivers)."""
+        self._queue.put(_Inbound(line, kind, key or topic(line, "events", kind), payload))
+
+    def _on_command(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
+        def callback(query: zenoh.Query) -> None:
+            reply_key = topic(runtime.name, "command", "lubricator")
+            try:
+                answer = self._command(runtime, query)
+                query.reply(reply_key, json_bytes(answer))
+            except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+                query.reply_err(json_bytes({"accepted": False, "reason": str(exc)}))
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+
+        return callback
+
+    def _command(self, runtime: LineRuntime, query: zenoh.Query) -> dict[str, Any]:
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        try:
+            command = parse_event("command", payload)
+        except InputError as exc:
+            # reported and logged by the worker (it owns the log), without any key it carried
+            self._queue.put(_Inbound(
+                runtime.name, "command", str(query.key_expr), redact_key(payload), reason=str(exc)
+            ))
+            return {"accepted": False, "reason": str(exc)}
+        assert isinstance(command, LubricatorCommand)
+        return self.submit_command(runtime.name, command, str(query.key_expr))
+
+    def submit_command(
+        self, line: str, command: LubricatorCommand, key_expr: str = ""
+    ) -> dict[str, Any]:
+        """Authorise a command, store and apply it in order with the events; the answer.
+
+        ``{"accepted": True, "seq": n}`` once stored and applied, else
+        ``{"accepted": False, "reason": ...}``. Blocks until the worker has taken it.
+        """
+        runtime = self.lines.get(line)
+        if runtime is None:
+            return {"accepted": False, "reason": f"unknown line {line!r}"}
+        key = self.settings.command_key
+        if key is None or command.api_key != key.get_secret_value():
+            reason = (
+                "commands are disabled: the daemon has no command key configured"
+                if key is None else "command refused: wrong or missing api_key"
+            )
+            return {"accepted": False, "reason": reason}
+        stored = command.model_copy(update={"api_key": None}).model_dump_json().encode()
+        future: Future[dict[str, Any]] = Future()
+        self._queue.put(
+            _Inbound(line, "command", key_expr or topic(line, "command", "lubricator"), stored, future)
+        )
+        return future.result(timeout=30.0)
+
+    def read(self, line: str, reader: Callable[[TwinHandler], T]) -> T:
+        """Run ``reader`` on a line's handler under the state lock (a consistent view).
+
+        ``reader`` must not keep references to mutable state: copy what it needs.
+        """
+        runtime = self.lines[line]
+        with self._lock:
+            return reader(runtime.handler)
+
+    def _on_state_query(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
+        def callback(query: zenoh.Query) -> None:
+            try:
+                asked = zenoh.KeyExpr(str(query.key_expr))
+                with self._lock:
+                    for key, payload, attachment in self._state_replies(runtime, asked):
+                        query.reply(key, payload, attachment=attachment)
+            except Exception as exc:  # noqa: BLE001
+                log.exception("state query failed")
+                query.reply_err(str(exc).encode())
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+
+        return callback
+
+    def _state_replies(
+        self, runtime: LineRuntime, asked: zenoh.KeyExpr
+    ) -> list[tuple[str, bytes, bytes | None]]:
+        name, handler = runtime.name, runtime.handler
+        replies: list[tuple[str, bytes, bytes | None]] = []
+        snapshot_key = topic(name, "state", "snapshot")
+        if str(asked) == snapshot_key:
+            return [(snapshot_key, handler.snapshot(), json_bytes({"seq": handler.seq}))]
+        summary_key = topic(name, "state", "summary")
+        if asked.intersects(zenoh.KeyExpr(summary_key)):
+            replies.append(
+                (summary_key, json_bytes(line_summary(handler, runtime.track_summaries)), None)
+            )
+        for track in runtime.line.geometry:
+            for update in handler.current_fields(track):
+                for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
+                    key = topic(name, "state", word, track, update.rail)
+                    if asked.intersects(zenoh.KeyExpr(key)):
+                        payload, attachment = encode_field(
+                            update, name, quantity, runtime.line.dx_m
+                        )
+                        replies.append((key, payload, attachment))
+        return replies
+
+    # ----- the worker --------------------------------------------------------------------
+    def _work(self) -> None:
+        while not (self._stop.is_set() and self._queue.empty()):
+            try:
+                first = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                self._flush_logs()
+                continue
+            batch = [first]
+            while len(batch) < self.settings.batch_max:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                with self._lock:
+                    self._process(batch)
+                self._flush_logs()
+            except Exception:  # noqa: BLE001 - the twin keeps running
+                log.exception("processing a batch of %d messages failed", len(batch))
+                for item in batch:
+                    if item.reply is not None and not item.reply.done():
+                        item.reply.set_result({"accepted": False, "reason": "internal error"})
+
+    def _process(self, batch: list[_Inbound]) -> None:
+        # 1. validate: each message is refused (outputs and reason) or accepted (its event)
+        verdicts: list[tuple[_Inbound, LineRuntime, Event | None, Outputs | None, str]] = []
+        for item in batch:
+            runtime = self.lines[item.line]
+            try:
+                if item.reason is not None or item.kind == "invalid":
+                    raise InputError(item.reason or "invalid message")
+                parsed = parse_event(item.kind, item.payload)
+            except InputError as exc:
+                runtime.handler.counters.rejected += 1
+                report = error_report(item.line, item.topic, str(exc), item.payload)
+                verdicts.append((item, runtime, None, Outputs(errors=[report]), str(exc)))
+                continue
+            refused = runtime.handler.admit(parsed, topic=item.topic, payload=item.payload)
+            if refused is not None:
+                reason = refused.errors[0].reason if refused.errors else "duplicate"
+                verdicts.append((item, runtime, None, refused, reason))
+            else:
+                verdicts.append((item, runtime, parsed, None, ""))
+        # 2. store the accepted ones durably (one commit) before applying or acking any
+        accepted = [v for v in verdicts if v[2] is not None]
+        positions = iter(self.journal.append(
+            [(item.line, item.kind, item.topic, item.payload) for item, *_ in accepted]
+        ))
+        # 3. log, apply and publish in arrival order
+        changed: set[tuple[str, str]] = set()
+        for item, runtime, event, refused, reason in verdicts:
+            if event is None:
+                assert refused is not None
+                self._log_input(runtime, item, None)
+                self._publish(runtime, refused)
+                self._answer(item, {"accepted": False, "reason": reason})
+                continue
+            pos = next(positions)
+            # logged before it is applied: a new day's file starts from the state it meets
+            self._log_input(runtime, item, event_time_of(event))
+            try:
+                outputs = runtime.handler.handle(event, topic=item.topic, payload=item.payload)
+            except Exception as exc:  # noqa: BLE001 - a bug must not stop the other events
+                log.exception("applying %s failed", item.topic)
+                why = f"internal error applying this event: {exc!r}"
+                self._publish_errors(runtime, [error_report(item.line, item.topic, why, item.payload)])
+                self._answer(item, {"accepted": False, "reason": why})
+                continue
+            runtime.journal_pos = pos
+            runtime.since_snapshot += 1
+            self._publish(runtime, outputs)
+            changed.update((runtime.name, track) for track in outputs.changed_tracks)
+            self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
+        # one summary per batch and line: under a burst it describes the newest state
+        for name, track in changed:
+            runtime = self.lines[name]
+            runtime.track_summaries[track] = track_summary(runtime.handler, track)
+        for name in {name for name, _ in changed}:
+            runtime = self.lines[name]
+            summary = json_bytes(line_summary(runtime.handler, runtime.track_summaries))
+            runtime.publishers[topic(name, "summary")].put(summary)
+            if runtime.log is not None:
+                runtime.log.log_output(topic(name, "summary"), summary)
+            if runtime.since_snapshot >= self.settings.snapshot_every:
+                self._snapshot(runtime)
+
+    def _answer(self, item: _Inbound, answer: dict[str, Any]) -> None:
+        if item.reply is not None and not item.reply.done():
+            item.reply.set_result(answer)
+
+    def _publish(self, runtime: LineRuntime, outputs: Outputs) -> None:
+        name = runtime.name
+        for update in outputs.fields:
+            for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
+                payload, attachment = encode_field(update, name, quantity, runtime.line.dx_m)
+                key = topic(name, word, update.track, update.rail)
+                runtime.publishers[key].put(payload, attachment=attachment)
+                if runtime.log is not None:
+                    runtime.log.log_output(key, payload, attachment, update.event_time_ns)
+        for ack in outputs.acks:
+            body = ack.model_dump_json().encode()
+            runtime.publishers[topic(name, "acks")].put(body)
+            if runtime.log is not None:
+                runtime.log.log_output(topic(name, "acks"), body)
+        self._publish_errors(runtime, outputs.errors)
+
+    def _publish_errors(self, runtime: LineRuntime, errors: list[Any]) -> None:
+        for report in errors:
+            runtime.publishers[topic(runtime.name, "errors")].put(report.model_dump_json().encode())
+            if runtime.log is not None:
+                runtime.log.log_error(report)
+
+    def _log_input(self, runtime: LineRuntime, item: _Inbound, event_time_ns: int | None) -> None:
+        if runtime.log is not None:
+            runtime.log.log_input(item.kind, item.topic, item.payload, event_time_ns)
+
+    def _flush_logs(self) -> None:
+        for runtime in self.lines.values():
+            if runtime.log is not None:
+                runtime.log.maybe_flush()
+
+    def _snapshot(self, runtime: LineRuntime) -> None:
+        self.journal.save_snapshot(runtime.name, runtime.journal_pos, runtime.handler.snapshot())
+        runtime.since_snapshot = 0
+
+
+def redact_key(payload: bytes) -> bytes:
+    """A command payload fit to publish: its ``api_key`` removed, or withheld if unreadable."""
+    try:
+        body = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return b"(command payload withheld: not JSON, and it may carry a key)"
+    if isinstance(body, dict) and "api_key" in body:
+        body["api_key"] = None
+    return json.dumps(body).encode()
+
+
+def main(settings: DaemonSettings, configs: list[LineConfig], stop: threading.Event) -> None:
+    """Run the daemon until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
+    daemon = Daemon(settings, configs)
+    daemon.start()
+    try:
+        stop.wait()
+    finally:
+        daemon.stop()

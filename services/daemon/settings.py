@@ -1,0 +1,61 @@
+"""Runtime settings of the daemon (paths, windows, journal): separate from the physics parameters.
+
+Read from the environment with the ``LUBTWIN_`` prefix (``LUBTWIN_STATE_DIR=...``) and
+overridden by command-line options.
+"""
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from services.bus.settings import ZenohSettings
+
+
+class DaemonSettings(BaseSettings):
+    """Settings of the twin daemon."""
+
+    model_config = SettingsConfigDict(env_prefix="LUBTWIN_", extra="forbid")
+
+    state_dir: Path = Field(Path("state"), description="Where the journal and snapshots live.")
+    zenoh: ZenohSettings = ZenohSettings()
+    reorder_window_s: float = Field(
+        120.0, ge=0.0, le=86_400.0,
+        description="Event time within which late events are put in their place (s).",
+    )
+    dispense_wait_s: float = Field(
+        1800.0, ge=0.0, le=86_400.0,
+        description="Event time a dispense waits for its train's passage (s).",
+    )
+    snapshot_every: int = Field(
+        1000, ge=1, le=10_000_000, description="Accepted events between snapshots.",
+    )
+    command_key: SecretStr | None = Field(
+        None, description="Key that authorises commands; without one, commands are refused.",
+    )
+    liveliness_timeout_s: float = Field(
+        1.0, gt=0.0, le=60.0,
+        description="How long to look for another daemon owning a line at start (s).",
+    )
+    batch_max: int = Field(256, ge=1, le=100_000, description="Messages per journal commit.")
+    log_dir: Path | None = Field(
+        None, description="Where the MCAP day logs go; default <state_dir>/mcap.",
+    )
+    mcap_log: bool = Field(True, description="Log every input and output to MCAP.")
+    from_mcap: Path | None = Field(
+        None, description="Start a line with no state yet from the state a day file begins with.",
+    )
+
+    @field_validator("command_key")
+    @classmethod
+    def _key_not_blank(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and not value.get_secret_value().strip():
+            raise ValueError(
+                "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
+            )
+        return value
+
+    @property
+    def mcap_dir(self) -> Path:
+        """Directory of the MCAP day logs."""
+        return self.log_dir if self.log_dir is not None else self.state_dir / "mcap"

@@ -1,0 +1,250 @@
+"""The live page in a real headless browser, and its event stream over HTTP.
+
+The browser test drives Debian's chromium (``apt-get install chromium``; ``.ci/run`` installs
+it) with Playwright, never Playwright's own browser download: a daemon on real Zenoh on
+loopback, the API on a free port, the page opened while the twin still warms up; then a
+passage and its dispenses published from another Zenoh session must show up on the page, and
+a what-if must render baseline and scenario. The screenshot goes to the test's tmp dir and
+to ``out/web/live-page.png``.
+"""
+
+import datetime as dt
+import json
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx2
+import pytest
+import zenoh
+
+from schemas.loading import load_line
+from services.api import ApiServer, LocalSource, MemorySource, create_app
+from services.bus.codec import dispense_event, passage_event
+from services.core.handler import TwinHandler
+from services.daemon.daemon import Daemon
+from services.daemon.settings import DaemonSettings
+from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
+from twin.controllers import controller_dispenses
+from twin.events import Dispense, Passage
+from twin.line_model import LineModel
+from twin.model import TwinModel
+from twin.traffic import passages_for_day
+
+ROOT = Path(__file__).resolve().parents[3]
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+]
+DAY = dt.date(2026, 12, 14)
+
+
+def first_groups(line: LineModel, n: int) -> list[tuple[Passage, list[Dispense]]]:
+    """The first ``n`` passages of a demo day with the dispenses the lubricators give them."""
+    model = TwinModel(line)
+    groups = []
+    for passage in passages_for_day(line, DAY)[:n]:
+        dispenses = controller_dispenses(model, passage)
+        model.apply_passage(passage, dispenses)
+        groups.append((passage, dispenses))
+    return groups
+
+
+def browser_missing() -> str | None:
+    """Why the browser test cannot run here, or None."""
+    if not CHROMIUM.exists():
+        return (f"Debian's chromium is not installed ({CHROMIUM} missing): run "
+                "`apt-get install -y chromium chromium-driver` (.ci/run does)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "the playwright package is missing: pip install -e '.[dev]'"
+    return None
+
+
+# ----- the event stream over HTTP, on handlers in memory (polled: no bus) -----------------------
+
+
+def sse_events(lines: Iterator[str]) -> Iterator[tuple[str, Any]]:
+    """(event, data) of a text/event-stream, parsing ``data`` as JSON."""
+    name, data = "message", list[str]()
+    for line in lines:
+        if line == "":
+            if data:
+                yield name, json.loads("\n".join(data))
+            name, data = "message", []
+        elif line.startswith("event:"):
+            name = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
+
+
+def test_the_stream_starts_with_the_state_then_sends_changes(demo_line: LineModel) -> None:
+    handler = TwinHandler(TwinModel(demo_line))
+    source = MemorySource({"demo": handler})
+    server = ApiServer(create_app(source), "127.0.0.1", 0).start()
+    groups = first_groups(demo_line, 5)
+    try:
+        with httpx2.Client(base_url=server.url, timeout=10.0) as http:
+            assert http.get("/").headers["location"] == "/ui/"
+            page = http.get("/", follow_redirects=True)
+            assert page.status_code == 200 and '<script src="app.js">' in page.text
+            assert http.get("/ui/app.js").headers["content-type"].startswith("text/javascript")
+            missing = http.get("/v1/lines/nope/live")
+            assert missing.status_code == 404 and "unknown line" in missing.json()["error"]["message"]
+            assert http.get("/v1/lines/demo/live", params={"interval_ms": 1}).status_code == 422
+            with http.stream("GET", "/v1/lines/demo/live", params={"interval_ms": 50}) as stream:
+                assert stream.headers["content-type"].startswith("text/event-stream")
+                events = sse_events(stream.iter_lines())
+                assert next(events) == ("status", {"state": "live", "reason": None})
+                first = [next(events) for _ in range(9)]  # 2 tracks x 2 rails x 2 quantities, summary
+                fields = {(d["track"], d["rail"], d["quantity"]): d for k, d in first if k == "field"}
+                assert len(fields) == 8 and {d["seq"] for d in fields.values()} == {0}
+                assert fields["T1", "left", "mu"]["count"] == 5600
+                assert [d["seq"] for k, d in first if k == "summary"] == [0]
+                with source.lock:  # the twin moves on: the poll sends the new state
+                    for passage, dispenses in groups:
+                        for dispense in dispenses:
+                            handler.handle(dispense_event(dispense))
+                        handler.handle(passage_event(passage))
+                later = [next(events) for _ in range(9)]
+                assert {d["seq"] for _, d in later} == {handler.seq}
+        stopping = time.monotonic()
+        with httpx2.Client(base_url=server.url, timeout=10.0) as http, \
+                http.stream("GET", "/v1/lines/demo/live") as stream:
+            ended = threading.Event()
+
+            def drain() -> None:
+                for _ in stream.iter_lines():
+                    pass
+                ended.set()
+
+            reader = threading.Thread(target=drain, daemon=True)
+            reader.start()
+            time.sleep(0.3)
+            server.stop()  # an open stream must not hold the shutdown up
+            assert ended.wait(5.0)
+        assert time.monotonic() - stopping < 4.0
+    finally:
+        server.stop()
+
+
+# ----- the page in a browser ---------------------------------------------------------------------
+
+
+@pytest.fixture
+def twin(tmp_path: Path) -> Iterator[tuple[Daemon, ApiServer, int]]:
+    port = free_port()
+    settings = DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(port))
+    daemon = Daemon(settings, [load_line("demo")])
+    server = ApiServer(create_app(LocalSource(daemon), open_source=False), "127.0.0.1", free_port())
+    server.start()  # up before the daemon, as `lubtwin daemon` does: the page waits for the twin
+    try:
+        yield daemon, server, port
+    finally:
+        server.stop()
+        if daemon.session is not None:
+            daemon.stop()
+        else:
+            daemon.journal.close()
+
+
+def test_the_page_draws_the_field_follows_passages_and_runs_a_whatif(
+    twin: tuple[Daemon, ApiServer, int], tmp_path: Path, demo_line: LineModel
+) -> None:
+    missing = browser_missing()
+    if missing is not None:
+        pytest.skip(f"browser test not run: {missing}")
+    from playwright.sync_api import sync_playwright
+
+    daemon, server, port = twin
+    started = threading.Thread(target=daemon.start, name="daemon-start")
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True,
+            args=CHROMIUM_FLAGS, viewport={"width": 1440, "height": 1000},
+        )
+        try:
+            page = browser.new_page()
+            problems: list[str] = []
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            expected = "status of 503"  # the page asks for the line while the twin warms up
+            page.goto(server.url)  # "/" redirects to the page
+            page.wait_for_selector("#conn.waiting")  # the twin is still loading
+            started.start()
+            # the field is drawn: both tracks at the state the daemon starts with (#0)
+            page.wait_for_function(
+                "document.querySelector('#conn').textContent === 'live' &&"
+                " [...document.querySelectorAll('canvas[data-track]')].every(c => c.dataset.seq === '0')",
+                timeout=30_000,
+            )
+            started.join()
+            assert page.inner_text("#seq") == "#0"
+            before = page.evaluate("window.lubtwin.stats('T1')")
+            assert before["muMin"] == {"left": pytest.approx(0.45), "right": pytest.approx(0.45)}
+            assert before["lubMaxMg"] == {"left": 0.0, "right": 0.0}
+            assert page.locator("#curves tbody tr").count() == 44  # 22 curves on each track
+
+            # passages with their dispenses from another session: the first 40 of a day
+            groups = first_groups(demo_line, 40)
+            assert groups[4][0].track == "T1" and groups[4][1], "the fifth passage is lubricated"
+            with zenoh.open(client_config(port)) as session:
+                acks = Collector()
+                session.declare_subscriber("lubtwin/demo/acks", acks)
+                time.sleep(0.3)
+                block = zenoh.CongestionControl.BLOCK
+                for passage, dispenses in groups:
+                    for dispense in dispenses:
+                        session.put("lubtwin/demo/events/dispense",
+                                    dispense_event(dispense).model_dump_json(), congestion_control=block)
+                    session.put("lubtwin/demo/events/passage",
+                                passage_event(passage).model_dump_json(), congestion_control=block)
+                count = sum(1 + len(d) for _, d in groups)
+                wait_for(lambda: acks.count() >= count, what="the events' acks")
+            seq = daemon.lines["demo"].handler.seq
+            page.wait_for_function(
+                f"document.querySelector('#seq').textContent === '#{seq}' &&"
+                f" document.querySelector('canvas[data-track=T1]').dataset.seq === '{seq}' &&"
+                " document.querySelector('#passages').textContent === '40'",
+                timeout=10_000,
+            )
+            after = page.evaluate("window.lubtwin.stats('T1')")
+            assert after["seq"] == seq
+            assert min(after["muMin"].values()) < 0.3  # grease laid: mu fell below dry
+            assert max(after["lubMaxMg"].values()) > 0.0
+            greased = page.locator("#curves tbody tr[data-curve='T1/C4'] td").nth(5).inner_text()
+            assert not greased.startswith("0 /"), greased  # curve 4 has a lubricated length now
+
+            # a what-if: the form starts with one lubricator switched off
+            page.fill("#wi-count", "12")
+            page.click("#wi-run")
+            page.wait_for_selector("#wi-totals tr.scenario", timeout=20_000)
+            totals = page.locator("#wi-totals tbody tr")
+            assert [totals.nth(i).get_attribute("class") for i in range(3)] == [
+                "baseline", "scenario", "delta"]
+            assert page.locator("#wi-curves tbody tr.baseline").count() >= 1
+            assert page.locator("#wi-curves tbody tr.scenario").count() >= 1
+            assert page.locator("#wi-lubricators tr.scenario td").nth(2).inner_text() == "off"
+            assert page.locator("canvas[data-whatif-track]").count() >= 1
+            answer = page.evaluate("window.lubtwin.state.whatif")
+            assert answer["horizon"]["passages"] == 12 and answer["rerun_tracks"] == ["T1"]
+            grease = [float(totals.nth(i).locator("td").nth(1).inner_text().replace(",", ""))
+                      for i in range(2)]
+            assert grease[1] < grease[0]  # the scenario dispenses less: one lubricator is off
+
+            page.wait_for_timeout(300)  # let the last frame paint
+            shot = tmp_path / "live-page.png"
+            page.screenshot(path=str(shot), full_page=True)
+            assert shot.stat().st_size > 20_000
+            (ROOT / "out" / "web").mkdir(parents=True, exist_ok=True)
+            shutil.copy(shot, ROOT / "out" / "web" / "live-page.png")
+            assert [p for p in problems if expected not in p] == []
+        finally:
+            browser.close()
+            if started.is_alive():
+                started.join()

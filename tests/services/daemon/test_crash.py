@@ -1,0 +1,197 @@
+"""Crash tests: SIGKILL the daemon process at random points while events flow.
+
+The test's own Zenoh session listens; each daemon process connects to it (so a restarted
+daemon finds the test at once). The sender streams events in order and, after every
+restart, re-sends from the first event without an ack (at-least-once delivery; the daemon
+ignores the duplicates). After every kill, every acknowledged event must be in the journal;
+at the end the state must be bit-identical to an uninterrupted run of the same events.
+"""
+
+import datetime as dt
+import json
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from schemas.loading import load_line
+from services.bus.codec import dispense_event, passage_event
+from services.bus.settings import ZenohSettings
+from services.core.handler import TwinHandler
+from services.log.day_log import day_files, is_unfinished, read_day
+from tests.services.zenoh_util import free_port, wait_for
+from twin.controllers import controller_dispenses
+from twin.line_model import LineModel
+from twin.model import TwinModel
+from twin.traffic import passages_for_day
+
+ROOT = Path(__file__).resolve().parents[3]
+KILLS = 20
+
+BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
+
+
+@cache
+def events() -> list[tuple[str, str, bytes]]:
+    """(kind, event id, payload) of a demo day's first 250 passages and their dispenses."""
+    line = LineModel(load_line("demo"))
+    model = TwinModel(line)
+    out = []
+    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:250]:
+        dispenses = controller_dispenses(model, passage)
+        model.apply_passage(passage, dispenses)
+        for d in dispenses:
+            out.append(("dispense", d.event_id, dispense_event(d).model_dump_json().encode()))
+        out.append(("passage", passage.event_id, passage_event(passage).model_dump_json().encode()))
+    return out
+
+
+class Sender:
+    """Streams events in order from the first one without an ack, until told to stop."""
+
+    def __init__(self, session: zenoh.Session, rate_per_s: float) -> None:
+        self.session = session
+        self.rate = rate_per_s
+        self.acked: set[str] = set()
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        session.declare_subscriber("lubtwin/demo/acks", self._on_ack)
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        ack = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.acked.add(ack["event_id"])
+
+    def first_unacked(self) -> int:
+        with self.lock:
+            for index, (_, event_id, _) in enumerate(events()):
+                if event_id not in self.acked:
+                    return index
+        return len(events())
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _run(self) -> None:
+        start = self.first_unacked()
+        for kind, _, payload in events()[start:]:
+            if self._stop.is_set():
+                return
+            self.session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
+            time.sleep(1.0 / self.rate)
+
+
+def start_daemon(port: int, state_dir: Path) -> subprocess.Popen[str]:
+    """Start a daemon; retry while the network still holds the killed one's liveliness token
+    (Zenoh drops it when it notices the dead link, normally at once)."""
+    for _ in range(20):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli.main", "daemon", "--config", "demo",
+             "--state-dir", str(state_dir), "--connect", f"tcp/127.0.0.1:{port}",
+             "--no-multicast", "--no-http"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
+        )
+        assert proc.stdout is not None and proc.stderr is not None
+        line = proc.stdout.readline()
+        if "ready" in line:
+            proc.stderr.close()  # not read any further; a full pipe must not block the daemon
+            return proc
+        _, err = proc.communicate(timeout=30)
+        proc.stdout.close()
+        assert "already served" in err, f"daemon did not start (exit {proc.returncode}): {err}"
+        time.sleep(0.3)
+    raise AssertionError("the killed daemon's liveliness token never went away")
+
+
+def end(proc: subprocess.Popen[str], sig: int) -> None:
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    assert proc.stdout is not None
+    proc.stdout.close()
+
+
+def journaled_ids(state_dir: Path) -> list[str]:
+    db = sqlite3.connect(f"file:{state_dir / 'journal.sqlite3'}?mode=ro", uri=True)
+    try:
+        rows = db.execute("SELECT payload FROM events WHERE kind != 'command' ORDER BY pos")
+        return [json.loads(bytes(r[0]))["event_id"] for r in rows]
+    finally:
+        db.close()
+
+
+def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_path: Path) -> None:
+    rng = random.Random(20261213)
+    port = free_port()
+    config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+    state_dir = tmp_path / "state"
+    with zenoh.open(config.zenoh_config()) as session:
+        sender = Sender(session, rate_per_s=150.0)
+        kills = 0
+        unfinished = 0  # killed daemons leave MCAP files without a footer
+        while kills < KILLS and sender.first_unacked() < len(events()):
+            proc = start_daemon(port, state_dir)
+            sender.start()
+            time.sleep(rng.uniform(0.05, 0.5))
+            end(proc, signal.SIGKILL)
+            sender.stop()
+            kills += 1
+            with sender.lock:
+                acked = set(sender.acked)
+            stored = journaled_ids(state_dir)
+            assert acked <= set(stored), "an ack was sent for an event not in the journal"
+            assert len(stored) == len(set(stored)), "an event was stored twice"
+            unfinished += sum(is_unfinished(p) for p in day_files(state_dir / "mcap", "demo"))
+        assert kills == KILLS, "the events ran out before every kill point was reached"
+        proc = start_daemon(port, state_dir)
+        try:
+            sender.start()
+            wait_for(
+                lambda: sender.first_unacked() == len(events()), timeout=60.0, what="every event acknowledged"
+            )
+            sender.stop()
+            replies = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=10.0) if r.ok]
+            assert len(replies) == 1
+            snapshot = replies[0].payload.to_bytes()
+        finally:
+            end(proc, signal.SIGTERM)
+    line = LineModel(load_line("demo"))
+    crashed = TwinHandler.restore(line, snapshot)
+    reference = TwinHandler(TwinModel(line))
+    for kind, _, payload in events():
+        assert reference.handle_raw(kind, payload).accepted  # type: ignore[arg-type]
+    for key in line.rails:
+        assert np.array_equal(crashed.model.rail_mg(*key), reference.model.rail_mg(*key)), key
+    assert crashed.model.snapshot().to_bytes() == reference.model.snapshot().to_bytes()
+    assert crashed.counters.passages_applied == 250
+    assert crashed.seq == reference.seq  # every event applied exactly once
+    assert journaled_ids(state_dir) == [event_id for _, event_id, _ in events()]
+    # every day file a killed daemon left unfinished was recovered by the next start
+    assert unfinished > 0
+    files = day_files(state_dir / "mcap", "demo")
+    assert files and not any(is_unfinished(p) for p in files)
+    logged = set()
+    for path in files:
+        log = read_day(path)
+        assert log.config().id == "demo" and log.snapshot is not None
+        logged |= {json.loads(r.payload).get("event_id") for r in log.inputs()}
+    # inputs not flushed before a kill are lost from the log (the journal has them), so the
+    # log holds at most every event
+    assert logged <= {event_id for _, event_id, _ in events()} | {None}

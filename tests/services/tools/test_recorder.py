@@ -1,0 +1,156 @@
+"""The recorder on real Zenoh sessions (loopback, no multicast) beside an in-process daemon."""
+
+import datetime as dt
+import json
+import threading
+import time
+from functools import cache
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from schemas.loading import load_line
+from services.cli.main import main
+from services.daemon.daemon import Daemon
+from services.daemon.settings import DaemonSettings
+from services.log.day_log import DayLog, day_files, read_day
+from services.tools.bus_replay import replay_to_bus
+from services.tools.recorder import Recorder, RecorderError
+from services.tools.replay import open_day, replay_offline
+from services.tools.traffic_day import TrafficDay, generate_day, write_traffic_day
+from tests.services.zenoh_util import client_config, free_port, listen_settings, wait_for
+from twin.line_model import LineModel
+
+DAY = dt.date(2026, 12, 14)
+
+
+@cache
+def line() -> LineModel:
+    return LineModel(load_line("demo"))
+
+
+@cache
+def first_day() -> TrafficDay:
+    return generate_day(line(), DAY, seed=21, hours=(dt.time(4, 30), dt.time(5, 30)))
+
+
+def state_of(day: DayLog) -> bytes:
+    """The model state (rails, counters, settings) a file replays to, line id aside."""
+    run = replay_offline(day)
+    return run.handler.model.snapshot().to_bytes()
+
+
+def test_records_service_days_each_starting_from_the_twins_state(tmp_path: Path) -> None:
+    port = free_port()
+    daemon = Daemon(DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(port),
+                                   mcap_log=False), [load_line("demo")])
+    daemon.start()
+    try:
+        with zenoh.open(client_config(port)) as rec_session, zenoh.open(client_config(port)) as sender:
+            recorder = Recorder(rec_session, load_line("demo"), tmp_path / "rec",
+                                snapshot_refresh_s=0.0).start()
+            # the next day's morning, continuing from the state after the first
+            day1_path = write_traffic_day(first_day(), tmp_path / "day1.mcap")
+            end_of_day1 = replay_offline(open_day(day1_path)).handler
+            second = generate_day(line(), DAY + dt.timedelta(days=1), seed=22, state=end_of_day1,
+                                  hours=(dt.time(4, 30), dt.time(5, 0)))
+            day2_path = write_traffic_day(second, tmp_path / "day2.mcap")
+            for path in (day1_path, day2_path):
+                report = replay_to_bus(open_day(path), sender, speed=None)
+                assert report.acks == report.events_sent > 0
+            n_events = len(first_day().inputs) + len(second.inputs)
+            wait_for(lambda: sum(recorder.stats.inputs.values()) >= n_events, what="all recorded")
+            wait_for(recorder.idle.is_set, what="the recorder to write everything")
+            stats = recorder.stop()
+        live = daemon.read("demo", lambda h: h.model.snapshot().to_bytes())
+    finally:
+        daemon.stop()
+    files = day_files(tmp_path / "rec", "demo")
+    assert [f.name for f in files] == ["demo-2026-12-14.mcap", "demo-2026-12-15.mcap"]
+    assert stats.files == files and stats.inputs["passage"] > 0 and stats.snapshots == 2
+    one, two = read_day(files[0]), read_day(files[1])
+    assert one.config() == line().config and two.config() == line().config
+    assert one.snapshot is not None and one.snapshot.seq == 0  # the daemon was empty
+    # asked for in the pause between the days: (normally exactly) the state after day one
+    assert two.snapshot is not None and two.snapshot.seq >= len(first_day().inputs)
+    # recorded payloads are the sent ones, in order
+    assert [r.payload for r in one.inputs()] == [r.payload for r in first_day().inputs]
+    assert [r.payload for r in two.inputs()] == [r.payload for r in second.inputs]
+    # day one replays to the state the second file starts from, day two to the daemon's state
+    assert state_of(one) == replay_offline(open_day(day1_path)).handler.model.snapshot().to_bytes()
+    assert state_of(two) == live
+
+
+def test_without_a_twin_files_have_no_snapshot_and_rotate_by_size(tmp_path: Path) -> None:
+    port = free_port()
+    listen = client_config(port)
+    listen.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    listen.insert_json5("connect/endpoints", "[]")
+    with zenoh.open(listen) as rec_session, zenoh.open(client_config(port)) as sender:
+        recorder = Recorder(rec_session, load_line("demo"), tmp_path, line="demo-rec",
+                            max_bytes=16 * 1024, snapshot_timeout_s=0.2,
+                            flush_interval_s=0.0).start()
+        day = open_day(write_traffic_day(first_day(), tmp_path / "day.mcap"))
+        time.sleep(0.3)  # the recorder's subscription reaches the sender
+        report = replay_to_bus(day, sender, as_line="demo-rec", speed=None, wait_for_acks=False)
+        sender.put("lubtwin/demo-rec/events/passage", b"{broken",
+                   congestion_control=zenoh.CongestionControl.BLOCK)
+        n = report.events_sent + 1
+        wait_for(lambda: sum(recorder.stats.inputs.values()) >= n, what="all recorded")
+        stats = recorder.stop()
+    files = day_files(tmp_path, "demo-rec")
+    assert len(files) >= 2 and files[1].name == "demo-rec-2026-12-14.2.mcap"
+    assert stats.snapshots == 0
+    logs = [read_day(f) for f in files]
+    assert all(log.snapshot is None for log in logs)
+    assert all(log.config().id == "demo-rec" for log in logs)
+    recorded = [r for log in logs for r in log.inputs()]
+    assert [r.payload for r in recorded] == [r.payload for r in day.inputs()] + [b"{broken"]
+    # the parts replay, one after the other from an empty twin, to the day's state
+    handler = replay_offline(logs[0]).handler
+    for log in logs[1:]:
+        for r in log.inputs():
+            handler.handle_raw(r.kind, r.payload, r.topic)  # type: ignore[arg-type]
+    assert handler.counters.rejected == 1
+    expected = replay_offline(day, line_name="demo-rec").handler
+    assert handler.model.snapshot().to_bytes() == expected.model.snapshot().to_bytes()
+
+
+def test_keys_must_belong_to_the_line(tmp_path: Path) -> None:
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(config) as session:
+        with pytest.raises(RecorderError, match="not below lubtwin/demo/"):
+            Recorder(session, load_line("demo"), tmp_path, keys=["lubtwin/other/**"])
+        with pytest.raises(RecorderError, match="too small"):
+            Recorder(session, load_line("demo"), tmp_path, max_bytes=10)
+
+
+def test_cli_record_runs_for_a_duration_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    port = free_port()
+    records = first_day().inputs[:6]
+
+    def send() -> None:
+        time.sleep(0.8)  # the recorder is up and listening
+        with zenoh.open(client_config(port)) as session:
+            time.sleep(0.3)
+            for r in records:
+                session.put(r.topic, r.payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    sender = threading.Thread(target=send)
+    sender.start()
+    code = main(["record", "--out", str(tmp_path), "--duration", "2", "--snapshot-timeout", "0.1",
+                 "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"])
+    sender.join()
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "recording lubtwin/demo/events/*" in out and "0 starting from the twin's state" in out
+    files = day_files(tmp_path, "demo")
+    assert len(files) == 1 and str(files[0]) in out
+    assert [r.payload for r in read_day(files[0]).inputs()] == [r.payload for r in records]
+    assert main(["record", "--out", str(tmp_path), "--keys", "lubtwin/x/**", "--duration", "0",
+                 "--no-multicast", "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
+    assert "not below lubtwin/demo/" in capsys.readouterr().err
