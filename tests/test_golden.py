@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from schemas.loading import CONFIG_DIR, load_line
@@ -36,11 +37,26 @@ _ELAPSED = re.compile(rb'"elapsed_(?:s|ms)": [0-9.e+-]+')
 
 
 def _normalised(data: bytes) -> bytes:
-    return _ELAPSED.sub(b'"elapsed": 0', data)
+    """The bytes with wall-clock figures zeroed and the checkout's own path named ``<repo>``."""
+    return _ELAPSED.sub(b'"elapsed": 0', data).replace(str(ROOT).encode(), b"<repo>")
 
 
 def _digest(path: Path) -> str:
-    return hashlib.sha256(_normalised(path.read_bytes())).hexdigest()
+    """SHA-256 of a file's bytes; of an ``.npz``, of every array's name, dtype, shape and bytes
+    (its zip headers carry a CRC of members that name the checkout's path)."""
+    if path.suffix != ".npz":
+        return hashlib.sha256(_normalised(path.read_bytes())).hexdigest()
+    digest = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as npz:
+        for name in sorted(npz.files):
+            array = npz[name]
+            if array.dtype.kind == "U":  # text (config paths): its width follows the path
+                digest.update(f"{name}|U|{array.shape}|".encode())
+                digest.update(_normalised(json.dumps(array.tolist()).encode()))
+                continue
+            digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+            digest.update(_normalised(np.ascontiguousarray(array).tobytes()))
+    return digest.hexdigest()
 
 
 def _whatif_answer(out: Path) -> Path:
