@@ -32,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.loading import load_line  # noqa: E402
 from services.api import ApiServer, LocalSource, create_app  # noqa: E402
-from services.bus.codec import passage_event  # noqa: E402
 from services.bus.ports import free_loopback_port  # noqa: E402
 from services.bus.settings import ZenohSettings  # noqa: E402
+from services.core.inputs import passage_event  # noqa: E402
 from services.daemon.daemon import Daemon  # noqa: E402
 from services.daemon.settings import DaemonSettings  # noqa: E402
 from twin.events import Passage  # noqa: E402

@@ -31,9 +31,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.events import FieldMeta  # noqa: E402
-from services.bus.codec import passage_event  # noqa: E402
 from services.bus.ports import free_loopback_port  # noqa: E402
 from services.bus.settings import ZenohSettings  # noqa: E402
+from services.core.inputs import passage_event  # noqa: E402
 from twin.events import Passage  # noqa: E402
 
 NS = 1_000_000_000

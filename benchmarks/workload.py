@@ -3,7 +3,7 @@
 import datetime as dt
 
 from schemas.loading import load_line
-from services.bus.codec import dispense_event
+from services.core.inputs import dispense_event
 from twin.controllers import apply_with_controllers
 from twin.events import Passage
 from twin.line_model import LineModel

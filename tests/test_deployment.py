@@ -24,9 +24,9 @@ import zenoh
 from schemas.events import LubricatorCommand
 from schemas.loading import load_line
 from services.api import ZenohSource
-from services.bus.codec import dispense_event, passage_event
 from services.bus.settings import ZenohSettings
 from services.cli.main import build_parser
+from services.core.inputs import dispense_event, passage_event
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from twin.controllers import controller_dispenses

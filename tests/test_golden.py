@@ -48,12 +48,12 @@ def _whatif_answer(out: Path) -> Path:
     from fastapi.testclient import TestClient
 
     from services.api import MemorySource, create_app
-    from services.core.handler import TwinHandler
+    from services.core.state_codec import restore_handler
     from twin.line_model import LineModel
 
     line = LineModel(load_line("demo"))
     snapshot = (out / "replay" / "snapshot.npz").read_bytes()
-    source = MemorySource({"demo": TwinHandler.restore(line, snapshot)})
+    source = MemorySource({"demo": restore_handler(line, snapshot)})
     with TestClient(create_app(source)) as client:
         response = client.post("/v1/lines/demo/whatif", json=WHATIF_REQUEST)
     assert response.status_code == 200, response.text

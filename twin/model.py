@@ -243,6 +243,15 @@ class TwinModel:
         self.track_passages[state.track] = state.passages
 
     # ----- applying events ---------------------------------------------------------------
+    def prime_train_counts(self) -> None:
+        """Set every lubricator's train count so that the next train is one it fires for.
+
+        A counting controller fires every N-th train; primed, it fires for the first one
+        (seed 000's scenarios lubricate passage 1).
+        """
+        for lub_id, lub in self.settings.items():
+            self.trains_seen[lub_id] = lub.controller.every_n_trains - 1
+
     def passage_contact(self, passage: Passage) -> PassageContact:
         """Contact conditions of a passage (validated), with its measured speed applied."""
         if passage.track not in self.line.geometry:

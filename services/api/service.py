@@ -72,6 +72,7 @@ from services.api.settings import ApiSettings
 from services.bus.codec import decode_field, topic
 from services.bus.settings import ZenohSettings
 from services.core.handler import HandlerSettings, TwinHandler
+from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
 from services.daemon.daemon import Daemon, warm_up
 from services.daemon.settings import DaemonSettings
@@ -86,7 +87,6 @@ from services.tools.whatif import (
     dose_g,
 )
 from twin.line_model import LineModel
-from twin.model import TwinError
 
 log = logging.getLogger(__name__)
 
@@ -516,8 +516,8 @@ class ZenohSource(TwinSource):
         if found is not None and found[0] == seq and seq >= 0:
             return found[1], data
         try:
-            handler = TwinHandler.restore(self._lines[line], data, self.handler_settings)
-        except TwinError as exc:
+            handler = restore_handler(self._lines[line], data, self.handler_settings)
+        except StateError as exc:
             raise Unavailable(
                 f"the daemon's state of line {line} does not fit this API's config of it: {exc}"
             ) from None

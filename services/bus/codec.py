@@ -1,4 +1,4 @@
-"""Encoding of bus messages: field samples, events from model objects, JSON helpers."""
+"""Encoding of bus messages: field samples and JSON helpers."""
 
 import json
 from typing import Any
@@ -6,9 +6,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from schemas.events import DispenseEvent, FieldMeta, PassageEvent
-from services.core.handler import FieldUpdate
-from twin.events import Dispense, Passage
+from schemas.events import FieldMeta
+from services.core.outputs import FieldUpdate
 
 
 def topic(line: str, *parts: str) -> str:
@@ -42,34 +41,6 @@ def decode_field(payload: bytes, attachment: bytes) -> tuple[FieldMeta, npt.NDAr
     if values.shape[0] != meta.count:
         raise ValueError(f"field payload holds {values.shape[0]} values, metadata says {meta.count}")
     return meta, values
-
-
-def passage_event(passage: Passage) -> PassageEvent:
-    """The bus event of a model passage."""
-    return PassageEvent(
-        event_id=passage.event_id,
-        exit_time_ns=passage.exit_time_ns,
-        entry_time_ns=passage.entry_time_ns,
-        track=passage.track,
-        direction=passage.direction,
-        train_id=passage.train_id,
-        consist=passage.consist,
-        mean_speed_m_s=passage.mean_speed_m_s,
-    )
-
-
-def dispense_event(dispense: Dispense) -> DispenseEvent:
-    """The bus event of a model dispense."""
-    return DispenseEvent(
-        event_id=dispense.event_id,
-        time_ns=dispense.time_ns,
-        lubricator=dispense.lubricator,
-        mass_g=dispense.mass_g,
-        target=dispense.target,
-        rails=dispense.rails or None,  # type: ignore[arg-type]
-        train_id=dispense.train_id,
-        reservoir_kg=dispense.reservoir_kg,
-    )
 
 
 def json_bytes(data: Any) -> bytes:

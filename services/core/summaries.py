@@ -1,5 +1,6 @@
 """Read-only views of a handler's state: the published summary (SPEC §3, §5)."""
 
+from dataclasses import asdict
 from typing import Any
 
 from services.core.handler import TwinHandler
@@ -23,7 +24,6 @@ def track_summary(handler: TwinHandler, track: str) -> dict[str, Any]:
 
 def line_summary(handler: TwinHandler, tracks: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """The summary message of a line: per-track figures, lubricator health and counters."""
-    counters = handler.counters
     return {
         "line": handler.line_id,
         "seq": handler.seq,
@@ -31,14 +31,5 @@ def line_summary(handler: TwinHandler, tracks: dict[str, dict[str, Any]]) -> dic
         "last_event_id": handler.last_event_id,
         "tracks": tracks,
         "lubricators": handler.lubricator_health(),
-        "counters": {
-            "accepted": counters.accepted,
-            "rejected": counters.rejected,
-            "duplicates": counters.duplicates,
-            "passages_applied": counters.passages_applied,
-            "reapplied": counters.reapplied,
-            "late_dispenses": counters.late_dispenses,
-            "orphan_dispenses": counters.orphan_dispenses,
-            "late_passages": counters.late_passages,
-        },
+        "counters": asdict(handler.counters),
     }

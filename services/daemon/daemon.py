@@ -32,16 +32,10 @@ import zenoh
 from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
 from services.bus.codec import encode_field, json_bytes, topic
-from services.core.handler import (
-    Event,
-    HandlerSettings,
-    InputError,
-    InputKind,
-    Outputs,
-    TwinHandler,
-    error_report,
-    parse_event,
-)
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.inputs import Event, InputError, InputKind, error_report, parse_event
+from services.core.outputs import Outputs
+from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
 from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
@@ -194,7 +188,12 @@ class Daemon:
             day = read_day(self.settings.from_mcap)
             if day.snapshot is None:
                 raise DaemonError(f"--from-mcap: {self.settings.from_mcap} holds no start state")
-            handler = TwinHandler.restore(line, day.snapshot.data, handler_settings)
+            try:
+                handler = restore_handler(line, day.snapshot.data, handler_settings)
+            except StateError as exc:
+                raise DaemonError(
+                    f"--from-mcap: the state {self.settings.from_mcap} starts from: {exc}"
+                ) from None
             self.journal.save_snapshot(config.id, 0, handler.snapshot())
             saved = (0, b"")
             pos = 0
@@ -202,7 +201,12 @@ class Daemon:
             handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
         else:
             pos, data = saved
-            handler = TwinHandler.restore(line, data, handler_settings)
+            try:
+                handler = restore_handler(line, data, handler_settings)
+            except StateError as exc:
+                raise DaemonError(
+                    f"the state of line {config.id!r} saved in {self.settings.state_dir}: {exc}"
+                ) from None
         replayed = 0
         for entry in self.journal.entries_after(config.id, pos):
             try:
@@ -400,9 +404,8 @@ class Daemon:
                     raise InputError(item.reason or "invalid message")
                 parsed = parse_event(item.kind, item.payload)
             except InputError as exc:
-                runtime.handler.counters.rejected += 1
-                report = error_report(item.line, item.topic, str(exc), item.payload)
-                verdicts.append((item, runtime, None, Outputs(errors=[report]), str(exc)))
+                refusal = runtime.handler.reject(item.topic, str(exc), item.payload)
+                verdicts.append((item, runtime, None, refusal, str(exc)))
                 continue
             refused = runtime.handler.admit(parsed, topic=item.topic, payload=item.payload)
             if refused is not None:

@@ -69,7 +69,7 @@ Reading
 ::
 
     day = read_day(path)  # finished files only
-    handler = TwinHandler.restore(LineModel(day.config()), day.snapshot.data)
+    handler = restore_handler(LineModel(day.config()), day.snapshot.data)
     for record in day.inputs():  # kind passage, dispense, command, or an unknown kind
         handler.handle_raw(record.kind, record.payload, record.topic)
     for sample in day.fields():  # FieldMeta + float32 values, bit for bit
@@ -662,7 +662,7 @@ def _fsync_dir(directory: Path) -> None:
 # ----- readers -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class StartSnapshot:
-    """The state a file starts from: feed ``data`` to ``TwinHandler.restore``."""
+    """The state a file starts from: feed ``data`` to ``restore_handler``."""
 
     seq: int
     watermark_ns: int

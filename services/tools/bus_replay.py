@@ -18,6 +18,7 @@ from pydantic import ValidationError
 from schemas.events import Ack
 from services.bus.codec import json_bytes, topic
 from services.core.handler import TwinHandler
+from services.core.state_codec import StateError, restore_handler
 from services.log.day_log import DayLog, InputRecord
 from services.tools.replay import (
     EVENT_KINDS,
@@ -30,7 +31,6 @@ from services.tools.replay import (
     start_handler,
 )
 from twin.line_model import LineModel
-from twin.model import TwinError
 
 
 @dataclass
@@ -155,11 +155,10 @@ def query_twin(
         if reply.ok is None:
             continue
         try:
-            return TwinHandler.restore(line, reply.ok.payload.to_bytes())
-        except TwinError as exc:
+            return restore_handler(line, reply.ok.payload.to_bytes())
+        except StateError as exc:
             raise ReplayError(
-                f"the twin serving lubtwin/{line.id} holds a state of another geometry than "
-                f"this file's line: {exc}"
+                f"the twin serving lubtwin/{line.id} holds a state this file's line cannot take: {exc}"
             ) from None
     return None
 

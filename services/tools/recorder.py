@@ -42,10 +42,11 @@ import zenoh
 
 from schemas.line import LineConfig
 from services.bus.codec import topic
-from services.core.handler import InputError, TwinHandler, parse_event
+from services.core.handler import TwinHandler
+from services.core.inputs import InputError, parse_event
+from services.core.state_codec import StateError, restore_handler
 from services.log.day_log import McapDayLog, event_time_of
 from twin.line_model import LineModel
-from twin.model import TwinError
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +113,8 @@ class TwinStateSource:
                     continue
                 data = reply.ok.payload.to_bytes()
                 try:
-                    handler = TwinHandler.restore(self.line, data)
-                except (TwinError, ValueError, KeyError) as exc:
+                    handler = restore_handler(self.line, data)
+                except StateError as exc:
                     log.warning("the twin's state on %s does not fit the config: %s", key, exc)
                     return False
             if handler is not None:

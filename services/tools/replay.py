@@ -57,13 +57,13 @@ from schemas.events import DispenseEvent, LubricatorCommand, PassageEvent
 from schemas.line import LineConfig
 from schemas.loading import ConfigError, _describe
 from schemas.lubricator import Lubricator, PulseController
-from services.bus.codec import dispense_event
-from services.core.handler import HandlerSettings, InputError, TwinHandler, parse_event
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.inputs import InputError, dispense_event, parse_event, passage_of
+from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
 from services.log.day_log import DayLog, InputRecord, McapLogError, read_day
 from services.tools.traffic_day import fire_lubricators
 from services.tools.whatif import WhatIfError, apply_change
-from twin.events import Passage
 from twin.geometry import RAILS
 from twin.line_model import LineModel
 from twin.model import PassageResult, TwinError, TwinModel
@@ -182,9 +182,9 @@ def start_handler(
     if day.snapshot is None:
         return TwinHandler(TwinModel(line), settings)
     try:
-        return TwinHandler.restore(line, day.snapshot.data, settings)
-    except TwinError as exc:
-        raise ReplayError(f"the state {day.path} starts from does not fit line {line.id}: {exc}") from None
+        return restore_handler(line, day.snapshot.data, settings)
+    except StateError as exc:
+        raise ReplayError(f"the state {day.path} starts from: {exc}") from None
 
 
 # ----- overrides -------------------------------------------------------------------------------
@@ -352,7 +352,7 @@ def replay_offline(
         run.first_event_ns = record.event_time_ns if run.first_event_ns is None else run.first_event_ns
         run.last_event_ns = record.event_time_ns
         if record.kind not in ("passage", "dispense", "command"):
-            handler.counters.rejected += 1  # as the daemon: an unknown kind of event
+            handler.reject(record.topic, f"unknown kind of event {record.kind!r}", record.payload)
             continue
         out = handler.handle_raw(record.kind, record.payload, record.topic)  # type: ignore[arg-type]
         if out.accepted and isinstance(event, DispenseEvent):
@@ -392,12 +392,8 @@ def _keep(
 def _override_dispenses(
     handler: TwinHandler, event: PassageEvent, overridden: set[str], run: DayRun
 ) -> None:
-    passage = Passage(
-        event.event_id, event.track, event.consist, event.train_id, event.entry_time_ns,
-        event.exit_time_ns, event.direction or "forward", event.mean_speed_m_s,
-    )
     try:
-        shots = fire_lubricators(handler.model, passage, overridden, OVERRIDE_TAG)
+        shots = fire_lubricators(handler.model, passage_of(event), overridden, OVERRIDE_TAG)
     except TwinError:
         return  # the passage itself is refused: no train, no shots
     for shot in shots:
@@ -609,7 +605,7 @@ def write_offline_outputs(
     """Write the outputs of an offline replay to ``out_dir``; the files written.
 
     ``state.npz`` (``write_state_npz``), ``snapshot.npz`` (the exact end state, for
-    ``TwinHandler.restore`` or ``lubtwin traffic --state``), ``summary.json``
+    ``restore_handler`` or ``lubtwin traffic --state``), ``summary.json``
     (``summary_document``) and the figures (``write_day_figures``).
     """
     out_dir = Path(out_dir)

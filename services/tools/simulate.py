@@ -288,8 +288,7 @@ def run_simulation(
     model = TwinModel(line)
     # Counting controllers (every N-th train) start primed, so that the first passage gets
     # a shot: seed 000's scenarios lubricate passage 1 in both "all" and "first".
-    for lub_id, lub in model.settings.items():
-        model.trains_seen[lub_id] = lub.controller.every_n_trains - 1
+    model.prime_train_counts()
     records = {
         (track, rail): RailRecord.allocate(model, passages[0], rail, trains)
         for track, passages in plans.items()

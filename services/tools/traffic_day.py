@@ -38,10 +38,10 @@ from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from schemas.events import DispenseEvent
-from schemas.lubricator import PulseController
-from services.bus.codec import passage_event, topic
+from services.bus.codec import topic
 from services.core.handler import TwinHandler
+from services.core.inputs import passage_event, reported_dispense_event
+from services.core.state_codec import restore_handler
 from services.log.day_log import InputRecord, StartSnapshot, read_day, write_day_file
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
@@ -117,7 +117,7 @@ def start_state(line: LineModel, path: Path | None) -> TwinHandler:
             data = snapshot.data
         else:
             data = path.read_bytes()
-        return TwinHandler.restore(line, data)
+        return restore_handler(line, data)
     except (OSError, ValueError, KeyError) as exc:
         raise TrafficError(f"cannot start from the state in {path}: {exc}") from None
 
@@ -245,20 +245,7 @@ def fire_lubricators(
 
 
 def _dispense_record(line: LineModel, model: TwinModel, dispense: Dispense) -> InputRecord:
-    controller = model.settings[dispense.lubricator].controller
-    amount: dict[str, float | int] = (
-        {"pulses": controller.pulses} if isinstance(controller, PulseController)
-        and dispense.mass_g == controller.shot_mass_g else {"mass_g": dispense.mass_g}
-    )
-    event = DispenseEvent(
-        event_id=dispense.event_id,
-        time_ns=dispense.time_ns,
-        lubricator=dispense.lubricator,
-        target=dispense.target,
-        train_id=dispense.train_id,
-        reservoir_kg=dispense.reservoir_kg,
-        **amount,  # type: ignore[arg-type]
-    )
+    event = reported_dispense_event(dispense, model.settings[dispense.lubricator])
     payload = event.model_dump_json(exclude_none=True).encode()
     return InputRecord("dispense", topic(line.id, "events", "dispense"), payload,
                        dispense.time_ns, dispense.time_ns)

@@ -1,7 +1,7 @@
 """What-if dosing queries: the one handler, driven by planned traffic on a copy of the state.
 
 SPEC §5 "One handler, three drivers": a what-if restores a copy of the live state from its
-exact snapshot (``TwinHandler.restore``) and feeds that copy's ``TwinHandler`` the
+exact snapshot (``restore_handler``) and feeds that copy's ``TwinHandler`` the
 ``PassageEvent``s of a horizon, each preceded by the ``DispenseEvent``s the lubricators'
 settings give it (``twin.controllers.controller_dispenses``) — the same events, in the same
 order, a live twin would receive if the lubricators did what they are set to do. The live
@@ -64,14 +64,14 @@ from schemas.api import (
 )
 from schemas.events import MAX_TIME_NS
 from schemas.lubricator import Lubricator, PerWheelController, PulseController
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import HandlerSettings, TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import StateError, restore_handler
 from twin.contact import PassageContact
 from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.geometry import RAILS, CurveSpan
 from twin.line_model import LineModel
-from twin.model import TwinError
 from twin.summary import (
     contact_area_length_mm2_m,
     lubricated_length_m,
@@ -595,8 +595,8 @@ class WhatIfEngine:
 
     def _restore(self, state: StateCopy) -> TwinHandler:
         try:
-            return TwinHandler.restore(self.line, state.snapshot, self.handler_settings)
-        except TwinError as exc:
+            return restore_handler(self.line, state.snapshot, self.handler_settings)
+        except StateError as exc:
             raise WhatIfError(f"the twin state does not fit line {self.line.id}: {exc}") from None
 
     def _curve_areas(self, contact: PassageContact, track: str) -> dict[str, float]:

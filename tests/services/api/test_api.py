@@ -18,8 +18,9 @@ from schemas.loading import load_line
 from services.api import ApiServer, ApiSettings, MemorySource, create_app
 from services.api.routers.state import FIELD_HEADER
 from services.api.service import TwinService
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -45,7 +46,7 @@ def snapshot(n: int = 30) -> bytes:
 
 @pytest.fixture
 def source() -> MemorySource:
-    return MemorySource({"demo": TwinHandler.restore(demo_line(), snapshot())}, command_key=KEY)
+    return MemorySource({"demo": restore_handler(demo_line(), snapshot())}, command_key=KEY)
 
 
 @pytest.fixture

@@ -23,8 +23,8 @@ import zenoh
 from schemas.api import TrainsHorizon, WhatIfResponse
 from schemas.loading import load_line
 from services.api import ApiServer, ApiSettings, LocalSource, create_app
-from services.bus.codec import dispense_event, passage_event
-from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.tools.whatif import WhatIfEngine
@@ -143,7 +143,7 @@ def test_whatifs_leave_the_live_twin_untouched_while_events_arrive(
         plan = WhatIfEngine(demo_line()).plan(
             TrainsHorizon(type="trains", trains=12), handler.watermark_ns, ["T1", "T2"]
         )
-        mirror = daemon.read("demo", lambda h: TwinHandler.restore(demo_line(), h.snapshot()))
+        mirror = daemon.read("demo", lambda h: restore_handler(demo_line(), h.snapshot()))
         planned = []
         for passage in plan.passages:
             dispenses = controller_dispenses(mirror.model, passage)

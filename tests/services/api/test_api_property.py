@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 from schemas.api import ErrorBody
 from schemas.loading import load_line
 from services.api import ApiSettings, MemorySource, create_app
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel

@@ -23,8 +23,8 @@ import zenoh
 
 from schemas.loading import load_line
 from services.api import ApiServer, LocalSource, MemorySource, create_app
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for

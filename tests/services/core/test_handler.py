@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import HandlerSettings, TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from tests.services.demo_day import controlled_day, demo_line
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
@@ -170,7 +171,7 @@ def test_snapshot_restore_continues_bit_identically() -> None:
     a = TwinHandler(TwinModel(demo()))
     feed(a, events[:97])
     blob = a.snapshot()
-    b = TwinHandler.restore(demo(), blob)
+    b = restore_handler(demo(), blob)
     assert b.snapshot() == blob
     feed(a, events[97:])
     feed(b, events[97:])

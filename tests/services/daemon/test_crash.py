@@ -24,9 +24,10 @@ import numpy as np
 import zenoh
 
 from schemas.loading import load_line
-from services.bus.codec import dispense_event, passage_event
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from services.log.day_log import day_files, is_unfinished, read_day
 from tests.services.zenoh_util import free_port, wait_for
 from twin.controllers import controller_dispenses
@@ -173,7 +174,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
         finally:
             end(proc, signal.SIGTERM)
     line = LineModel(load_line("demo"))
-    crashed = TwinHandler.restore(line, snapshot)
+    crashed = restore_handler(line, snapshot)
     reference = TwinHandler(TwinModel(line))
     for kind, _, payload in events():
         assert reference.handle_raw(kind, payload).accepted  # type: ignore[arg-type]

@@ -15,8 +15,9 @@ import zenoh
 
 from schemas.events import Ack, ErrorReport
 from schemas.loading import load_line
-from services.bus.codec import decode_field, dispense_event, passage_event
-from services.core.handler import TwinHandler
+from services.bus.codec import decode_field
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.settings import DaemonSettings
 from tests.services.demo_day import controlled_day, demo_line
@@ -130,7 +131,7 @@ def test_state_and_snapshot_queryables(running: tuple[Daemon, zenoh.Session]) ->
             np.testing.assert_array_equal(values, expected.rail_mg(meta.track, meta.rail).astype(np.float32))
     snapshot = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=5.0) if r.ok]
     assert len(snapshot) == 1
-    restored = TwinHandler.restore(demo_line(), snapshot[0].payload.to_bytes())
+    restored = restore_handler(demo_line(), snapshot[0].payload.to_bytes())
     for key in demo_line().rails:  # exact float64 state
         assert np.array_equal(restored.model.rail_mg(*key), expected.rail_mg(*key))
 
@@ -381,7 +382,7 @@ def test_every_input_and_output_is_logged_to_mcap_and_replays_to_the_same_state(
     } <= topics
     log = read_day(files[0])
     assert log.snapshot is not None
-    replay = TwinHandler.restore(demo_line(), log.snapshot.data)
+    replay = restore_handler(demo_line(), log.snapshot.data)
     for record in log.inputs():
         replay.handle_raw(record.kind, record.payload, record.topic)  # type: ignore[arg-type]
     for key in demo_line().rails:

@@ -299,6 +299,7 @@ def test_inputs_and_outputs_round_trip_exactly(tmp_path: Path, demo_config: Line
 
 def test_a_real_twin_snapshot_restores_bit_for_bit(tmp_path: Path, demo_line: LineModel) -> None:
     from services.core.handler import TwinHandler
+    from services.core.state_codec import restore_handler
     from twin.model import TwinModel
 
     handler = TwinHandler(TwinModel(demo_line))
@@ -306,7 +307,7 @@ def test_a_real_twin_snapshot_restores_bit_for_bit(tmp_path: Path, demo_line: Li
         path = mlog.open_day(T0)
     snapshot = read_day(path).snapshot
     assert snapshot is not None and snapshot.data == handler.snapshot()
-    assert TwinHandler.restore(demo_line, snapshot.data).snapshot() == handler.snapshot()
+    assert restore_handler(demo_line, snapshot.data).snapshot() == handler.snapshot()
 
 
 def test_every_channel_is_json_with_a_schema_that_validates_its_messages(

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from schemas.events import DispenseEvent, PassageEvent
 from schemas.loading import load_line
 from services.cli.main import main
-from services.core.handler import TwinHandler
+from services.core.state_codec import restore_handler
 from services.log.day_log import InputRecord, McapDayLog, read_day
 from services.tools.traffic_day import TrafficDay, TrafficError, generate_day, start_state, write_traffic_day
 from twin.line_model import LineModel
@@ -134,7 +134,7 @@ def test_the_file_is_in_the_daemon_log_format(tmp_path: Path) -> None:
     traffic = generate_day(line(), DAY, seed=1, hours=(dt.time(5), dt.time(6)))
     path = write_traffic_day(traffic, tmp_path / "day.mcap")
     # a daemon log of the same inputs, for the layout
-    handler = TwinHandler.restore(line(), traffic.snapshot.data)
+    handler = restore_handler(line(), traffic.snapshot.data)
     with McapDayLog(tmp_path / "log", line().config, handler, clock=lambda: 1) as daemon_log:
         for r in traffic.inputs:
             daemon_log.log_input(r.kind, r.topic, r.payload, r.event_time_ns, r.receive_time_ns)
@@ -162,7 +162,7 @@ def test_the_file_is_in_the_daemon_log_format(tmp_path: Path) -> None:
 
 def test_a_day_can_start_from_a_given_state_and_not_before_it(tmp_path: Path) -> None:
     first = generate_day(line(), DAY, seed=2, hours=(dt.time(5), dt.time(7)))
-    handler = TwinHandler.restore(line(), first.snapshot.data)
+    handler = restore_handler(line(), first.snapshot.data)
     for r in first.inputs:
         assert handler.handle_raw(r.kind, r.payload, r.topic).accepted  # type: ignore[arg-type]
     state_file = tmp_path / "snapshot.npz"

@@ -17,8 +17,9 @@ from schemas.api import (
 from schemas.events import MAX_TIME_NS, LubricatorCommand
 from schemas.loading import load_line
 from schemas.lubricator import PerWheelController, PulseController
-from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.state_codec import restore_handler
 from services.tools.whatif import (
     StateCopy,
     WhatIfEngine,
@@ -60,7 +61,7 @@ def live_snapshot(n: int = 40) -> bytes:
 
 
 def live() -> TwinHandler:
-    return TwinHandler.restore(demo_line(), live_snapshot())
+    return restore_handler(demo_line(), live_snapshot())
 
 
 def state_of(handler: TwinHandler) -> StateCopy:
@@ -83,7 +84,7 @@ def test_baseline_is_what_the_twin_does_and_the_live_state_is_untouched() -> Non
     assert answer.horizon.start_time_ns == handler.watermark_ns
     # the whole line driven as one twin (tracks interleaved) gives each track's baseline
     plan = engine.plan(HoursHorizon(type="hours", hours=3), handler.watermark_ns, ["T1", "T2"])
-    whole = TwinHandler.restore(demo_line(), state.snapshot)
+    whole = restore_handler(demo_line(), state.snapshot)
     drive(whole, list(plan.passages))
     for track in ("T1", "T2"):
         run = engine.run_track(state, track, plan.on_track(track), {})

@@ -1,0 +1,126 @@
+"""The handler's memory: what can still be rolled back, which trains ran, which shots wait.
+
+Per track, the applied items of the reorder window with the track state before each; the
+trains applied inside the window (to find the passage a late dispense belongs to) and, for a
+day of event time after it, the trains already past (their late dispenses are not kept
+waiting); dispenses that wait for their train's passage.
+"""
+
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from twin.events import Dispense, Passage
+from twin.model import TrackState
+
+NS = 1_000_000_000
+PAST_TRAINS_NS = 86_400 * NS
+"""How long an applied train is remembered, to recognise its late dispenses (ns)."""
+
+
+@dataclass
+class AppliedItem:
+    """An applied change of one track, kept while it can still be rolled back.
+
+    A passage with the dispenses that belong to it, or dispenses on their own (no passage);
+    ``pre`` is the track's state before it, once applied.
+    """
+
+    time_ns: int
+    order: int  # arrival order, to break ties in event time
+    passage: Passage | None
+    dispenses: list[Dispense]
+    pre: TrackState | None = None
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """Sort key: event time (ns), then arrival order."""
+        return (self.time_ns, self.order)
+
+
+@dataclass
+class History:
+    """The handler's memory of the reorder window (module docstring)."""
+
+    tracks: dict[str, list[AppliedItem]]
+    pending: dict[str, list[Dispense]] = field(default_factory=dict)  # train id -> its dispenses
+    applied_trains: dict[str, tuple[str, AppliedItem]] = field(default_factory=dict)
+    past_trains: dict[str, int] = field(default_factory=dict)  # train id -> exit time (ns)
+    past_order: deque[tuple[int, str]] = field(default_factory=deque)  # the same, oldest first
+    order: int = 0  # arrival order of the newest item
+
+    @classmethod
+    def empty(cls, tracks: Iterable[str]) -> "History":
+        """No memory yet, for a line with these tracks."""
+        return cls({track: [] for track in tracks})
+
+    def new_item(self, time_ns: int, passage: Passage | None, dispenses: list[Dispense]) -> AppliedItem:
+        """A change not yet applied, numbered in arrival order."""
+        self.order += 1
+        return AppliedItem(time_ns, self.order, passage, dispenses)
+
+    # ----- trains --------------------------------------------------------------------------
+    def applied(self, train_id: str) -> tuple[str, AppliedItem] | None:
+        """(track, item) of the train's passage while it is inside the window, else None."""
+        return self.applied_trains.get(train_id)
+
+    def has_run(self, train_id: str) -> bool:
+        """Whether the train's passage was applied (inside the window or remembered after)."""
+        return train_id in self.applied_trains or train_id in self.past_trains
+
+    def mark_applied(self, track: str, item: AppliedItem) -> None:
+        """Note the item's passage as its train's."""
+        assert item.passage is not None
+        self.applied_trains[item.passage.train_id] = (track, item)
+
+    def remember_train(self, train_id: str, exit_ns: int) -> None:
+        """Remember a train that left the window, until a day of event time after its exit."""
+        self.past_trains[train_id] = exit_ns
+        self.past_order.append((exit_ns, train_id))
+
+    # ----- dispenses waiting for their train ----------------------------------------------------
+    def wait_for_train(self, dispense: Dispense) -> None:
+        """Keep a dispense until its train's passage comes (or its wait runs out)."""
+        assert dispense.train_id is not None
+        self.pending.setdefault(dispense.train_id, []).append(dispense)
+
+    def take_waiting(self, train_id: str, belongs: Callable[[Dispense], bool]) -> list[Dispense]:
+        """The dispenses waiting for ``train_id`` that ``belongs`` accepts; the others wait on."""
+        waiting = self.pending.pop(train_id, [])
+        mine = [d for d in waiting if belongs(d)]
+        others = [d for d in waiting if d not in mine]
+        if others:
+            self.pending[train_id] = others
+        return mine
+
+    def take_expired(self, deadline_ns: int) -> list[Dispense]:
+        """The waiting dispenses timed at or before ``deadline_ns``, oldest train first."""
+        expired: list[Dispense] = []
+        for train_id in list(self.pending):
+            keep: list[Dispense] = []
+            for dispense in self.pending[train_id]:
+                (expired if dispense.time_ns <= deadline_ns else keep).append(dispense)
+            if keep:
+                self.pending[train_id] = keep
+            else:
+                del self.pending[train_id]
+        return expired
+
+    # ----- forgetting ------------------------------------------------------------------------
+    def prune(self, window_start_ns: int, forget_before_ns: int) -> None:
+        """Drop items older than the window (the newest of a track stays) and old trains."""
+        for history in self.tracks.values():
+            cut = 0
+            while cut < len(history) - 1 and history[cut].time_ns < window_start_ns:
+                cut += 1
+            # the newest item stays so a late event still finds its place after it
+            if cut:
+                for item in history[:cut]:
+                    if item.passage is not None:
+                        self.applied_trains.pop(item.passage.train_id, None)
+                        self.remember_train(item.passage.train_id, item.passage.exit_time_ns)
+                del history[:cut]
+        while self.past_order and self.past_order[0][0] < forget_before_ns:
+            exit_ns, train = self.past_order.popleft()
+            if self.past_trains.get(train) == exit_ns:  # not remembered again since
+                del self.past_trains[train]

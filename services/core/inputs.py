@@ -1,0 +1,217 @@
+"""What the handler takes in: bus events, their validation, and their model counterparts.
+
+``parse_event`` turns a payload into an event (``InputError`` says what was wrong);
+``check_event`` checks it against the line (``TwinError``). ``passage_of`` and
+``dispense_of`` turn bus events into the model's ``Passage``/``Dispense``; ``passage_event``,
+``dispense_event`` and ``reported_dispense_event`` go the other way. There is no other
+conversion between the two in the project.
+"""
+
+import base64
+import json
+from typing import Literal
+
+from pydantic import ValidationError
+
+from schemas.events import (
+    MAX_PAYLOAD_BYTES,
+    DispenseEvent,
+    ErrorReport,
+    LubricatorCommand,
+    PassageEvent,
+)
+from schemas.lubricator import Lubricator, PulseController
+from twin.events import Dispense, Passage, Target
+from twin.model import TwinError, TwinModel
+
+InputKind = Literal["passage", "dispense", "command"]
+Event = PassageEvent | DispenseEvent | LubricatorCommand
+
+EVENT_MODELS: dict[InputKind, type[PassageEvent] | type[DispenseEvent] | type[LubricatorCommand]] = {
+    "passage": PassageEvent,
+    "dispense": DispenseEvent,
+    "command": LubricatorCommand,
+}
+
+
+class InputError(ValueError):
+    """A message that is not a valid event; the text says what was wrong and what was expected."""
+
+
+# ----- parsing -------------------------------------------------------------------------------
+def parse_event(kind: InputKind, payload: bytes) -> Event:
+    """Validate a JSON payload as an event of ``kind``; ``InputError`` says what was wrong."""
+    model = EVENT_MODELS.get(kind)
+    if model is None:
+        raise InputError(f"unknown kind of event {kind!r}, expected one of {list(EVENT_MODELS)}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise InputError(
+            f"payload of {len(payload)} bytes is larger than the {MAX_PAYLOAD_BYTES} accepted"
+        )
+    try:
+        text = payload.decode("utf-8")
+        json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"payload is not UTF-8 JSON ({exc}); expected a JSON object") from None
+    except RecursionError:
+        raise InputError("payload is JSON nested too deeply; expected a flat JSON object") from None
+    try:
+        return model.model_validate_json(text)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '(object)'}: {e['msg']}" for e in exc.errors()
+        )
+        raise InputError(f"invalid {kind} event: {problems}") from None
+
+
+def event_identity(event: Event) -> tuple[str, InputKind]:
+    """The id and kind of an event or command."""
+    if isinstance(event, PassageEvent):
+        return event.event_id, "passage"
+    if isinstance(event, DispenseEvent):
+        return event.event_id, "dispense"
+    return event.command_id, "command"
+
+
+def event_json(event: Event) -> bytes:
+    """An event as JSON bytes (the payload of an error report about it)."""
+    return event.model_dump_json().encode()
+
+
+def error_report(
+    line: str, topic: str, reason: str, payload: bytes, event_id: str | None = None
+) -> ErrorReport:
+    """An error message with the payload truncated to 1 KiB (base64 if not text)."""
+    head = payload[:1024]
+    try:
+        text, encoding = head.decode("utf-8"), "utf-8"
+    except UnicodeDecodeError:
+        text, encoding = base64.b64encode(head).decode("ascii"), "base64"
+    return ErrorReport(
+        line=line, topic=topic, reason=reason, payload=text,
+        payload_encoding=encoding,
+        event_id=event_id,
+    )
+
+
+# ----- checking against the line ---------------------------------------------------------------
+def check_event(model: TwinModel, event: Event) -> None:
+    """Raise ``TwinError`` if ``event`` names what ``model``'s line lacks or cannot do."""
+    line = model.line
+    if isinstance(event, PassageEvent):
+        model.passage_contact(passage_of(event))  # unknown track, consist or speed
+        return
+    if event.lubricator not in line.lubricators:
+        raise TwinError(
+            f"unknown lubricator {event.lubricator!r}, expected one of "
+            f"{sorted(line.lubricators)[:20]}"
+        )
+    if isinstance(event, DispenseEvent):
+        lub = model.settings[event.lubricator]
+        if event.rails is not None and not set(event.rails) <= set(lub.rails):
+            raise TwinError(
+                f"dispense {event.event_id}: lubricator {lub.id} greases rails "
+                f"{list(lub.rails)}, not {list(event.rails)}"
+            )
+        if event.pulses is not None and not isinstance(lub.controller, PulseController):
+            raise TwinError(
+                f"dispense {event.event_id}: pulses given, but lubricator {lub.id} has a "
+                f"{lub.controller.type} controller; give mass_g"
+            )
+
+
+# ----- bus events -> model events --------------------------------------------------------------
+def passage_of(event: PassageEvent) -> Passage:
+    """The model passage of a bus event (direction ``forward`` unless given)."""
+    return Passage(
+        event_id=event.event_id,
+        track=event.track,
+        consist=event.consist,
+        train_id=event.train_id,
+        entry_time_ns=event.entry_time_ns,
+        exit_time_ns=event.exit_time_ns,
+        direction=event.direction or "forward",
+        mean_speed_m_s=event.mean_speed_m_s,
+    )
+
+
+def dispensed_mass_g(event: DispenseEvent, lubricator: Lubricator) -> float:
+    """Grease of a dispense event (g): its ``mass_g``, or its pulses × pulse volume × density."""
+    if event.mass_g is not None:
+        return event.mass_g
+    controller = lubricator.controller
+    if event.pulses is None or not isinstance(controller, PulseController):
+        raise TwinError(
+            f"dispense {event.event_id}: pulses given, but lubricator {lubricator.id} has a "
+            f"{controller.type} controller; give mass_g"
+        )
+    return event.pulses * controller.pulse_volume_cm3 * controller.grease_density_g_cm3
+
+
+def dispense_of(event: DispenseEvent, lubricator: Lubricator) -> Dispense:
+    """The model dispense of a bus event, with ``lubricator``'s settings for what it leaves out.
+
+    Target: ``rail`` for a pulse lubricator, else ``wheels``; rails: the lubricator's.
+    """
+    default_target: Target = "rail" if isinstance(lubricator.controller, PulseController) else "wheels"
+    return Dispense(
+        event_id=event.event_id,
+        lubricator=event.lubricator,
+        time_ns=event.time_ns,
+        mass_g=dispensed_mass_g(event, lubricator),
+        target=event.target or default_target,
+        rails=event.rails or lubricator.rails,
+        train_id=event.train_id,
+        reservoir_kg=event.reservoir_kg,
+    )
+
+
+# ----- model events -> bus events --------------------------------------------------------------
+def passage_event(passage: Passage) -> PassageEvent:
+    """The bus event of a model passage."""
+    return PassageEvent(
+        event_id=passage.event_id,
+        exit_time_ns=passage.exit_time_ns,
+        entry_time_ns=passage.entry_time_ns,
+        track=passage.track,
+        direction=passage.direction,
+        train_id=passage.train_id,
+        consist=passage.consist,
+        mean_speed_m_s=passage.mean_speed_m_s,
+    )
+
+
+def dispense_event(dispense: Dispense) -> DispenseEvent:
+    """The bus event of a model dispense: its mass, target and rails as they are."""
+    return DispenseEvent(
+        event_id=dispense.event_id,
+        time_ns=dispense.time_ns,
+        lubricator=dispense.lubricator,
+        mass_g=dispense.mass_g,
+        target=dispense.target,
+        rails=dispense.rails or None,  # type: ignore[arg-type]
+        train_id=dispense.train_id,
+        reservoir_kg=dispense.reservoir_kg,
+    )
+
+
+def reported_dispense_event(dispense: Dispense, lubricator: Lubricator) -> DispenseEvent:
+    """The event a lubricator itself sends for a model dispense (as a traffic day records it).
+
+    A whole pulse shot is reported as its pulses, anything else as ``mass_g``; no rails (the
+    lubricator's own are meant).
+    """
+    controller = lubricator.controller
+    amount: dict[str, float | int] = (
+        {"pulses": controller.pulses} if isinstance(controller, PulseController)
+        and dispense.mass_g == controller.shot_mass_g else {"mass_g": dispense.mass_g}
+    )
+    return DispenseEvent(
+        event_id=dispense.event_id,
+        time_ns=dispense.time_ns,
+        lubricator=dispense.lubricator,
+        target=dispense.target,
+        train_id=dispense.train_id,
+        reservoir_kg=dispense.reservoir_kg,
+        **amount,  # type: ignore[arg-type]
+    )

@@ -1,0 +1,143 @@
+"""Event time: every change of a track applied in its place, whatever order it arrives in.
+
+All windows are in event time, so a replay at any speed gives the live result:
+
+- The *watermark* is the latest event time seen. Passages count at their exit time.
+- A dispense that names a train waits for that train's passage (the dispense wait) and is
+  applied within it. If the passage was already applied inside the reorder window, the track
+  is rolled back to its state before that passage and the passage and everything after it on
+  that track are re-applied with the dose. Later than that it goes on the rail at once and is
+  counted as late.
+- A dispense that names no train goes on the rail at its own time; so does one whose train
+  has not come when its wait runs out. "At its own time" holds exactly while that time is
+  inside the reorder window (roll-back and re-apply); older, it is applied at once.
+- A passage that arrives out of order inside the window is put in its place the same way;
+  one older than the window is applied at once and counted as late.
+"""
+
+import bisect
+from collections.abc import Callable
+from typing import Literal
+
+from services.core.history import PAST_TRAINS_NS, AppliedItem, History
+from twin.events import Dispense, Passage
+from twin.model import TwinModel
+
+DispensePlace = Literal["deposited", "waiting", "re-applied", "late"]
+"""Where a dispense went: on the rail in its place, waiting for its train, into its train's
+re-applied passage, or on the rail at once because its place is gone."""
+
+
+class EventTimeline:
+    """Applies the changes of a line's tracks in event-time order (module docstring).
+
+    ``apply(track, item)`` changes the model by one item; the timeline decides when, and
+    rolls a track back (``TwinModel.restore_track_state``) to re-apply items in order.
+    """
+
+    def __init__(
+        self,
+        model: TwinModel,
+        history: History,
+        reorder_window_ns: int,
+        dispense_wait_ns: int,
+        apply: Callable[[str, AppliedItem], None],
+    ) -> None:
+        self.model = model
+        self.history = history
+        self.reorder_window_ns = reorder_window_ns
+        self.dispense_wait_ns = dispense_wait_ns
+        self._apply = apply
+        self.watermark_ns = 0
+
+    def advance(self, time_ns: int) -> None:
+        """Move the watermark to ``time_ns`` if that is later (ns)."""
+        self.watermark_ns = max(self.watermark_ns, time_ns)
+
+    def window_start_ns(self) -> int:
+        """The oldest event time that still goes in its place (ns)."""
+        return self.watermark_ns - self.reorder_window_ns
+
+    # ----- events ------------------------------------------------------------------------------
+    def place_passage(self, passage: Passage) -> bool:
+        """Apply a passage with the dispenses waiting for it; False if it came too late for its place."""
+        self.advance(passage.exit_time_ns)
+        lubricators = self.model.line.lubricators
+        mine = self.history.take_waiting(
+            passage.train_id, lambda d: lubricators[d.lubricator].track == passage.track
+        )
+        item = self.history.new_item(passage.exit_time_ns, passage, mine)
+        in_place = self.place(passage.track, item)
+        self.history.mark_applied(passage.track, item)
+        return in_place
+
+    def place_dispense(self, dispense: Dispense) -> DispensePlace:
+        """Apply a dispense in its place, with its train's passage, or keep it waiting."""
+        self.advance(dispense.time_ns)
+        track = self.model.line.lubricators[dispense.lubricator].track
+        if dispense.train_id is None:
+            self._deposit(track, dispense)
+            return "deposited"
+        if not self.history.has_run(dispense.train_id):
+            self.history.wait_for_train(dispense)
+            return "waiting"
+        applied_track, item = self.history.applied(dispense.train_id) or ("", None)
+        items = self.history.tracks.get(applied_track, [])
+        if applied_track == track and item is not None and item in items:
+            item.dispenses.append(dispense)
+            self.reapply_from(track, items.index(item))
+            return "re-applied"
+        self.apply_late(track, self.history.new_item(dispense.time_ns, None, [dispense]))
+        return "late"
+
+    def deposit_expired(self) -> list[Dispense]:
+        """Put on the rail the dispenses whose train did not come within the wait; them."""
+        expired = self.history.take_expired(self.watermark_ns - self.dispense_wait_ns)
+        for dispense in expired:
+            self._deposit(self.model.line.lubricators[dispense.lubricator].track, dispense)
+        return expired
+
+    def prune(self) -> None:
+        """Forget what can no longer be rolled back, and trains older than a day."""
+        self.history.prune(self.window_start_ns(), self.watermark_ns - PAST_TRAINS_NS)
+
+    # ----- placing items -----------------------------------------------------------------------
+    def place(self, track: str, item: AppliedItem) -> bool:
+        """Apply ``item`` in its event-time place; False if it came too late for that."""
+        items = self.history.tracks[track]
+        position = bisect.bisect_right([i.key for i in items], item.key)
+        if position == len(items):
+            self._apply_now(track, item)
+            return True
+        if item.time_ns < self.window_start_ns():
+            self.apply_late(track, item)
+            return False
+        items.insert(position, item)
+        self.reapply_from(track, position)
+        return True
+
+    def apply_late(self, track: str, item: AppliedItem) -> None:
+        """Apply at once an item too old for its place; it sorts after the newest."""
+        items = self.history.tracks[track]
+        if items:
+            item.time_ns = max(item.time_ns, items[-1].time_ns)
+        self._apply_now(track, item)
+
+    def reapply_from(self, track: str, position: int) -> None:
+        """Roll the track back to before ``position`` and re-apply everything from there."""
+        items = self.history.tracks[track]
+        # a newly inserted item has no pre-state yet: the track before it is its successor's
+        start = items[position + 1].pre if items[position].pre is None else items[position].pre
+        assert start is not None
+        self.model.restore_track_state(start)
+        for item in items[position:]:
+            item.pre = self.model.track_state(track)
+            self._apply(track, item)
+
+    def _apply_now(self, track: str, item: AppliedItem) -> None:
+        item.pre = self.model.track_state(track)
+        self._apply(track, item)
+        self.history.tracks[track].append(item)
+
+    def _deposit(self, track: str, dispense: Dispense) -> None:
+        self.place(track, self.history.new_item(dispense.time_ns, None, [dispense]))

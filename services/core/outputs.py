@@ -1,0 +1,63 @@
+"""What the handler gives out: published fields, the outputs of one message, its counters."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.events import Ack, ErrorReport
+from twin.geometry import RAILS
+from twin.model import TwinModel
+
+
+@dataclass
+class FieldUpdate:
+    """A rail's fields after a state change: mu (-) and lubricant (mg per segment)."""
+
+    track: str
+    rail: str
+    seq: int
+    event_time_ns: int
+    mu: npt.NDArray[np.float32]
+    lubricant_mg: npt.NDArray[np.float32]
+
+
+def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> list[FieldUpdate]:
+    """Both rails' fields of a track as they are now, stamped with ``seq`` and event time (ns)."""
+    return [
+        FieldUpdate(
+            track=track,
+            rail=rail,
+            seq=seq,
+            event_time_ns=event_time_ns,
+            mu=model.mu_field(track, rail).astype("<f4"),
+            lubricant_mg=model.rail_mg(track, rail).astype("<f4"),
+        )
+        for rail in RAILS
+    ]
+
+
+@dataclass
+class Outputs:
+    """What one handled message produced."""
+
+    fields: list[FieldUpdate] = field(default_factory=list)
+    acks: list[Ack] = field(default_factory=list)
+    errors: list[ErrorReport] = field(default_factory=list)
+    changed_tracks: set[str] = field(default_factory=set)
+    accepted: bool = False
+    duplicate: bool = False
+
+
+@dataclass
+class Counters:
+    """Event counts since the state began."""
+
+    accepted: int = 0
+    rejected: int = 0
+    duplicates: int = 0
+    passages_applied: int = 0
+    reapplied: int = 0
+    late_dispenses: int = 0
+    orphan_dispenses: int = 0
+    late_passages: int = 0

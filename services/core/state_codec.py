@@ -1,0 +1,156 @@
+"""The full handler state as bytes and back: ``encode_handler`` and ``restore_handler``.
+
+One ``.npz`` (no pickles): ``model`` (``TwinSnapshot.to_bytes``), the rail arrays of every
+kept pre-state under ``pre/<track>/<k>/<rail>``, and ``meta``, a JSON header with the rest:
+sequence number, watermark, seen ids, counters, pending dispenses, the roll-back history,
+the trains applied and past, lubricator health. Floats are stored exactly (arrays as they
+are, scalars as ``float.hex``), so a restored handler continues bit for bit.
+"""
+
+import io
+import json
+import zipfile
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.history import AppliedItem
+from services.core.outputs import Counters
+from twin.events import Dispense, Passage
+from twin.geometry import RAILS
+from twin.line_model import LineModel
+from twin.model import TrackState, TwinError, TwinModel, TwinSnapshot
+
+_NOT_A_STATE = (
+    ValueError, KeyError, TypeError, IndexError, AttributeError, EOFError, OSError,
+    zipfile.BadZipFile,
+)
+"""What reading bytes that are no handler state can raise (numpy, zip, JSON, the dataclasses)."""
+
+
+class StateError(ValueError):
+    """Bytes that are not a lubtwin handler state, or the state of a line of other geometry."""
+
+
+def restore_handler(
+    line: LineModel, data: bytes, settings: HandlerSettings | None = None
+) -> TwinHandler:
+    """A handler of ``line`` holding exactly the state ``encode_handler`` saved in ``data``.
+
+    ``StateError`` if ``data`` is no lubtwin state ("not a lubtwin state ...") or one of
+    another geometry ("snapshot of line ... does not fit line ..."); the line id may differ.
+    """
+    try:
+        return _decode(line, data, settings)
+    except TwinError as exc:  # the model refuses a snapshot of other tracks or lubricators
+        raise StateError(str(exc)) from None
+    except _NOT_A_STATE as exc:
+        raise StateError(f"not a lubtwin state ({len(data)} bytes): {type(exc).__name__}: {exc}") from None
+
+
+def encode_handler(handler: TwinHandler) -> bytes:
+    """The exact full state of ``handler`` as ``.npz`` bytes (module docstring)."""
+    arrays: dict[str, npt.NDArray[Any]] = {
+        "model": np.frombuffer(handler.model.snapshot().to_bytes(), dtype=np.uint8),
+    }
+    memory = handler.history
+    history = {}
+    for track, items in memory.tracks.items():
+        rows = []
+        for k, item in enumerate(items):
+            pre_key = None
+            if item.pre is not None:
+                pre_key = f"pre/{track}/{k}"
+                for rail, array in item.pre.rail_mg.items():
+                    arrays[f"{pre_key}/{rail}"] = array
+            rows.append({
+                "time_ns": item.time_ns,
+                "order": item.order,
+                "passage": None if item.passage is None else asdict(item.passage),
+                "dispenses": [asdict(d) for d in item.dispenses],
+                "pre": None if item.pre is None else {
+                    "key": pre_key,
+                    "trains_seen": item.pre.trains_seen,
+                    "reservoir_g": {lub: v.hex() for lub, v in item.pre.reservoir_g.items()},
+                    "passages": item.pre.passages,
+                },
+            })
+        history[track] = rows
+    meta = {
+        "line_id": handler.line_id,
+        "seq": handler.seq,
+        "watermark_ns": handler.watermark_ns,
+        "seen_ids": sorted(handler.seen_ids),
+        "counters": asdict(handler.counters),
+        "last_event_id": handler.last_event_id,
+        "order": memory.order,
+        "pending": {t: [asdict(d) for d in ds] for t, ds in memory.pending.items()},
+        "history": history,
+        "applied_trains": {
+            train: [track, memory.tracks[track].index(item)]
+            for train, (track, item) in memory.applied_trains.items()
+            if item in memory.tracks[track]
+        },
+        "past_trains": memory.past_trains,
+        "health": {lub: list(h.trains) for lub, h in handler.health.lubricators.items()},
+        "reported_reservoir": sorted(handler.health.reported_reservoir),
+    }
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, allow_pickle=False, **arrays)
+    return buffer.getvalue()
+
+
+def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> TwinHandler:
+    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        meta = json.loads(npz["meta"].tobytes().decode())
+        model = TwinModel.restore(line, TwinSnapshot.from_bytes(npz["model"].tobytes()))
+        handler = TwinHandler(model, settings)
+        memory = handler.history
+        for track, rows in meta["history"].items():
+            if track not in memory.tracks:
+                raise KeyError(f"history of track {track!r}, which the line does not have")
+            memory.tracks[track] = [_item(track, row, npz) for row in rows]
+    handler.seq = meta["seq"]
+    handler.timeline.watermark_ns = meta["watermark_ns"]
+    handler.seen_ids = set(meta["seen_ids"])
+    handler.counters = Counters(**meta["counters"])
+    handler.last_event_id = meta["last_event_id"]
+    memory.order = meta["order"]
+    memory.pending = {t: [_dispense(d) for d in ds] for t, ds in meta["pending"].items()}
+    memory.applied_trains = {
+        train: (track, memory.tracks[track][index])
+        for train, (track, index) in meta["applied_trains"].items()
+    }
+    for train, exit_ns in meta["past_trains"].items():
+        memory.remember_train(train, int(exit_ns))
+    for lub, rows in meta["health"].items():
+        handler.health.lubricators[lub].trains.extend(tuple(r) for r in rows)
+    handler.health.reported_reservoir = set(meta["reported_reservoir"])
+    return handler
+
+
+def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
+    pre = None
+    if row["pre"] is not None:
+        key = row["pre"]["key"]
+        pre = TrackState(
+            track=track,
+            rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
+            trains_seen=row["pre"]["trains_seen"],
+            reservoir_g={lub: float.fromhex(v) for lub, v in row["pre"]["reservoir_g"].items()},
+            passages=row["pre"]["passages"],
+        )
+    return AppliedItem(
+        row["time_ns"], row["order"],
+        None if row["passage"] is None else Passage(**row["passage"]),
+        [_dispense(d) for d in row["dispenses"]],
+        pre,
+    )
+
+
+def _dispense(data: dict[str, Any]) -> Dispense:
+    return Dispense(**{**data, "rails": tuple(data["rails"])})
