@@ -477,3 +477,13 @@ def test_dry_figures_follow_replaced_contact(seed_config: LineConfig) -> None:
 def test_loaded_demo_line_builds() -> None:
     # the fixtures' configs come from the loader; make sure a fresh load gives an equal line
     assert LineModel(load_line("demo")).geometry["T1"].n_segments == 5600
+
+
+def test_primed_counters_fire_for_the_first_train(demo_line: LineModel) -> None:
+    model = TwinModel(demo_line)
+    first = passage(1)
+    assert not controller_dispenses(model, first)  # every 3rd train: not the first
+    model.prime_train_counts()
+    assert set(model.trains_seen.values()) == {2}  # every lubricator of the demo: every 3rd
+    fired = {d.lubricator for d in controller_dispenses(model, first)}
+    assert fired == {lub.id for lub in demo_line.lubricators.values() if lub.track == "T1"}

@@ -211,3 +211,18 @@ def test_deeply_nested_json_under_the_size_limit_is_rejected_not_raised() -> Non
     handler = TwinHandler(TwinModel(demo()))
     out = handler.handle_raw("passage", b"[" * 15_000)
     assert not out.accepted and "nested too deeply" in out.errors[0].reason
+
+
+def test_a_message_refused_before_the_handler_sees_it_is_counted_with_its_report() -> None:
+    handler = TwinHandler(TwinModel(demo()))
+    out = handler.reject("lubtwin/demo/events/odd", "unknown kind of event 'odd'", b"\xff")
+    assert handler.counters.rejected == 1 and handler.seq == 0 and not out.accepted
+    report = out.errors[0]
+    assert (report.line, report.topic, report.payload_encoding) == (
+        "demo", "lubtwin/demo/events/odd", "base64")
+
+
+def test_an_unknown_kind_of_event_is_rejected_not_raised() -> None:
+    handler = TwinHandler(TwinModel(demo()))
+    out = handler.handle_raw("telemetry", b"{}")  # type: ignore[arg-type]
+    assert not out.accepted and "unknown kind of event" in out.errors[0].reason
