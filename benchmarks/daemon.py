@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.workload import demo_traffic  # noqa: E402
 from schemas.events import FieldMeta  # noqa: E402
 from services.bus.codec import passage_event  # noqa: E402
+from services.bus.keys import LineKeys  # noqa: E402
 from services.bus.ports import free_loopback_port  # noqa: E402
 from services.bus.settings import ZenohSettings  # noqa: E402
 from twin.events import Passage  # noqa: E402
@@ -39,6 +40,7 @@ from twin.events import Passage  # noqa: E402
 NS = 1_000_000_000
 
 BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
+DEMO = LineKeys("demo")
 
 
 def start_daemon(port: int, state_dir: str) -> subprocess.Popen[str]:
@@ -83,18 +85,18 @@ def latency_run(
         with lock:
             arrived.setdefault((meta.track, meta.event_time_ns), now)
 
-    subscriber = session.declare_subscriber("lubtwin/demo/friction/**", on_field)
+    subscriber = session.declare_subscriber(DEMO.fields("mu"), on_field)
     time.sleep(0.5)
     sent: dict[tuple[str, int], float] = {}
     period = 1.0 / rate
     next_at = time.perf_counter()
     for passage, dispenses in events:
         for payload in dispenses:
-            session.put("lubtwin/demo/events/dispense", payload, congestion_control=BLOCK)
+            session.put(DEMO.event("dispense"), payload, congestion_control=BLOCK)
         key = (passage.track, passage.exit_time_ns)
         sent[key] = time.perf_counter()
         session.put(
-            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+            DEMO.event("passage"), passage_event(passage).model_dump_json(), congestion_control=BLOCK
         )
         next_at += period
         time.sleep(max(0.0, next_at - time.perf_counter()))
@@ -123,14 +125,14 @@ def throughput_run(session: zenoh.Session, events: list[tuple[Passage, list[byte
             if len(seen) == len(want):
                 done.set()
 
-    subscriber = session.declare_subscriber("lubtwin/demo/acks", on_ack)
+    subscriber = session.declare_subscriber(DEMO.acks, on_ack)
     time.sleep(0.5)
     start = time.perf_counter()
     for passage, dispenses in events:
         for payload in dispenses:
-            session.put("lubtwin/demo/events/dispense", payload, congestion_control=BLOCK)
+            session.put(DEMO.event("dispense"), payload, congestion_control=BLOCK)
         session.put(
-            "lubtwin/demo/events/passage", passage_event(passage).model_dump_json(), congestion_control=BLOCK
+            DEMO.event("passage"), passage_event(passage).model_dump_json(), congestion_control=BLOCK
         )
     if not done.wait(120.0):
         print(f"  only {len(seen)} of {len(want)} passages acknowledged within 120 s")

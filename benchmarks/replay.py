@@ -29,6 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from services.bus.keys import LineKeys  # noqa: E402
 from services.bus.ports import free_loopback_port  # noqa: E402
 
 DAY_FILE = ROOT / "configs" / "days" / "demo-2026-12-14.mcap"
@@ -103,7 +104,7 @@ def bus_replay() -> None:
             conf = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
             with zenoh.open(conf.zenoh_config()) as session:
                 report = replay_to_bus(day, session, as_line="demo-bench", speed=None)
-                replies = [r.ok for r in session.get("lubtwin/demo-bench/state/snapshot", timeout=10.0)
+                replies = [r.ok for r in session.get(LineKeys("demo-bench").state_snapshot, timeout=10.0)
                            if r.ok is not None]
             live = replies[0].payload.to_bytes()
         finally:

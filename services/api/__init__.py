@@ -7,8 +7,12 @@ daemon in this process), ``ZenohSource`` (a daemon elsewhere, over Zenoh) or
 
 from services.api.app import create_app
 from services.api.server import ApiServer, ApiServerError, parse_http
-from services.api.service import LocalSource, MemorySource, TwinService, TwinSource, ZenohSource
+from services.api.service import TwinService
 from services.api.settings import ApiSettings
+from services.api.sources.base import TwinSource
+from services.api.sources.local import LocalSource
+from services.api.sources.memory import MemorySource
+from services.api.sources.zenoh import ZenohSource
 
 __all__ = [
     "ApiServer",

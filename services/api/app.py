@@ -23,10 +23,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from schemas.api import ErrorBody, ErrorDetail, FieldError
 from services.api.errors import ApiError, PayloadTooLarge
-from services.api.live import LiveHub
 from services.api.routers import health, lines, live, lubricators, metrics, state, whatif
-from services.api.service import TwinService, TwinSource, package_version
+from services.api.service import TwinService, package_version
 from services.api.settings import ApiSettings
+from services.api.sources.base import TwinSource
+from services.api.stream import LiveHub
 
 log = logging.getLogger(__name__)
 

@@ -1,41 +1,23 @@
-"""The API's service layer: where the twin is read, and what the endpoints do with it.
-
-A *source* is where the twin lives:
-
-- ``LocalSource``: a ``Daemon`` in this process. Reads run under the daemon's state lock
-  (``Daemon.read``) and copy what they need; commands go through ``Daemon.submit_command``,
-  stored and applied in order with the events.
-- ``ZenohSource``: a daemon elsewhere, read over Zenoh: the ``state/summary``,
-  ``state/friction|lubricant/<track>/<rail>`` and ``state/snapshot`` queryables, commands
-  through the ``command/lubricator`` queryable. Several API processes can serve one twin.
-- ``MemorySource``: handlers held in memory, no bus (tests, notebooks).
+"""The API's service layer: what the endpoints do with the twin.
 
 ``TwinService`` is what the routers call: it checks names and readiness, shapes the answers
 (``schemas.api``) and runs what-ifs (``services.tools.whatif``) off the event loop, bounded in
-number and time. Every failure is an ``ApiError`` that says what was wrong.
+number and time. Where the twin lives is its *source* (``services.api.sources``). Every
+failure is an ``ApiError`` that says what was wrong.
 """
 
 import importlib.metadata
-import json
 import logging
 import os
 import platform
-import secrets
 import threading
 import time
 import uuid
-from abc import ABC, abstractmethod
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any
 
 import anyio
 import anyio.to_thread
 import numpy as np
-import numpy.typing as npt
-import zenoh
-from pydantic import SecretStr
-from typing_extensions import override
 
 from schemas.api import (
     API_VERSION,
@@ -53,8 +35,6 @@ from schemas.api import (
     WhatIfResponse,
 )
 from schemas.events import FieldMeta, LubricatorCommand
-from schemas.line import LineConfig
-from schemas.lubricator import Lubricator
 from schemas.summary import LubricatorHealthReport
 from services.api.errors import (
     ApiError,
@@ -69,12 +49,8 @@ from services.api.errors import (
 )
 from services.api.prometheus import ApiMetrics, sample_lines
 from services.api.settings import ApiSettings
-from services.bus.codec import decode_field, topic
-from services.bus.settings import ZenohSettings
-from services.core.handler import HandlerSettings, TwinHandler
-from services.core.summaries import line_summary, track_summary
-from services.daemon.daemon import Daemon, warm_up
-from services.daemon.settings import DaemonSettings
+from services.api.sources.base import FloatArray, LiveView, RailField, TwinSource
+from services.bus.auth import key_matches
 from services.tools.whatif import (
     StateCopy,
     WhatIfEngine,
@@ -86,488 +62,11 @@ from services.tools.whatif import (
     dose_g,
 )
 from twin.line_model import LineModel
-from twin.model import TwinError
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.floating[Any]]
-Mode = Literal["in-process", "zenoh", "memory"]
-T = TypeVar("T")
 JSON_DECIMALS = 6
 """Decimals of field values in JSON (the binary format is exact float32)."""
-
-
-@dataclass(frozen=True)
-class LiveView:
-    """What the API reads of a line's state besides fields; copied, never shared."""
-
-    seq: int
-    watermark_ns: int
-    last_event_id: str | None
-    counters: dict[str, int]
-    settings: dict[str, Lubricator]
-    health: dict[str, dict[str, object]]
-
-
-@dataclass(frozen=True)
-class RailField:
-    """A rail's fields as the twin holds them, full length, track chainage order."""
-
-    seq: int
-    event_time_ns: int
-    mu: FloatArray
-    lubricant_mg: FloatArray
-
-
-def _view(handler: TwinHandler) -> LiveView:
-    return LiveView(
-        seq=handler.seq,
-        watermark_ns=handler.watermark_ns,
-        last_event_id=handler.last_event_id,
-        counters=asdict(handler.counters),
-        settings=dict(handler.model.settings),
-        health=handler.lubricator_health(),
-    )
-
-
-def _rail_field(handler: TwinHandler, track: str, rail: str) -> RailField:
-    return RailField(
-        seq=handler.seq,
-        event_time_ns=handler.watermark_ns,
-        mu=handler.model.mu_field(track, rail),
-        lubricant_mg=np.array(handler.model.rail_mg(track, rail)),
-    )
-
-
-def _authorise(key: SecretStr | None, command: LubricatorCommand) -> str | None:
-    """None if ``command`` carries the configured key, else why it is refused."""
-    if key is None:
-        return "commands are disabled: no command key is configured"
-    if command.api_key is None or not secrets.compare_digest(
-        command.api_key.encode(), key.get_secret_value().encode()
-    ):
-        return "command refused: wrong or missing api_key"
-    return None
-
-
-class TwinSource(ABC):
-    """Where the twin lives; every method may block and is called off the event loop."""
-
-    mode: ClassVar[Mode]
-
-    def __init__(self, line_ids: list[str]) -> None:
-        self.line_ids = line_ids
-
-    def open(self) -> None:  # noqa: B027 - most sources have nothing to open
-        """Connect, start or warm up (blocking); called once before serving, idempotent."""
-
-    def close(self) -> None:  # noqa: B027
-        """Release what ``open`` took."""
-
-    def bus(self) -> zenoh.Session | None:
-        """The open Zenoh session the twin's outputs can be subscribed on (None: no bus)."""
-        return None
-
-    @abstractmethod
-    def readiness(self) -> str | None:
-        """None when ready (JIT warmed up, state loaded or reachable), else why not."""
-
-    @abstractmethod
-    def line_model(self, line: str) -> LineModel:
-        """The line's model (geometry, lubricators, traffic); only once ready."""
-
-    @property
-    @abstractmethod
-    def command_key(self) -> SecretStr | None:
-        """The configured key that authorises mutations (None: mutations disabled)."""
-
-    @property
-    @abstractmethod
-    def handler_settings(self) -> HandlerSettings:
-        """The event-time windows of the twin's handler, for what-if copies."""
-
-    @abstractmethod
-    def summary(self, line: str) -> dict[str, Any]:
-        """The line summary (``schemas.summary.SummaryMessage``)."""
-
-    @abstractmethod
-    def view(self, line: str) -> LiveView:
-        """Sequence number, watermark, counters, settings and health."""
-
-    @abstractmethod
-    def field(self, line: str, track: str, rail: str) -> RailField:
-        """A rail's current fields."""
-
-    @abstractmethod
-    def state_copy(self, line: str) -> StateCopy:
-        """An exact snapshot of the current state, for a what-if."""
-
-    @abstractmethod
-    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
-        """Store and apply a command; ``{"accepted": True, "seq": n}`` or a reason."""
-
-
-class _SnapshotCache:
-    """The newest snapshot of a line by sequence number (one entry per line)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._items: dict[str, StateCopy] = {}
-
-    def get(self, line: str, seq: int, watermark_ns: int) -> StateCopy | None:
-        with self._lock:
-            found = self._items.get(line)
-        if found is not None and (found.seq, found.watermark_ns) == (seq, watermark_ns):
-            return found
-        return None
-
-    def put(self, line: str, state: StateCopy) -> None:
-        with self._lock:
-            self._items[line] = state
-
-
-class MemorySource(TwinSource):
-    """Handlers held in memory: reads and commands under one lock (tests, notebooks)."""
-
-    mode = "memory"
-
-    def __init__(
-        self,
-        handlers: dict[str, TwinHandler],
-        command_key: str | None = None,
-        handler_settings: HandlerSettings | None = None,
-    ) -> None:
-        super().__init__(sorted(handlers))
-        self.handlers = handlers
-        self.lock = threading.Lock()
-        self._key = SecretStr(command_key) if command_key is not None else None
-        self._handler_settings = handler_settings or HandlerSettings()
-
-    @override
-    def readiness(self) -> str | None:
-        return None
-
-    @override
-    def line_model(self, line: str) -> LineModel:
-        return self.handlers[line].model.line
-
-    @property
-    @override
-    def command_key(self) -> SecretStr | None:
-        return self._key
-
-    @property
-    @override
-    def handler_settings(self) -> HandlerSettings:
-        return self._handler_settings
-
-    def _read(self, line: str, reader: Callable[[TwinHandler], T]) -> T:
-        with self.lock:
-            return reader(self.handlers[line])
-
-    @override
-    def summary(self, line: str) -> dict[str, Any]:
-        def read(handler: TwinHandler) -> dict[str, Any]:
-            tracks = {t: track_summary(handler, t) for t in handler.model.line.geometry}
-            return line_summary(handler, tracks)
-
-        return self._read(line, read)
-
-    @override
-    def view(self, line: str) -> LiveView:
-        return self._read(line, _view)
-
-    @override
-    def field(self, line: str, track: str, rail: str) -> RailField:
-        return self._read(line, lambda h: _rail_field(h, track, rail))
-
-    @override
-    def state_copy(self, line: str) -> StateCopy:
-        return self._read(line, lambda h: StateCopy(h.seq, h.watermark_ns, h.snapshot()))
-
-    @override
-    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
-        refused = _authorise(self._key, command)
-        if refused is not None:
-            return {"accepted": False, "reason": refused}
-        stored = command.model_copy(update={"api_key": None})
-        with self.lock:
-            handler = self.handlers[line]
-            out = handler.handle(stored)
-            if out.accepted:
-                return {"accepted": True, "seq": handler.seq}
-            reason = out.errors[0].reason if out.errors else "duplicate"
-            return {"accepted": False, "reason": reason}
-
-
-class LocalSource(TwinSource):
-    """A ``Daemon`` in this process.
-
-    With ``owns=True`` (``LocalSource.create``) ``open`` starts the daemon and ``close``
-    stops it; otherwise whoever made the daemon runs it (``lubtwin daemon --http``).
-    """
-
-    mode = "in-process"
-
-    def __init__(self, daemon: Daemon, *, owns: bool = False) -> None:
-        super().__init__([c.id for c in daemon.configs])
-        self.daemon = daemon
-        self.owns = owns
-        self._snapshots = _SnapshotCache()
-        self._open_lock = threading.Lock()
-        self._started = False
-
-    @classmethod
-    def create(cls, settings: DaemonSettings, configs: list[LineConfig]) -> "LocalSource":
-        """A source that starts and stops its own daemon."""
-        return cls(Daemon(settings, configs), owns=True)
-
-    @override
-    def open(self) -> None:
-        with self._open_lock:
-            if self.owns and not self._started:
-                self.daemon.start()
-                self._started = True
-
-    @override
-    def close(self) -> None:
-        with self._open_lock:
-            if self.owns and self._started:
-                self.daemon.stop()
-                self._started = False
-
-    @override
-    def bus(self) -> zenoh.Session | None:
-        return self.daemon.session
-
-    @override
-    def readiness(self) -> str | None:
-        if self.daemon.ready.is_set():
-            return None
-        return "the daemon is loading its state and warming up the JIT"
-
-    @override
-    def line_model(self, line: str) -> LineModel:
-        return self.daemon.lines[line].line
-
-    @property
-    @override
-    def command_key(self) -> SecretStr | None:
-        return self.daemon.settings.command_key
-
-    @property
-    @override
-    def handler_settings(self) -> HandlerSettings:
-        settings = self.daemon.settings
-        return HandlerSettings(
-            reorder_window_s=settings.reorder_window_s, dispense_wait_s=settings.dispense_wait_s
-        )
-
-    @override
-    def summary(self, line: str) -> dict[str, Any]:
-        runtime = self.daemon.lines[line]
-        return self.daemon.read(line, lambda h: line_summary(h, dict(runtime.track_summaries)))
-
-    @override
-    def view(self, line: str) -> LiveView:
-        return self.daemon.read(line, _view)
-
-    @override
-    def field(self, line: str, track: str, rail: str) -> RailField:
-        return self.daemon.read(line, lambda h: _rail_field(h, track, rail))
-
-    @override
-    def state_copy(self, line: str) -> StateCopy:
-        seq, watermark = self.daemon.read(line, lambda h: (h.seq, h.watermark_ns))
-        found = self._snapshots.get(line, seq, watermark)
-        if found is not None:
-            return found
-        state = self.daemon.read(line, lambda h: StateCopy(h.seq, h.watermark_ns, h.snapshot()))
-        self._snapshots.put(line, state)
-        return state
-
-    @override
-    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
-        try:
-            return self.daemon.submit_command(line, command)
-        except TimeoutError:
-            raise Unavailable(
-                f"the daemon did not apply command {command.command_id} in time; it may be "
-                "stopping or overloaded"
-            ) from None
-
-
-class ZenohSource(TwinSource):
-    """A daemon elsewhere, read over Zenoh (``lubtwin api --connect ENDPOINT``)."""
-
-    mode = "zenoh"
-
-    def __init__(
-        self,
-        zenoh_settings: ZenohSettings,
-        configs: list[LineConfig],
-        settings: ApiSettings | None = None,
-    ) -> None:
-        super().__init__([c.id for c in configs])
-        self.zenoh_settings = zenoh_settings
-        self.configs = configs
-        self.settings = settings or ApiSettings()
-        self.session: zenoh.Session | None = None
-        self._lines: dict[str, LineModel] = {}
-        self._open_lock = threading.Lock()
-        self._handlers: dict[str, tuple[int, TwinHandler]] = {}  # line -> (seq, restored)
-        self._handlers_lock = threading.Lock()
-        self._reachable_until = 0.0
-
-    @override
-    def open(self) -> None:
-        with self._open_lock:
-            if self.session is not None:
-                return
-            lines = {c.id: LineModel(c) for c in self.configs}
-            for line in lines.values():
-                warm_up(line)
-            self.session = zenoh.open(self.zenoh_settings.zenoh_config())
-            self._lines = lines
-
-    @override
-    def close(self) -> None:
-        with self._open_lock:
-            if self.session is not None:
-                self.session.close()  # type: ignore[no-untyped-call]
-                self.session = None
-
-    @override
-    def bus(self) -> zenoh.Session | None:
-        return self.session
-
-    @override
-    def readiness(self) -> str | None:
-        if self.session is None or not self._lines:
-            return "connecting to Zenoh and warming up the JIT"
-        if time.monotonic() < self._reachable_until:
-            return None
-        session = self.session
-        for line in self.line_ids:
-            # the daemon declares its token once it has loaded the state and warmed up
-            key = topic(line, "daemon")
-            timeout = min(1.0, self.settings.zenoh_timeout_s)
-            tokens = [r for r in session.liveliness().get(key, timeout=timeout) if r.ok]
-            if not tokens:
-                return f"no daemon serves line {line!r} (no liveliness token {key})"
-        self._reachable_until = time.monotonic() + 2.0
-        return None
-
-    @override
-    def line_model(self, line: str) -> LineModel:
-        return self._lines[line]
-
-    @property
-    @override
-    def command_key(self) -> SecretStr | None:
-        return self.settings.command_key
-
-    @property
-    @override
-    def handler_settings(self) -> HandlerSettings:
-        return HandlerSettings(
-            reorder_window_s=self.settings.reorder_window_s,
-            dispense_wait_s=self.settings.dispense_wait_s,
-        )
-
-    # ----- queries -----------------------------------------------------------------------
-    def _replies(
-        self, key: str, payload: bytes | None = None, timeout_s: float | None = None
-    ) -> list[zenoh.Reply]:
-        session = self.session
-        if session is None:
-            raise NotReady("the API is not connected to Zenoh yet")
-        timeout = self.settings.zenoh_timeout_s if timeout_s is None else timeout_s
-        try:
-            if payload is None:
-                return list(session.get(key, timeout=timeout))
-            return list(session.get(key, payload=payload, timeout=timeout))
-        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
-            raise Unavailable(f"the Zenoh query on {key} failed: {exc}") from None
-
-    def _ok(self, key: str) -> list[zenoh.Sample]:
-        samples = [r.ok for r in self._replies(key) if r.ok is not None]
-        if not samples:
-            raise Unavailable(
-                f"no daemon answered on {key} within {self.settings.zenoh_timeout_s:g} s"
-            )
-        return samples
-
-    @override
-    def summary(self, line: str) -> dict[str, Any]:
-        sample = self._ok(topic(line, "state", "summary"))[0]
-        summary: dict[str, Any] = json.loads(sample.payload.to_bytes())
-        return summary
-
-    def _snapshot(self, line: str) -> tuple[int, bytes]:
-        sample = self._ok(topic(line, "state", "snapshot"))[0]
-        meta = {} if sample.attachment is None else json.loads(sample.attachment.to_bytes())
-        return int(meta.get("seq", -1)), sample.payload.to_bytes()
-
-    def _handler(self, line: str) -> tuple[TwinHandler, bytes]:
-        seq, data = self._snapshot(line)
-        with self._handlers_lock:
-            found = self._handlers.get(line)
-        if found is not None and found[0] == seq and seq >= 0:
-            return found[1], data
-        try:
-            handler = TwinHandler.restore(self._lines[line], data, self.handler_settings)
-        except TwinError as exc:
-            raise Unavailable(
-                f"the daemon's state of line {line} does not fit this API's config of it: {exc}"
-            ) from None
-        with self._handlers_lock:
-            self._handlers[line] = (handler.seq, handler)
-        return handler, data
-
-    @override
-    def view(self, line: str) -> LiveView:
-        handler, _ = self._handler(line)
-        return _view(handler)
-
-    @override
-    def field(self, line: str, track: str, rail: str) -> RailField:
-        samples = self._ok(topic(line, "state", "*", track, rail))
-        values: dict[str, tuple[FieldMeta, FloatArray]] = {}
-        for sample in samples:
-            if sample.attachment is None:
-                continue
-            meta, array = decode_field(sample.payload.to_bytes(), sample.attachment.to_bytes())
-            values[meta.quantity] = (meta, array)
-        if set(values) != {"mu", "lubricant_mg"}:
-            raise Unavailable(f"the daemon gave incomplete fields for {line}/{track}/{rail}")
-        meta = values["mu"][0]
-        return RailField(meta.seq, meta.event_time_ns, values["mu"][1], values["lubricant_mg"][1])
-
-    @override
-    def state_copy(self, line: str) -> StateCopy:
-        handler, data = self._handler(line)
-        return StateCopy(handler.seq, handler.watermark_ns, data)
-
-    @override
-    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
-        key = topic(line, "command", "lubricator")
-        replies = self._replies(
-            key, command.model_dump_json().encode(), self.settings.command_timeout_s
-        )
-        for reply in replies:
-            if reply.ok is not None:
-                body = reply.ok.payload
-            elif reply.err is not None:
-                body = reply.err.payload
-            else:
-                continue
-            answer: dict[str, Any] = json.loads(body.to_bytes())
-            return answer
-        raise Unavailable(f"no daemon answered the command on {key}")
-
-
-# ----- the service ----------------------------------------------------------------------
 
 
 def package_version(name: str) -> str:
@@ -814,7 +313,7 @@ class TwinService:
                 "this request changes the twin: send the API key in the X-API-Key header",
                 headers={"WWW-Authenticate": "ApiKey"},
             )
-        if not secrets.compare_digest(given.encode(), configured.get_secret_value().encode()):
+        if not key_matches(given, configured):
             raise Forbidden("wrong API key in the X-API-Key header")
 
     def update_lubricator(

@@ -1,4 +1,12 @@
-"""Encoding of bus messages: field samples, events from model objects, JSON helpers."""
+"""Every message on the bus, both ways: bytes <-> schemas (``services.bus.keys`` names where).
+
+- fields: float32 little-endian values, a ``FieldMeta`` JSON attachment;
+- events and commands: their ``schemas.events`` model as JSON (reading an *input* strictly,
+  with the twin's error wording, is ``services.core.handler.parse_event``);
+- acks, error reports: ``Ack`` and ``ErrorReport`` JSON;
+- summaries and query answers: compact JSON (``json_bytes``);
+- the state snapshot: ``TwinHandler.snapshot()`` bytes with ``{"seq": n}`` attached.
+"""
 
 import json
 from typing import Any
@@ -6,37 +14,59 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from schemas.events import DispenseEvent, FieldMeta, PassageEvent
+from schemas.events import (
+    Ack,
+    DispenseEvent,
+    ErrorReport,
+    FieldMeta,
+    LubricatorCommand,
+    PassageEvent,
+)
+from services.bus.keys import Quantity
 from services.core.handler import FieldUpdate
 from twin.events import Dispense, Passage
 
 
-def topic(line: str, *parts: str) -> str:
-    """A key expression under ``lubtwin/<line>/``."""
-    return "/".join(("lubtwin", line, *parts))
-
-
-def encode_field(
-    update: FieldUpdate, line: str, quantity: str, segment_length_m: float
+# ----- fields ----------------------------------------------------------------------------
+def field_sample(
+    values: npt.NDArray[Any],
+    *,
+    line: str,
+    track: str,
+    rail: str,
+    quantity: Quantity,
+    segment_length_m: float,
+    seq: int,
+    event_time_ns: int,
 ) -> tuple[bytes, bytes]:
-    """(payload, attachment) of one field sample: float32 LE values and JSON metadata."""
-    values = update.mu if quantity == "mu" else update.lubricant_mg
+    """(payload, attachment) of a whole rail's field: float32 LE values and JSON metadata."""
     meta = FieldMeta(
         line=line,
-        track=update.track,
-        rail=update.rail,
+        track=track,
+        rail=rail,
         quantity=quantity,
         first_chainage_m=0.0,
         segment_length_m=segment_length_m,
         count=int(values.shape[0]),
-        seq=update.seq,
-        event_time_ns=update.event_time_ns,
+        seq=seq,
+        event_time_ns=event_time_ns,
     )
     return np.ascontiguousarray(values, dtype="<f4").tobytes(), meta.model_dump_json().encode()
 
 
+def encode_field(
+    update: FieldUpdate, line: str, quantity: Quantity, segment_length_m: float
+) -> tuple[bytes, bytes]:
+    """(payload, attachment) of one quantity of a handler's field update."""
+    return field_sample(
+        update.mu if quantity == "mu" else update.lubricant_mg,
+        line=line, track=update.track, rail=update.rail, quantity=quantity,
+        segment_length_m=segment_length_m, seq=update.seq, event_time_ns=update.event_time_ns,
+    )
+
+
 def decode_field(payload: bytes, attachment: bytes) -> tuple[FieldMeta, npt.NDArray[np.float32]]:
-    """Inverse of ``encode_field``."""
+    """Inverse of ``field_sample``; ``ValueError`` if values and metadata disagree."""
     meta = FieldMeta.model_validate_json(attachment)
     values = np.frombuffer(payload, dtype="<f4")
     if values.shape[0] != meta.count:
@@ -72,6 +102,44 @@ def dispense_event(dispense: Dispense) -> DispenseEvent:
     )
 
 
+# ----- events, commands, acks, errors -----------------------------------------------------
+def encode_message(message: PassageEvent | DispenseEvent | LubricatorCommand | Ack | ErrorReport) -> bytes:
+    """The JSON bytes of a schema message as published."""
+    return message.model_dump_json().encode()
+
+
+def without_key(command: LubricatorCommand) -> LubricatorCommand:
+    """The command as stored, logged and applied: its ``api_key`` removed."""
+    return command.model_copy(update={"api_key": None})
+
+
+def decode_ack(payload: bytes) -> Ack:
+    """An ``Ack`` from ``acks``; ``pydantic.ValidationError`` if it is not one."""
+    return Ack.model_validate_json(payload)
+
+
+def decode_error_report(payload: bytes) -> ErrorReport:
+    """An ``ErrorReport`` from ``errors``; ``pydantic.ValidationError`` if it is not one."""
+    return ErrorReport.model_validate_json(payload)
+
+
+# ----- JSON: summaries, answers, the snapshot's attachment ---------------------------------
 def json_bytes(data: Any) -> bytes:
     """Compact JSON (NaN refused: every published number is finite)."""
     return json.dumps(data, separators=(",", ":"), allow_nan=False).encode()
+
+
+def decode_json(payload: bytes) -> Any:
+    """Inverse of ``json_bytes`` (``ValueError`` if it is not JSON)."""
+    return json.loads(payload)
+
+
+def snapshot_attachment(seq: int) -> bytes:
+    """What a ``state/snapshot`` answer carries besides the state: its sequence number."""
+    return json_bytes({"seq": seq})
+
+
+def snapshot_seq(attachment: bytes | None) -> int:
+    """The sequence number of a ``state/snapshot`` answer, -1 if it carries none."""
+    meta = {} if attachment is None else json.loads(attachment)
+    return int(meta.get("seq", -1))

@@ -5,7 +5,7 @@ takes messages in batches, validates them, stores the accepted ones in the journ
 commit per batch), applies them through the one handler and publishes fields, acks, errors
 and summaries. Queries read the state under the same lock.
 
-Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``):
+Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``; ``services.bus.keys``):
 
 - in: ``events/passage``, ``events/dispense`` (JSON, ``schemas.events``);
 - out: ``friction/<track>/<rail>``, ``lubricant/<track>/<rail>`` (float32 LE + JSON
@@ -31,7 +31,16 @@ import zenoh
 
 from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
-from services.bus.codec import encode_field, json_bytes, topic
+from services.bus.auth import key_matches
+from services.bus.client import TwinClient
+from services.bus.codec import (
+    encode_field,
+    encode_message,
+    json_bytes,
+    snapshot_attachment,
+    without_key,
+)
+from services.bus.keys import EVENT_KINDS, QUANTITIES, LineKeys
 from services.core.handler import (
     Event,
     HandlerSettings,
@@ -81,6 +90,11 @@ class LineRuntime:
     since_snapshot: int = 0
     journal_pos: int = 0
     log: McapDayLog | None = None
+
+    @property
+    def keys(self) -> LineKeys:
+        """The line's key expressions."""
+        return LineKeys(self.name)
 
 
 def warm_up(line: LineModel) -> None:
@@ -167,15 +181,13 @@ class Daemon:
     def _claim(self, name: str) -> None:
         """Refuse a line another daemon on the network already serves."""
         assert self.session is not None
-        key = topic(name, "daemon")
-        replies = self.session.liveliness().get(key, timeout=self.settings.liveliness_timeout_s)
-        for reply in replies:
-            if reply.ok is not None:
-                raise DaemonError(
-                    f"line {name!r} is already served by another daemon on this Zenoh network "
-                    f"(liveliness token {reply.ok.key_expr}); stop it, or run this config "
-                    "under another name with --as-line"
-                )
+        token = TwinClient(self.session, name).daemon_token(self.settings.liveliness_timeout_s)
+        if token is not None:
+            raise DaemonError(
+                f"line {name!r} is already served by another daemon on this Zenoh network "
+                f"(liveliness token {token}); stop it, or run this config "
+                "under another name with --as-line"
+            )
 
     def _load_line(self, config: LineConfig) -> LineRuntime:
         line = LineModel(config)
@@ -225,13 +237,13 @@ class Daemon:
 
     def _declare(self, runtime: LineRuntime) -> None:
         assert self.session is not None
-        session, name = self.session, runtime.name
+        session, keys = self.session, runtime.keys
         block = zenoh.CongestionControl.BLOCK
-        keys = [topic(name, "summary"), topic(name, "errors"), topic(name, "acks")]
+        published = [keys.summary, keys.errors, keys.acks]
         for track in runtime.line.geometry:
             for rail in ("left", "right"):
-                keys += [topic(name, "friction", track, rail), topic(name, "lubricant", track, rail)]
-        for key in keys:
+                published += [keys.field("mu", track, rail), keys.field("lubricant_mg", track, rail)]
+        for key in published:
             publisher = session.declare_publisher(key, congestion_control=block, express=True)
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
@@ -239,23 +251,23 @@ class Daemon:
         # the events arrived; two subscribers would let a burst of passages overtake the
         # dispenses sent before them.
         self._declared.append(
-            session.declare_subscriber(topic(name, "events", "*"), self._on_sample(runtime))
+            session.declare_subscriber(keys.events, self._on_sample(runtime))
         )
         self._declared.append(
-            session.declare_queryable(topic(name, "state", "**"), self._on_state_query(runtime))
+            session.declare_queryable(keys.state, self._on_state_query(runtime))
         )
         self._declared.append(
-            session.declare_queryable(topic(name, "command", "**"), self._on_command(runtime))
+            session.declare_queryable(keys.commands, self._on_command(runtime))
         )
-        self._declared.append(session.liveliness().declare_token(topic(name, "daemon")))
+        self._declared.append(session.liveliness().declare_token(keys.daemon))
 
     # ----- inbound -----------------------------------------------------------------------
     def _on_sample(self, runtime: LineRuntime) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            kind = key.rsplit("/", 1)[-1]
+            kind = runtime.keys.event_kind(key)
             payload = sample.payload.to_bytes()
-            if kind not in ("passage", "dispense"):
+            if kind not in EVENT_KINDS:
                 reason = f"unknown event kind {kind!r} in {key}: expected events/passage or events/dispense"
                 self._queue.put(_Inbound(runtime.name, "invalid", key, payload, reason=reason))
                 return
@@ -265,11 +277,11 @@ class Daemon:
 
     def submit(self, line: str, kind: InputKind, payload: bytes, key: str = "") -> None:
         """Queue a message as if it had arrived on the bus (in-process drivers)."""
-        self._queue.put(_Inbound(line, kind, key or topic(line, "events", kind), payload))
+        self._queue.put(_Inbound(line, kind, key or LineKeys(line).event(kind), payload))
 
     def _on_command(self, runtime: LineRuntime) -> Callable[[zenoh.Query], None]:
         def callback(query: zenoh.Query) -> None:
-            reply_key = topic(runtime.name, "command", "lubricator")
+            reply_key = runtime.keys.command_lubricator
             try:
                 answer = self._command(runtime, query)
                 query.reply(reply_key, json_bytes(answer))
@@ -305,16 +317,17 @@ class Daemon:
         if runtime is None:
             return {"accepted": False, "reason": f"unknown line {line!r}"}
         key = self.settings.command_key
-        if key is None or command.api_key != key.get_secret_value():
-            reason = (
-                "commands are disabled: the daemon has no command key configured"
-                if key is None else "command refused: wrong or missing api_key"
-            )
-            return {"accepted": False, "reason": reason}
-        stored = command.model_copy(update={"api_key": None}).model_dump_json().encode()
+        if key is None:
+            return {
+                "accepted": False,
+                "reason": "commands are disabled: the daemon has no command key configured",
+            }
+        if not key_matches(command.api_key, key):
+            return {"accepted": False, "reason": "command refused: wrong or missing api_key"}
+        stored = encode_message(without_key(command))
         future: Future[dict[str, Any]] = Future()
         self._queue.put(
-            _Inbound(line, "command", key_expr or topic(line, "command", "lubricator"), stored, future)
+            _Inbound(line, "command", key_expr or runtime.keys.command_lubricator, stored, future)
         )
         return future.result(timeout=30.0)
 
@@ -345,20 +358,20 @@ class Daemon:
     def _state_replies(
         self, runtime: LineRuntime, asked: zenoh.KeyExpr
     ) -> list[tuple[str, bytes, bytes | None]]:
-        name, handler = runtime.name, runtime.handler
+        name, handler, keys = runtime.name, runtime.handler, runtime.keys
         replies: list[tuple[str, bytes, bytes | None]] = []
-        snapshot_key = topic(name, "state", "snapshot")
+        snapshot_key = keys.state_snapshot
         if str(asked) == snapshot_key:
-            return [(snapshot_key, handler.snapshot(), json_bytes({"seq": handler.seq}))]
-        summary_key = topic(name, "state", "summary")
+            return [(snapshot_key, handler.snapshot(), snapshot_attachment(handler.seq))]
+        summary_key = keys.state_summary
         if asked.intersects(zenoh.KeyExpr(summary_key)):
             replies.append(
                 (summary_key, json_bytes(line_summary(handler, runtime.track_summaries)), None)
             )
         for track in runtime.line.geometry:
             for update in handler.current_fields(track):
-                for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
-                    key = topic(name, "state", word, track, update.rail)
+                for quantity in QUANTITIES:
+                    key = keys.state_field(quantity, track, update.rail)
                     if asked.intersects(zenoh.KeyExpr(key)):
                         payload, attachment = encode_field(
                             update, name, quantity, runtime.line.dx_m
@@ -447,9 +460,9 @@ class Daemon:
         for name in {name for name, _ in changed}:
             runtime = self.lines[name]
             summary = json_bytes(line_summary(runtime.handler, runtime.track_summaries))
-            runtime.publishers[topic(name, "summary")].put(summary)
+            runtime.publishers[runtime.keys.summary].put(summary)
             if runtime.log is not None:
-                runtime.log.log_output(topic(name, "summary"), summary)
+                runtime.log.log_output(runtime.keys.summary, summary)
             if runtime.since_snapshot >= self.settings.snapshot_every:
                 self._snapshot(runtime)
 
@@ -458,24 +471,24 @@ class Daemon:
             item.reply.set_result(answer)
 
     def _publish(self, runtime: LineRuntime, outputs: Outputs) -> None:
-        name = runtime.name
+        name, keys = runtime.name, runtime.keys
         for update in outputs.fields:
-            for quantity, word in (("mu", "friction"), ("lubricant_mg", "lubricant")):
+            for quantity in QUANTITIES:
                 payload, attachment = encode_field(update, name, quantity, runtime.line.dx_m)
-                key = topic(name, word, update.track, update.rail)
+                key = keys.field(quantity, update.track, update.rail)
                 runtime.publishers[key].put(payload, attachment=attachment)
                 if runtime.log is not None:
                     runtime.log.log_output(key, payload, attachment, update.event_time_ns)
         for ack in outputs.acks:
-            body = ack.model_dump_json().encode()
-            runtime.publishers[topic(name, "acks")].put(body)
+            body = encode_message(ack)
+            runtime.publishers[keys.acks].put(body)
             if runtime.log is not None:
-                runtime.log.log_output(topic(name, "acks"), body)
+                runtime.log.log_output(keys.acks, body)
         self._publish_errors(runtime, outputs.errors)
 
     def _publish_errors(self, runtime: LineRuntime, errors: list[Any]) -> None:
         for report in errors:
-            runtime.publishers[topic(runtime.name, "errors")].put(report.model_dump_json().encode())
+            runtime.publishers[runtime.keys.errors].put(encode_message(report))
             if runtime.log is not None:
                 runtime.log.log_error(report)
 
@@ -502,13 +515,3 @@ def redact_key(payload: bytes) -> bytes:
     if isinstance(body, dict) and "api_key" in body:
         body["api_key"] = None
     return json.dumps(body).encode()
-
-
-def main(settings: DaemonSettings, configs: list[LineConfig], stop: threading.Event) -> None:
-    """Run the daemon until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
-    daemon = Daemon(settings, configs)
-    daemon.start()
-    try:
-        stop.wait()
-    finally:
-        daemon.stop()

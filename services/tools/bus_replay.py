@@ -16,7 +16,9 @@ import zenoh
 from pydantic import ValidationError
 
 from schemas.events import Ack
-from services.bus.codec import json_bytes, topic
+from services.bus.client import BusClientError, TwinClient
+from services.bus.codec import json_bytes
+from services.bus.keys import LineKeys, rename
 from services.core.handler import TwinHandler
 from services.log.day_log import DayLog, InputRecord
 from services.tools.replay import (
@@ -31,6 +33,13 @@ from services.tools.replay import (
 )
 from twin.line_model import LineModel
 from twin.model import TwinError
+
+PRESENCE_TIMEOUT_S = 2.0
+"""How long to look for the daemon serving the target line (s)."""
+QUERY_TIMEOUT_S = 5.0
+"""How long to wait for the twin's state (s)."""
+COMMAND_TIMEOUT_S = 30.0
+"""How long to wait for a command's answer (s): it is applied in order with the events."""
 
 
 @dataclass
@@ -140,28 +149,21 @@ class BusReport:
         return out
 
 
-def line_is_served(session: zenoh.Session, line: str, timeout_s: float = 2.0) -> bool:
-    """Whether a daemon holds the liveliness token of ``line``."""
-    replies = session.liveliness().get(topic(line, "daemon"), timeout=timeout_s)
-    return any(reply.ok is not None for reply in replies)
-
-
-def query_twin(
-    session: zenoh.Session, line: LineModel, timeout_s: float = 5.0
-) -> TwinHandler | None:
+def query_twin(client: TwinClient, line: LineModel) -> TwinHandler | None:
     """The state of the twin serving ``line`` (its ``state/snapshot``), or None if none answers."""
-    replies = session.get(topic(line.id, "state", "snapshot"), timeout=timeout_s)
-    for reply in replies:
-        if reply.ok is None:
-            continue
-        try:
-            return TwinHandler.restore(line, reply.ok.payload.to_bytes())
-        except TwinError as exc:
-            raise ReplayError(
-                f"the twin serving lubtwin/{line.id} holds a state of another geometry than "
-                f"this file's line: {exc}"
-            ) from None
-    return None
+    try:
+        answer = client.snapshot()
+    except BusClientError as exc:
+        raise ReplayError(f"asking the twin's state failed: {exc}") from None
+    if answer is None:
+        return None
+    try:
+        return TwinHandler.restore(line, answer.data)
+    except TwinError as exc:
+        raise ReplayError(
+            f"the twin serving {client.keys.prefix} holds a state of another geometry than "
+            f"this file's line: {exc}"
+        ) from None
 
 
 def _event_id(record: InputRecord) -> str | None:
@@ -207,8 +209,9 @@ def replay_to_bus(
     ids = [i for i in (_event_id(r) for r in records) if i is not None]
     report.events_in_selection = len(ids)
     answers = _Answers(sent_ids=set(ids))
+    client = TwinClient(session, name, timeout_s=QUERY_TIMEOUT_S)
     if wait_for_acks:
-        if not line_is_served(session, name):
+        if not client.is_served(timeout_s=PRESENCE_TIMEOUT_S):
             raise ReplayError(
                 f"no twin serves lubtwin/{name} (no daemon token): start one beside the live "
                 f"twin, e.g. lubtwin daemon --config {day.config().id} --as-line {name} "
@@ -216,7 +219,7 @@ def replay_to_bus(
                 "without acks (--no-acks)"
             )
         model_line = LineModel(config)
-        twin = query_twin(session, model_line)
+        twin = query_twin(client, model_line)
         if twin is not None:
             report.held_before = len(set(ids) & twin.seen_ids)
             if ids and report.held_before == len(ids) and not force:
@@ -233,8 +236,9 @@ def replay_to_bus(
     declared: list[Any] = []
     try:
         if wait_for_acks:
-            declared.append(session.declare_subscriber(topic(name, "acks"), answers.on_ack))
-            declared.append(session.declare_subscriber(topic(name, "errors"), answers.on_error))
+            keys = LineKeys(name)
+            declared.append(session.declare_subscriber(keys.acks, answers.on_ack))
+            declared.append(session.declare_subscriber(keys.errors, answers.on_error))
         # let our subscriptions reach the daemon, and a new session learn the routes of others
         time.sleep(SETTLE_S)
         publishers: dict[str, zenoh.Publisher] = {}
@@ -249,11 +253,11 @@ def replay_to_bus(
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            key = _rename(record.topic, source, name)
+            key = rename(record.topic, source, name)
             if record.kind == "command":
                 if wait_for_acks:
                     answers.wait(sent, answer_timeout_s)  # commands apply in order
-                if _send_command(session, key, record.payload, command_key):
+                if _send_command(client, record.payload, command_key):
                     report.commands_sent += 1
                 else:
                     report.commands_skipped += 1
@@ -295,12 +299,7 @@ def replay_to_bus(
     return report
 
 
-def _rename(key: str, source: str, target: str) -> str:
-    prefix = f"lubtwin/{source}/"
-    return f"lubtwin/{target}/{key.removeprefix(prefix)}" if key.startswith(prefix) else key
-
-
-def _send_command(session: zenoh.Session, key: str, payload: bytes, command_key: str | None) -> bool:
+def _send_command(client: TwinClient, payload: bytes, command_key: str | None) -> bool:
     """Send a recorded command with the key; False if there is no key or it was refused."""
     if command_key is None:
         return False
@@ -311,9 +310,9 @@ def _send_command(session: zenoh.Session, key: str, payload: bytes, command_key:
     if not isinstance(body, dict):
         return False
     body["api_key"] = command_key
-    for reply in session.get(key, payload=json_bytes(body), timeout=30.0):
-        if reply.ok is not None:
-            answer = json.loads(reply.ok.payload.to_bytes())
-            return bool(answer.get("accepted"))
-    return False
+    try:
+        answer = client.command(json_bytes(body), timeout_s=COMMAND_TIMEOUT_S)
+    except BusClientError:
+        return False
+    return bool(answer.get("accepted"))
 

@@ -41,7 +41,8 @@ from pathlib import Path
 import zenoh
 
 from schemas.line import LineConfig
-from services.bus.codec import topic
+from services.bus.client import BusClientError, TwinClient
+from services.bus.keys import EVENT_KINDS, LineKeys
 from services.core.handler import InputError, TwinHandler, parse_event
 from services.log.day_log import McapDayLog, event_time_of
 from twin.line_model import LineModel
@@ -60,7 +61,7 @@ class RecorderError(ValueError):
 
 def default_keys(line: str) -> tuple[str, ...]:
     """What a recorder takes by default: the line's input events."""
-    return (topic(line, "events", "*"),)
+    return (LineKeys(line).events,)
 
 
 class TwinStateSource:
@@ -101,16 +102,19 @@ class TwinStateSource:
         the twin may not have applied yet what the recorder has logged.
         """
         deadline = time.monotonic() + self.timeout_s
-        key = topic(self.line.id, "state", "snapshot")
+        client = TwinClient(self.session, self.line.id)
+        key = client.keys.state_snapshot
         self._seq, self._watermark_ns, self._data, self.answered = 0, 0, None, False
         while True:
             left = max(0.05, deadline - time.monotonic())
             handler: TwinHandler | None = None
-            data = b""
-            for reply in self.session.get(key, timeout=left):
-                if reply.ok is None:
-                    continue
-                data = reply.ok.payload.to_bytes()
+            try:
+                answer = client.snapshot(timeout_s=left)
+            except BusClientError as exc:
+                log.warning("asking the twin's state failed: %s", exc)
+                answer = None
+            if answer is not None:
+                data = answer.data
                 try:
                     handler = TwinHandler.restore(self.line, data)
                 except (TwinError, ValueError, KeyError) as exc:
@@ -170,12 +174,12 @@ class Recorder:
             config = config.model_copy(update={"id": name})
         self.config = config
         self.name = name
-        self.prefix = f"lubtwin/{name}/"
+        self.line_keys = LineKeys(name)
         self.keys = tuple(keys) if keys else default_keys(name)
         for key in self.keys:
-            if not key.startswith(self.prefix):
+            if self.line_keys.relative(key) is None:
                 raise RecorderError(
-                    f"key expression {key!r} is not below {self.prefix}: a recorder records one "
+                    f"key expression {key!r} is not below {self.line_keys.prefix}: a recorder records one "
                     f"line (give --line to record another)"
                 )
             try:
@@ -266,8 +270,8 @@ class Recorder:
         self._fetched_at = time.monotonic()
 
     def _write(self, item: _Received) -> None:
-        rest = item.key.removeprefix(self.prefix)
-        if not rest.startswith("events/"):
+        kind = self.line_keys.event_kind(item.key)
+        if kind is None:
             try:
                 self._log.log_output(item.key, item.payload, item.attachment)
                 self.stats.outputs += 1
@@ -276,8 +280,7 @@ class Recorder:
                 self.stats.dropped += 1
             self._note_file()
             return
-        kind = rest.removeprefix("events/")
-        kind = kind if kind in ("passage", "dispense") else "invalid"  # as the daemon logs it
+        kind = kind if kind in EVENT_KINDS else "invalid"  # as the daemon logs it
         event_time_ns: int | None = None
         event_id: str | None = None
         if kind != "invalid":

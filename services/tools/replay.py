@@ -58,6 +58,7 @@ from schemas.line import LineConfig
 from schemas.loading import ConfigError, _describe
 from schemas.lubricator import Lubricator, PulseController
 from services.bus.codec import dispense_event
+from services.bus.keys import LineKeys
 from services.core.handler import HandlerSettings, InputError, TwinHandler, parse_event
 from services.core.summaries import line_summary, track_summary
 from services.log.day_log import DayLog, InputRecord, McapLogError, read_day
@@ -145,8 +146,7 @@ class Selection:
     def select(self, inputs: Iterable[InputRecord], line: str) -> Iterator[InputRecord]:
         """The selected inputs, in file order (``line``: the file's namespace)."""
         wanted = [
-            zenoh.KeyExpr(t if t.startswith("lubtwin/") else f"lubtwin/{line}/{t.lstrip('/')}")
-            for t in self.topics
+            zenoh.KeyExpr(LineKeys(line).resolve(t)) for t in self.topics
         ]
         for record in inputs:
             if wanted and not any(w.intersects(zenoh.KeyExpr(record.topic)) for w in wanted):

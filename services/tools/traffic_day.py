@@ -40,7 +40,8 @@ from pathlib import Path
 
 from schemas.events import DispenseEvent
 from schemas.lubricator import PulseController
-from services.bus.codec import passage_event, topic
+from services.bus.codec import passage_event
+from services.bus.keys import LineKeys
 from services.core.handler import TwinHandler
 from services.log.day_log import InputRecord, StartSnapshot, read_day, write_day_file
 from twin.controllers import controller_dispenses
@@ -167,7 +168,7 @@ def generate_day(
         for d in fired:
             timed.append((d.time_ns, 0, len(timed), _dispense_record(line, model, d)))
         payload = passage_event(passage).model_dump_json(exclude_none=True).encode()
-        record = InputRecord("passage", topic(line.id, "events", "passage"), payload,
+        record = InputRecord("passage", LineKeys(line.id).event("passage"), payload,
                              passage.exit_time_ns, passage.exit_time_ns)
         timed.append((passage.exit_time_ns, 1, len(timed), record))
     timed.sort(key=lambda t: t[:3])
@@ -260,7 +261,7 @@ def _dispense_record(line: LineModel, model: TwinModel, dispense: Dispense) -> I
         **amount,  # type: ignore[arg-type]
     )
     payload = event.model_dump_json(exclude_none=True).encode()
-    return InputRecord("dispense", topic(line.id, "events", "dispense"), payload,
+    return InputRecord("dispense", LineKeys(line.id).event("dispense"), payload,
                        dispense.time_ns, dispense.time_ns)
 
 

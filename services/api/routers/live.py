@@ -11,8 +11,8 @@ from fastapi.staticfiles import StaticFiles
 
 from services.api.deps import ServiceDep
 from services.api.errors import NotFound
-from services.api.live import LiveHub
 from services.api.routers.common import errors
+from services.api.stream import LiveHub
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 """The page: plain HTML, JavaScript and CSS, no build step and nothing from the network."""

@@ -1,4 +1,4 @@
-"""Live updates of a line for the web page: field and summary samples as server-sent events.
+"""The live stream of a line for the web page: field and summary samples as server-sent events.
 
 ``LiveHub`` subscribes, once per line and on the first stream of it, to the line's
 ``friction/**``, ``lubricant/**`` and ``summary`` keys on the source's Zenoh session (the
@@ -28,14 +28,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import anyio.to_thread
-import numpy as np
 import zenoh
 from fastapi.sse import ServerSentEvent
 
 from schemas.events import FieldMeta
 from services.api.errors import ApiError
 from services.api.service import TwinService
-from services.bus.codec import json_bytes, topic
+from services.api.sources.base import FloatArray
+from services.bus.codec import field_sample, json_bytes
+from services.bus.keys import QUANTITIES, LineKeys, Quantity
 
 log = logging.getLogger(__name__)
 
@@ -72,19 +73,13 @@ class _Subscription:
     subscribers: list[Any]
 
 
-QUANTITY_OF_WORD = {"friction": "mu", "lubricant": "lubricant_mg"}
-
-
 def _sample_key(line: str, key_expr: str) -> str | None:
     """The coalescing key of a sample on ``key_expr``, None if it is not one of ours."""
-    parts = key_expr.split("/")
-    if parts[:2] != ["lubtwin", line]:
-        return None
-    if parts[2:] == ["summary"]:
+    keys = LineKeys(line)
+    if key_expr == keys.summary:
         return "summary"
-    if len(parts) == 5 and parts[2] in QUANTITY_OF_WORD:
-        return f"{QUANTITY_OF_WORD[parts[2]]}/{parts[3]}/{parts[4]}"
-    return None
+    found = keys.parse_field(key_expr)
+    return None if found is None else f"{found.quantity}/{found.track}/{found.rail}"
 
 
 def _render(sample: _Sample) -> tuple[int, ServerSentEvent]:
@@ -113,14 +108,15 @@ def current_samples(service: TwinService, line: str) -> list[_Sample]:
     samples = []
     for track, rail in model.rails:
         values = source.field(line, track, rail)
-        for quantity, array in (("mu", values.mu), ("lubricant_mg", values.lubricant_mg)):
-            meta = FieldMeta(
-                line=line, track=track, rail=rail, quantity=quantity,
-                first_chainage_m=0.0, segment_length_m=model.dx_m, count=int(array.shape[0]),
-                seq=values.seq, event_time_ns=values.event_time_ns,
+        arrays: tuple[tuple[Quantity, FloatArray], ...] = (
+            ("mu", values.mu), ("lubricant_mg", values.lubricant_mg),
+        )
+        for quantity, array in arrays:
+            payload, attachment = field_sample(
+                array, line=line, track=track, rail=rail, quantity=quantity,
+                segment_length_m=model.dx_m, seq=values.seq, event_time_ns=values.event_time_ns,
             )
-            payload = np.ascontiguousarray(array, dtype="<f4").tobytes()
-            samples.append(_Sample(f"{quantity}/{track}/{rail}", payload, meta.model_dump_json().encode()))
+            samples.append(_Sample(f"{quantity}/{track}/{rail}", payload, attachment))
     samples.append(_Sample("summary", json_bytes(source.summary(line))))
     return samples
 
@@ -149,12 +145,11 @@ class LiveHub:
             found = self._subscriptions.get(line)
             if found is not None and found.session is session:
                 return True
-        callback = self._on_sample(line)
+        callback, keys = self._on_sample(line), LineKeys(line)
         subscribers = [
-            session.declare_subscriber(topic(line, word, "**"), callback)
-            for word in QUANTITY_OF_WORD
+            session.declare_subscriber(keys.fields(quantity), callback) for quantity in QUANTITIES
         ]
-        subscribers.append(session.declare_subscriber(topic(line, "summary"), callback))
+        subscribers.append(session.declare_subscriber(keys.summary, callback))
         with self._lock:
             old = self._subscriptions.get(line)
             self._subscriptions[line] = _Subscription(session, subscribers)

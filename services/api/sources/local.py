@@ -1,0 +1,139 @@
+"""``LocalSource``: a ``Daemon`` in this process.
+
+Reads run under the daemon's state lock (``Daemon.read``) and copy what they need; commands
+go through ``Daemon.submit_command``, stored and applied in order with the events.
+"""
+
+import threading
+from typing import Any
+
+import zenoh
+from pydantic import SecretStr
+from typing_extensions import override
+
+from schemas.events import LubricatorCommand
+from schemas.line import LineConfig
+from services.api.errors import Unavailable
+from services.api.sources.base import LiveView, RailField, TwinSource, copy_state, live_view, rail_field
+from services.core.handler import HandlerSettings
+from services.core.summaries import line_summary
+from services.daemon.daemon import Daemon
+from services.daemon.settings import DaemonSettings
+from services.tools.whatif import StateCopy
+from twin.line_model import LineModel
+
+
+class _SnapshotCache:
+    """The newest snapshot of a line by sequence number (one entry per line)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._items: dict[str, StateCopy] = {}
+
+    def get(self, line: str, seq: int, watermark_ns: int) -> StateCopy | None:
+        with self._lock:
+            found = self._items.get(line)
+        if found is not None and (found.seq, found.watermark_ns) == (seq, watermark_ns):
+            return found
+        return None
+
+    def put(self, line: str, state: StateCopy) -> None:
+        with self._lock:
+            self._items[line] = state
+
+
+class LocalSource(TwinSource):
+    """A ``Daemon`` in this process.
+
+    With ``owns=True`` (``LocalSource.create``) ``open`` starts the daemon and ``close``
+    stops it; otherwise whoever made the daemon runs it (``lubtwin daemon --http``).
+    """
+
+    mode = "in-process"
+
+    def __init__(self, daemon: Daemon, *, owns: bool = False) -> None:
+        super().__init__([c.id for c in daemon.configs])
+        self.daemon = daemon
+        self.owns = owns
+        self._snapshots = _SnapshotCache()
+        self._open_lock = threading.Lock()
+        self._started = False
+
+    @classmethod
+    def create(cls, settings: DaemonSettings, configs: list[LineConfig]) -> "LocalSource":
+        """A source that starts and stops its own daemon."""
+        return cls(Daemon(settings, configs), owns=True)
+
+    @override
+    def open(self) -> None:
+        with self._open_lock:
+            if self.owns and not self._started:
+                self.daemon.start()
+                self._started = True
+
+    @override
+    def close(self) -> None:
+        with self._open_lock:
+            if self.owns and self._started:
+                self.daemon.stop()
+                self._started = False
+
+    @override
+    def bus(self) -> zenoh.Session | None:
+        return self.daemon.session
+
+    @override
+    def readiness(self) -> str | None:
+        if self.daemon.ready.is_set():
+            return None
+        return "the daemon is loading its state and warming up the JIT"
+
+    @override
+    def line_model(self, line: str) -> LineModel:
+        return self.daemon.lines[line].line
+
+    @property
+    @override
+    def command_key(self) -> SecretStr | None:
+        return self.daemon.settings.command_key
+
+    @property
+    @override
+    def handler_settings(self) -> HandlerSettings:
+        settings = self.daemon.settings
+        return HandlerSettings(
+            reorder_window_s=settings.reorder_window_s, dispense_wait_s=settings.dispense_wait_s
+        )
+
+    @override
+    def summary(self, line: str) -> dict[str, Any]:
+        runtime = self.daemon.lines[line]
+        return self.daemon.read(line, lambda h: line_summary(h, dict(runtime.track_summaries)))
+
+    @override
+    def view(self, line: str) -> LiveView:
+        return self.daemon.read(line, live_view)
+
+    @override
+    def field(self, line: str, track: str, rail: str) -> RailField:
+        return self.daemon.read(line, lambda h: rail_field(h, track, rail))
+
+    @override
+    def state_copy(self, line: str) -> StateCopy:
+        seq, watermark = self.daemon.read(line, lambda h: (h.seq, h.watermark_ns))
+        found = self._snapshots.get(line, seq, watermark)
+        if found is not None:
+            return found
+        state = self.daemon.read(line, copy_state)
+        self._snapshots.put(line, state)
+        return state
+
+    @override
+    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
+        try:
+            return self.daemon.submit_command(line, command)
+        except TimeoutError:
+            raise Unavailable(
+                f"the daemon did not apply command {command.command_id} in time; it may be "
+                "stopping or overloaded"
+            ) from None

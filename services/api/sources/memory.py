@@ -1,0 +1,93 @@
+"""``MemorySource``: handlers held in memory, no bus (tests, notebooks)."""
+
+import threading
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from pydantic import SecretStr
+from typing_extensions import override
+
+from schemas.events import LubricatorCommand
+from services.api.sources.base import LiveView, RailField, TwinSource, copy_state, live_view, rail_field
+from services.bus.auth import key_matches
+from services.bus.codec import without_key
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.summaries import line_summary, track_summary
+from services.tools.whatif import StateCopy
+from twin.line_model import LineModel
+
+T = TypeVar("T")
+
+
+class MemorySource(TwinSource):
+    """Handlers held in memory: reads and commands under one lock (tests, notebooks)."""
+
+    mode = "memory"
+
+    def __init__(
+        self,
+        handlers: dict[str, TwinHandler],
+        command_key: str | None = None,
+        handler_settings: HandlerSettings | None = None,
+    ) -> None:
+        super().__init__(sorted(handlers))
+        self.handlers = handlers
+        self.lock = threading.Lock()
+        self._key = SecretStr(command_key) if command_key is not None else None
+        self._handler_settings = handler_settings or HandlerSettings()
+
+    @override
+    def readiness(self) -> str | None:
+        return None
+
+    @override
+    def line_model(self, line: str) -> LineModel:
+        return self.handlers[line].model.line
+
+    @property
+    @override
+    def command_key(self) -> SecretStr | None:
+        return self._key
+
+    @property
+    @override
+    def handler_settings(self) -> HandlerSettings:
+        return self._handler_settings
+
+    def _read(self, line: str, reader: Callable[[TwinHandler], T]) -> T:
+        with self.lock:
+            return reader(self.handlers[line])
+
+    @override
+    def summary(self, line: str) -> dict[str, Any]:
+        def read(handler: TwinHandler) -> dict[str, Any]:
+            tracks = {t: track_summary(handler, t) for t in handler.model.line.geometry}
+            return line_summary(handler, tracks)
+
+        return self._read(line, read)
+
+    @override
+    def view(self, line: str) -> LiveView:
+        return self._read(line, live_view)
+
+    @override
+    def field(self, line: str, track: str, rail: str) -> RailField:
+        return self._read(line, lambda h: rail_field(h, track, rail))
+
+    @override
+    def state_copy(self, line: str) -> StateCopy:
+        return self._read(line, copy_state)
+
+    @override
+    def command(self, line: str, command: LubricatorCommand) -> dict[str, Any]:
+        if self._key is None:
+            return {"accepted": False, "reason": "commands are disabled: no command key is configured"}
+        if not key_matches(command.api_key, self._key):
+            return {"accepted": False, "reason": "command refused: wrong or missing api_key"}
+        with self.lock:
+            handler = self.handlers[line]
+            out = handler.handle(without_key(command))
+            if out.accepted:
+                return {"accepted": True, "seq": handler.seq}
+            reason = out.errors[0].reason if out.errors else "duplicate"
+            return {"accepted": False, "reason": reason}

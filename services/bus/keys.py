@@ -1,0 +1,168 @@
+"""Every key expression of a line on the bus, in one place (SPEC §5).
+
+Below ``lubtwin/<line>/``:
+
+- in: ``events/passage``, ``events/dispense`` (the daemon subscribes to ``events/*``);
+- out: ``friction/<track>/<rail>``, ``lubricant/<track>/<rail>`` (fields), ``summary``,
+  ``errors``, ``acks``;
+- queryables: ``state/**`` (``state/summary``, ``state/friction|lubricant/<track>/<rail>``,
+  ``state/snapshot``) and ``command/**`` (``command/lubricator``);
+- the liveliness token ``daemon`` while a daemon serves the line;
+- in day files only: ``config`` (the line config), ``inputs/raw``.
+
+``LineKeys(line)`` names them; ``parse_field`` and ``event_kind`` read a key back.
+"""
+
+from dataclasses import dataclass
+from typing import Literal
+
+PREFIX = "lubtwin"
+"""The first chunk of every key expression of the twin."""
+
+EVENT_KINDS = ("passage", "dispense")
+"""The event kinds published below ``events/``."""
+
+Quantity = Literal["mu", "lubricant_mg"]
+QUANTITIES: tuple[Quantity, ...] = ("mu", "lubricant_mg")
+"""The field quantities published per rail: friction coefficient, lubricant (mg/segment)."""
+QUANTITY_OF_WORD: dict[str, Quantity] = {"friction": "mu", "lubricant": "lubricant_mg"}
+"""The key chunk of a field (``friction``, ``lubricant``) -> the quantity it carries."""
+WORD_OF_QUANTITY: dict[Quantity, str] = {q: w for w, q in QUANTITY_OF_WORD.items()}
+
+
+def line_prefix(line: str) -> str:
+    """``lubtwin/<line>/``: what every key of ``line`` starts with."""
+    return f"{PREFIX}/{line}/"
+
+
+@dataclass(frozen=True)
+class FieldKey:
+    """A field key read back: which quantity of which rail."""
+
+    quantity: Quantity
+    track: str
+    rail: str
+
+
+@dataclass(frozen=True)
+class LineKeys:
+    """The key expressions of one line (module docs)."""
+
+    line: str
+
+    @property
+    def prefix(self) -> str:
+        """``lubtwin/<line>/``."""
+        return line_prefix(self.line)
+
+    def below(self, *parts: str) -> str:
+        """``lubtwin/<line>/<parts joined by />``."""
+        return "/".join((PREFIX, self.line, *parts))
+
+    def resolve(self, key: str) -> str:
+        """``key`` if it is absolute (starts with ``lubtwin/``), else below this line."""
+        return key if key.startswith(f"{PREFIX}/") else self.prefix + key.lstrip("/")
+
+    def relative(self, key: str) -> str | None:
+        """The part of ``key`` below this line's prefix, None if it is not below it."""
+        return key.removeprefix(self.prefix) if key.startswith(self.prefix) else None
+
+    # ----- inputs ------------------------------------------------------------------------
+    def event(self, kind: str) -> str:
+        """``events/<kind>``: where events of ``kind`` are published."""
+        return self.below("events", kind)
+
+    @property
+    def events(self) -> str:
+        """``events/*``: every event kind (one subscription keeps their arrival order)."""
+        return self.below("events", "*")
+
+    def event_kind(self, key: str) -> str | None:
+        """The ``<kind>`` of a key ``events/<kind>`` of this line, None for any other key."""
+        rest = self.relative(key)
+        if rest is None or not rest.startswith("events/"):
+            return None
+        return rest.removeprefix("events/")
+
+    # ----- outputs -----------------------------------------------------------------------
+    def field(self, quantity: Quantity, track: str, rail: str) -> str:
+        """``friction|lubricant/<track>/<rail>``: a rail's published field."""
+        return self.below(WORD_OF_QUANTITY[quantity], track, rail)
+
+    def fields(self, quantity: Quantity) -> str:
+        """``friction/**`` or ``lubricant/**``: a quantity of every rail."""
+        return self.below(WORD_OF_QUANTITY[quantity], "**")
+
+    def parse_field(self, key: str) -> FieldKey | None:
+        """The rail and quantity of a published field key of this line, else None."""
+        rest = self.relative(key)
+        parts = [] if rest is None else rest.split("/")
+        if len(parts) != 3 or parts[0] not in QUANTITY_OF_WORD:
+            return None
+        return FieldKey(QUANTITY_OF_WORD[parts[0]], parts[1], parts[2])
+
+    @property
+    def summary(self) -> str:
+        """``summary``: the line summary, after every batch that changed the state."""
+        return self.below("summary")
+
+    @property
+    def errors(self) -> str:
+        """``errors``: an ``ErrorReport`` per refused message."""
+        return self.below("errors")
+
+    @property
+    def acks(self) -> str:
+        """``acks``: an ``Ack`` per accepted or duplicate event."""
+        return self.below("acks")
+
+    # ----- queryables --------------------------------------------------------------------
+    @property
+    def state(self) -> str:
+        """``state/**``: the daemon's state queryable."""
+        return self.below("state", "**")
+
+    @property
+    def state_summary(self) -> str:
+        """``state/summary``: the line summary now."""
+        return self.below("state", "summary")
+
+    @property
+    def state_snapshot(self) -> str:
+        """``state/snapshot``: the exact state (``TwinHandler.snapshot()`` bytes)."""
+        return self.below("state", "snapshot")
+
+    def state_field(self, quantity: Quantity, track: str, rail: str) -> str:
+        """``state/friction|lubricant/<track>/<rail>``: a rail's field now."""
+        return self.below("state", WORD_OF_QUANTITY[quantity], track, rail)
+
+    def state_fields(self, track: str, rail: str) -> str:
+        """``state/*/<track>/<rail>``: both fields of a rail now."""
+        return self.below("state", "*", track, rail)
+
+    @property
+    def commands(self) -> str:
+        """``command/**``: the daemon's command queryable."""
+        return self.below("command", "**")
+
+    @property
+    def command_lubricator(self) -> str:
+        """``command/lubricator``: change a lubricator's settings (``LubricatorCommand``)."""
+        return self.below("command", "lubricator")
+
+    # ----- presence and day files ----------------------------------------------------------
+    @property
+    def daemon(self) -> str:
+        """``daemon``: the liveliness token of the daemon serving the line."""
+        return self.below("daemon")
+
+    @property
+    def config(self) -> str:
+        """``config``: the line config a day file starts with."""
+        return self.below("config")
+
+
+def rename(key: str, source: str, target: str) -> str:
+    """``key`` moved from line ``source`` to line ``target``; other keys unchanged."""
+    rest = LineKeys(source).relative(key)
+    return key if rest is None else LineKeys(target).below(rest)
