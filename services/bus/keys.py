@@ -161,6 +161,11 @@ class LineKeys:
         """``config``: the line config a day file starts with."""
         return self.below("config")
 
+    @property
+    def raw_inputs(self) -> str:
+        """``inputs/raw``: day-file channel of inputs that were not JSON objects."""
+        return self.below("inputs", "raw")
+
 
 def rename(key: str, source: str, target: str) -> str:
     """``key`` moved from line ``source`` to line ``target``; other keys unchanged."""

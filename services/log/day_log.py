@@ -119,6 +119,7 @@ from schemas.events import (
     PassageEvent,
 )
 from schemas.line import LineConfig
+from services.bus.keys import line_prefix
 
 log = logging.getLogger(__name__)
 
@@ -338,7 +339,7 @@ class McapDayLog:
         self._config_json = config.model_dump_json()
         self._state = state
         self._clock = clock
-        self._prefix = f"lubtwin/{self.line}/"
+        self._prefix = line_prefix(self.line)
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self.path: Path | None = None
@@ -845,7 +846,7 @@ def write_day_file(
     arguments give the same bytes. Returns the service day.
     """
     name = line or config.id
-    prefix = f"lubtwin/{name}/"
+    prefix = line_prefix(name)
     zone = config.traffic.zone
     if day is None:
         first_ns = inputs[0].event_time_ns if inputs else (
