@@ -8,14 +8,12 @@ The API key is the daemon's command key, read from the environment
 """
 
 import argparse
-import signal
-import sys
-import threading
-from types import FrameType
 
 from services.api import ApiServer, ApiServerError, ApiSettings, ZenohSource, create_app, parse_http
-from services.bus.settings import ZenohSettings
 from services.cli.daemon import configs_from_args
+from services.cli.exits import fail
+from services.cli.signals import stop_on_signals, wait_until
+from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
 from services.daemon.daemon import DaemonError
 
 DEFAULT_API_HTTP = "127.0.0.1:8001"
@@ -32,10 +30,6 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "changes is the daemon's command key, read from LUBTWIN_COMMAND_KEY.",
     )
     parser.add_argument(
-        "--connect", action="append", required=True, metavar="ENDPOINT",
-        help="Zenoh endpoint of the daemon (or a router), e.g. tcp/127.0.0.1:7447; repeatable",
-    )
-    parser.add_argument(
         "--config", action="append", required=True, metavar="LINE",
         help="the line config the daemon serves (path or name in configs/lines/); repeatable",
     )
@@ -47,23 +41,12 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "--http", default=DEFAULT_API_HTTP, metavar="HOST:PORT",
         help=f"where to serve HTTP (default {DEFAULT_API_HTTP}; port 0 picks a free port)",
     )
-    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config")
-    parser.add_argument("--mode", choices=("peer", "client"), default=None)
-    parser.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
-    parser.set_defaults(handler=command)
-
-
-def zenoh_settings_from_args(args: argparse.Namespace) -> ZenohSettings:
-    """Environment settings (``LUBTWIN_ZENOH_...``) overridden by the command line."""
-    base = ZenohSettings()
-    changes: dict[str, object] = {"connect": tuple(args.connect)}
-    if args.zenoh_config is not None:
-        changes["config_file"] = args.zenoh_config
-    if args.mode is not None:
-        changes["mode"] = args.mode
-    if args.no_multicast:
-        changes["multicast_scouting"] = False
-    return ZenohSettings.model_validate({**base.model_dump(), **changes})
+    add_zenoh_arguments(
+        parser, connect_required=True,
+        connect_help="Zenoh endpoint of the daemon (or a router), e.g. tcp/127.0.0.1:7447; "
+        "repeatable",
+    )
+    parser.set_defaults(run=command)
 
 
 def command(args: argparse.Namespace) -> int:
@@ -72,38 +55,28 @@ def command(args: argparse.Namespace) -> int:
         host, port = parse_http(args.http)
         configs = configs_from_args(args)
     except (ValueError, DaemonError) as exc:
-        print(f"lubtwin api: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("api", exc)
     settings = ApiSettings()
-    source = ZenohSource(zenoh_settings_from_args(args), configs, settings)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        source.open()  # warm up and connect before serving; the lifespan closes it
-    except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
-        print(f"lubtwin api: error: cannot join the Zenoh network: {exc}", file=sys.stderr)
-        return 2
-    try:
-        server = ApiServer(create_app(source, settings), host, port).start()
-    except ApiServerError as exc:
-        source.close()
-        print(f"lubtwin api: error: {exc}", file=sys.stderr)
-        return 2
-    lines = ", ".join(source.line_ids)
-    print(
-        f"lubtwin api serving {server.url} (docs at {server.url}/docs): lines {lines} over "
-        f"Zenoh via {', '.join(args.connect)}",
-        flush=True,
-    )
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        server.stop()
+    source = ZenohSource(zenoh_settings(args), configs, settings)
+    with stop_on_signals() as stop:
+        try:
+            source.open()  # warm up and connect before serving; the lifespan closes it
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
+            return fail("api", f"cannot join the Zenoh network: {exc}")
+        try:
+            server = ApiServer(create_app(source, settings), host, port).start()
+        except ApiServerError as exc:
+            source.close()
+            return fail("api", exc)
+        lines = ", ".join(source.line_ids)
+        print(
+            f"lubtwin api serving {server.url} (docs at {server.url}/docs): lines {lines} over "
+            f"Zenoh via {', '.join(args.connect)}",
+            flush=True,
+        )
+        try:
+            wait_until(stop)
+        finally:
+            server.stop()
     print("lubtwin api stopped", flush=True)
     return 0

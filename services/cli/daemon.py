@@ -1,16 +1,15 @@
-"""``lubtwin daemon``: argument parsing and signal handling around ``services.daemon.daemon``."""
+"""``lubtwin daemon``: argument parsing around ``services.daemon.daemon``, and its API."""
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
-from types import FrameType
 
 from schemas.line import LineConfig
 from schemas.loading import load_line
 from services.api import ApiServer, ApiServerError, LocalSource, create_app, parse_http
 from services.api.server import DEFAULT_HTTP
+from services.cli.exits import fail
+from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import JournalError
@@ -49,7 +48,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
     )
     parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
-    parser.set_defaults(handler=command)
+    parser.set_defaults(run=command)
 
 
 def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
@@ -99,18 +98,6 @@ def _serve_api(daemon: Daemon, http: str | None) -> ApiServer | None:
         return None
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (the main loop waits on it and shuts down)."""
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return stop
-
-
 def start_with_api(
     settings: DaemonSettings, configs: list[LineConfig], http: str | None, *, serve: bool = True
 ) -> tuple[Daemon, ApiServer | None]:
@@ -136,21 +123,19 @@ def command(args: argparse.Namespace) -> int:
     """Run until SIGINT or SIGTERM; state is saved on the way out."""
     settings = settings_from_args(args)
     configs = configs_from_args(args)
-    stop = stop_on_signals()
-    try:
-        daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
-    except START_ERRORS as exc:
-        print(f"lubtwin daemon: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
-    if server is not None:
-        print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
+    with stop_on_signals() as stop:
+        try:
+            daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
+        except START_ERRORS as exc:
+            return fail("daemon", exc)
+        print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
         if server is not None:
-            server.stop()
-        daemon.stop()
+            print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
+        try:
+            wait_until(stop)
+        finally:
+            if server is not None:
+                server.stop()
+            daemon.stop()
     print("lubtwin daemon stopped, state saved", flush=True)
     return 0

@@ -16,10 +16,14 @@ from pathlib import Path
 import zenoh
 
 from schemas.loading import CONFIG_DIR, load_line
+from services.bus.keys import LineKeys
 from services.bus.ports import free_loopback_port
 from services.bus.settings import ZenohSettings
-from services.cli.daemon import START_ERRORS, start_with_api, stop_on_signals
+from services.cli.daemon import START_ERRORS, start_with_api
+from services.cli.exits import fail
+from services.cli.signals import stop_on_signals
 from services.daemon.settings import DaemonSettings
+from services.log.day_log import DayLog
 from services.tools.bus_replay import replay_to_bus
 from services.tools.replay import ReplayError, open_day
 
@@ -47,7 +51,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.add_argument(
         "--exit-after-replay", action="store_true", help="stop once the day is replayed",
     )
-    parser.set_defaults(handler=command)
+    parser.set_defaults(run=command)
 
 
 class _Stopped(Exception):
@@ -61,25 +65,31 @@ def command(args: argparse.Namespace) -> int:
     try:
         day = open_day(args.day)
     except (ReplayError, OSError, ValueError) as exc:
-        print(f"lubtwin demo: error: cannot read the demo day {args.day}: {exc}", file=sys.stderr)
-        return 2
+        return fail("demo", f"cannot read the demo day {args.day}: {exc}")
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     settings = DaemonSettings(
         state_dir=args.state_dir,
         zenoh=ZenohSettings(listen=(endpoint,), multicast_scouting=False),
     )
-    stop = stop_on_signals()
+    with stop_on_signals() as stop:
+        return _serve_and_replay(args, day, settings, endpoint, stop)
+
+
+def _serve_and_replay(
+    args: argparse.Namespace, day: DayLog, settings: DaemonSettings, endpoint: str,
+    stop: threading.Event,
+) -> int:
+    """Start the twin and its API, replay the day onto the bus, run until ``stop``."""
     try:
         daemon, server = start_with_api(settings, [load_line("demo")], args.http)
     except START_ERRORS as exc:
-        print(f"lubtwin demo: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("demo", exc)
     url = server.url if server is not None else f"http://{args.http}"
     speed = None if args.asap else args.speed
     print(f"lubtwin demo: the twin of line 'demo' is running (state in {args.state_dir})")
     print(f"  live page:  {url}/")
     print(f"  API docs:   {url}/docs")
-    print(f"  Zenoh:      {endpoint} (subscribe to lubtwin/demo/friction/**)")
+    print(f"  Zenoh:      {endpoint} (subscribe to {LineKeys('demo').fields('mu')})")
     pace = "as fast as the twin keeps up" if speed is None else f"at {speed:g}x real time"
     print(f"  replaying {args.day.name} onto the bus {pace}; press Ctrl-C to stop", flush=True)
     replayed = threading.Event()

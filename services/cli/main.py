@@ -1,8 +1,8 @@
 """The ``lubtwin`` command line: one subcommand per service (``simulate``, ``daemon``).
 
-Each subcommand module provides ``add_parser(subparsers)``, which registers its arguments and
-sets ``handler`` to a function ``(args) -> exit code``; adding ``daemon``, ``api`` or
-``replay`` is one more entry in ``SUBCOMMANDS``. Domain errors (a bad config, an impossible
+One module per subcommand; each provides ``add_parser(subparsers)``, which registers its
+arguments and sets ``run`` to a function ``(args) -> exit code``; a new subcommand is one
+more entry in ``SUBCOMMANDS``. Domain errors (a bad config, an impossible
 request) are printed as one clear message with exit code 2, never as a traceback.
 """
 
@@ -13,20 +13,19 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from schemas.loading import ConfigError
-from services.cli import api, daemon, demo, traffic
-from services.tools import simulate
+from services.cli import api, daemon, demo, record, replay, simulate, traffic
+from services.cli.exits import fail
+from services.tools.simulate import SimulationError
 from twin.model import TwinError
 
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     demo.add_parser, simulate.add_parser, daemon.add_parser, api.add_parser,
-    traffic.add_parser,
+    traffic.add_parser, record.add_parser, replay.add_parser,
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 
-DOMAIN_ERRORS = (ConfigError, TwinError, simulate.SimulationError)
+DOMAIN_ERRORS = (ConfigError, TwinError, SimulationError)
 """Errors that say what was wrong with the input: reported without a traceback."""
-
-EXIT_USAGE = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,10 +49,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
-        code: int = args.handler(args)
+        code: int = args.run(args)
     except DOMAIN_ERRORS as exc:
-        print(f"lubtwin {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(args.command, exc)
     return code
 
 

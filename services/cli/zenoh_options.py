@@ -1,4 +1,4 @@
-"""The Zenoh options every networked subcommand shares (daemon, record, replay)."""
+"""The Zenoh options every networked subcommand shares (daemon, api, record, replay)."""
 
 import argparse
 from pathlib import Path
@@ -6,13 +6,22 @@ from pathlib import Path
 from services.bus.settings import ZenohSettings
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``."""
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser, *, connect_required: bool = False, connect_help: str | None = None
+) -> None:
+    """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``.
+
+    ``connect_required``: the subcommand cannot work without an endpoint to connect to
+    (``api`` reads a daemon elsewhere).
+    """
     group = parser.add_argument_group("Zenoh")
     group.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
     group.add_argument("--mode", choices=("peer", "client", "router"), default=None)
     group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    group.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT",
+        required=connect_required, help=connect_help,
+    )
     group.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
 
 

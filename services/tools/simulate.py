@@ -17,14 +17,12 @@ Here the same runs on every track of a line, in its running direction:
   (per passage: lubricator zones, curves, mass balance; ``twin.summary``) and PNG figures in
   the style of seed 000's Figures 4-7 (``services.tools.figures``).
 
-Library functions log; ``command`` (the CLI) prints the report.
+Library functions log; the command line (``services.cli.simulate``) prints the report.
 """
 
-import argparse
 import datetime as dt
 import json
 import logging
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +31,6 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from schemas.loading import load_line, resolve_line_path
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
 from twin.geometry import RAILS
@@ -60,8 +57,6 @@ REFERENCE_DAY = dt.date(2025, 1, 6)
 NS_PER_S = 1_000_000_000
 DETAIL_WINDOW_M = (-20.0, 400.0)
 """Window of the detail figures around the first lubrication point (m), as seed 000 Fig. 5-7."""
-PROGRESS_MIN_PASSAGES = 20
-"""Runs with fewer passages show no progress bar."""
 
 
 class SimulationError(ValueError):
@@ -537,98 +532,3 @@ def write_figures(sim: Simulation, out_dir: Path) -> list[Path]:
             )
         )
     return written
-
-
-# ----- the command ---------------------------------------------------------------------
-
-
-def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
-    """Register ``simulate`` on the CLI."""
-    parser = subparsers.add_parser(
-        "simulate",
-        help="run seed 000's scenarios on a line and write result.npz, summary.json, figures",
-        description=(__doc__ or "").split("\n\n")[0],
-    )
-    parser.add_argument(
-        "--config", required=True, metavar="LINE",
-        help="line config: a file path or the name of a file in configs/lines/ (demo, seed000)",
-    )
-    parser.add_argument(
-        "--trains", type=int, default=5, metavar="N", help="passages per track (default 5)",
-    )
-    parser.add_argument(
-        "--lubricate", choices=SCENARIOS, default="all",
-        help="lubricators active on all passages, or on the first of each track (default all)",
-    )
-    parser.add_argument(
-        "--out", type=Path, default=None, metavar="DIR",
-        help="output folder (default out/<line id>-<scenario>)",
-    )
-    parser.add_argument(
-        "--consist", default=None, metavar="ID",
-        help="consist to run (default: the first of each track's traffic run)",
-    )
-    parser.add_argument("--no-figures", action="store_true", help="write no PNG figures")
-    parser.set_defaults(handler=command)
-
-
-def command(args: argparse.Namespace) -> int:
-    """``lubtwin simulate``: run, write the outputs, print the report; returns the exit code."""
-    try:
-        config_path = resolve_line_path(args.config)
-        line = LineModel(load_line(config_path))
-    except ValueError as exc:  # ConfigError, or a config the line model refuses
-        raise SimulationError(f"cannot use --config {args.config!r}: {exc}") from None
-    out_dir: Path = (
-        args.out if args.out is not None else Path("out") / f"{line.id}-{args.lubricate}"
-    )
-    total = args.trains * len(line.geometry)
-    bar = _progress_bar(total)
-    try:
-        sim = run_simulation(
-            line, config_path=config_path, trains=args.trains, lubricate=args.lubricate,
-            consist=args.consist, progress=None if bar is None else (lambda: bar.update(1)),
-        )
-    finally:
-        if bar is not None:
-            bar.close()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    files = [write_result_npz(sim, out_dir / "result.npz"),
-             write_summary_json(sim, out_dir / "summary.json")]
-    if not args.no_figures:
-        files.extend(write_figures(sim, out_dir))
-    print(report(sim, out_dir, files))
-    return 0
-
-
-def _progress_bar(total: int) -> Any:
-    """Return a tqdm bar on stderr for long runs at a terminal, else None."""
-    if total < PROGRESS_MIN_PASSAGES or not sys.stderr.isatty():
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="passage", file=sys.stderr, desc="simulate")
-
-
-def report(sim: Simulation, out_dir: Path, files: list[Path]) -> str:
-    """Format the short report printed at the end of a run."""
-    lines = [
-        f"lubtwin simulate: line {sim.line.id}, --lubricate {sim.lubricate}, "
-        f"{sim.trains} passage(s) per track",
-        f"outputs in {out_dir}/: " + ", ".join(f.name for f in files),
-    ]
-    for track, figures in totals(sim).items():
-        rails = ", ".join(
-            f"{rail} {r['lubricated_length_m']:.0f} m" for rail, r in figures["rails"].items()
-        )
-        lines.append(
-            f"  track {track}: lubricated {figures['lubricated_length_m']:.0f} m ({rails}); "
-            f"grease used {figures['grease_used_g']:.1f} g"
-        )
-    if not any(sim.dispensed_g.values()):
-        lines.append(
-            "  note: no lubricator fired (a controller firing every N-th train fires on "
-            "passage N; try more --trains or --lubricate all)"
-        )
-    return "\n".join(lines)
-

@@ -1,0 +1,73 @@
+"""``lubtwin record``: a line's bus traffic into MCAP day files (``services.tools.recorder``).
+
+Runs until SIGINT/SIGTERM or ``--duration``.
+"""
+
+import argparse
+import time
+from pathlib import Path
+
+import zenoh
+
+from schemas.loading import load_line
+from services.cli.exits import fail
+from services.cli.signals import stop_on_signals
+from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
+from services.log.day_log import McapLogError
+from services.tools.recorder import Recorder, RecorderError
+
+
+def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    """Register ``record``."""
+    parser = subparsers.add_parser(
+        "record",
+        help="record a line's bus traffic into MCAP day files (the daemon log's format)",
+        description="Subscribe to a line's topics and write them into MCAP day files, "
+        "rotating by service day in event time (or size), each starting with the line config "
+        "and the twin's state where a twin answers. Runs until SIGINT/SIGTERM.",
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR",
+                        help="directory of the day files (<DIR>/<line>/<line>-<day>.mcap)")
+    parser.add_argument("--keys", action="append", default=[], metavar="EXPR",
+                        help="key expression to record, below lubtwin/<line>/ (repeatable; "
+                        "default lubtwin/<line>/events/*; lubtwin/<line>/** takes outputs too)")
+    parser.add_argument("--config", default="demo", metavar="LINE",
+                        help="the line config the files carry (default demo)")
+    parser.add_argument("--line", default=None, metavar="NAME",
+                        help="the line namespace to record (default the config's id)")
+    parser.add_argument("--max-size", type=float, default=None, metavar="MB",
+                        help="also start a new part when a file has grown past this size")
+    parser.add_argument("--snapshot-timeout", type=float, default=2.0, metavar="S",
+                        help="how long to wait for the twin's state for a new file (default 2)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after this many seconds (default: at SIGINT/SIGTERM)")
+    add_zenoh_arguments(parser)
+    parser.set_defaults(run=command)
+
+
+def command(args: argparse.Namespace) -> int:
+    """``lubtwin record``: until SIGINT/SIGTERM or ``--duration``."""
+    config = load_line(args.config)
+    try:
+        conf = zenoh_settings(args).zenoh_config()
+        with stop_on_signals() as stop, zenoh.open(conf) as session:
+            recorder = Recorder(
+                session, config, args.out, line=args.line, keys=args.keys or None,
+                max_bytes=None if args.max_size is None else int(args.max_size * 1024 * 1024),
+                snapshot_timeout_s=args.snapshot_timeout,
+            ).start()
+            print(f"lubtwin record: recording {', '.join(recorder.keys)} into "
+                  f"{args.out / recorder.name}/", flush=True)
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.wait(0.2):
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+            stats = recorder.stop()
+    except (RecorderError, McapLogError, OSError, ValueError) as exc:
+        return fail("record", exc)
+    inputs = ", ".join(f"{n} {k}" for k, n in sorted(stats.inputs.items())) or "no inputs"
+    print(f"lubtwin record: stopped; {inputs}, {stats.outputs} outputs, {stats.dropped} dropped, "
+          f"{len(stats.files)} file(s) ({stats.snapshots} starting from the twin's state)")
+    for path in stats.files:
+        print(f"  {path}")
+    return 0
