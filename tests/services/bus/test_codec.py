@@ -1,0 +1,78 @@
+"""Bus messages both ways, checked against bytes built by hand."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from schemas.events import Ack, ErrorReport, LubricatorCommand
+from services.bus.codec import (
+    decode_ack,
+    decode_error_report,
+    decode_field,
+    decode_json,
+    encode_message,
+    field_sample,
+    json_bytes,
+    snapshot_attachment,
+    snapshot_seq,
+    without_key,
+)
+
+
+def test_a_field_is_float32_little_endian_with_its_metadata() -> None:
+    values = np.array([0.45, 0.127, 0.3], dtype=np.float64)
+    payload, attachment = field_sample(
+        values, line="demo", track="T1", rail="left", quantity="mu",
+        segment_length_m=1.5, seq=7, event_time_ns=123,
+    )
+    assert payload == struct.pack("<3f", 0.45, 0.127, 0.3)
+    meta = json.loads(attachment)
+    assert meta == {
+        "line": "demo", "track": "T1", "rail": "left", "quantity": "mu",
+        "first_chainage_m": 0.0, "segment_length_m": 1.5, "count": 3, "seq": 7,
+        "event_time_ns": 123, "encoding": "float32-le",
+    }
+    decoded_meta, decoded = decode_field(payload, attachment)
+    assert decoded_meta.count == 3 and decoded_meta.rail == "left"
+    assert decoded.tolist() == list(struct.unpack("<3f", payload))
+
+
+def test_a_field_whose_values_and_metadata_disagree_is_refused() -> None:
+    payload, attachment = field_sample(
+        np.zeros(4), line="demo", track="T1", rail="right", quantity="lubricant_mg",
+        segment_length_m=1.0, seq=0, event_time_ns=0,
+    )
+    with pytest.raises(ValueError, match="3 values, metadata says 4"):
+        decode_field(payload[:12], attachment)
+
+
+def test_acks_and_error_reports_go_both_ways() -> None:
+    ack = Ack(event_id="p-1", kind="passage", seq=3, duplicate=True)
+    assert decode_ack(encode_message(ack)) == ack
+    report = ErrorReport(line="demo", topic="lubtwin/demo/events/passage", reason="bad", payload="x")
+    assert decode_error_report(encode_message(report)) == report
+
+
+def test_a_command_is_stored_without_its_key() -> None:
+    command = LubricatorCommand(command_id="c-1", time_ns=1, lubricator="L1", enabled=False,
+                                api_key="secret")
+    stored = encode_message(without_key(command))
+    assert b"secret" not in stored
+    assert json.loads(stored)["api_key"] is None
+    assert json.loads(encode_message(command))["api_key"] == "secret"
+
+
+def test_json_is_compact_and_finite() -> None:
+    assert json_bytes({"a": [1, 2.5]}) == b'{"a":[1,2.5]}'
+    assert decode_json(b'{"a":[1,2.5]}') == {"a": [1, 2.5]}
+    with pytest.raises(ValueError):
+        json_bytes({"mu": float("nan")})
+
+
+def test_the_snapshot_attachment_carries_its_sequence_number() -> None:
+    assert snapshot_attachment(42) == b'{"seq":42}'
+    assert snapshot_seq(b'{"seq":42}') == 42
+    assert snapshot_seq(None) == -1
+    assert snapshot_seq(b"{}") == -1
