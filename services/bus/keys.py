@@ -51,6 +51,11 @@ class LineKeys:
     line: str
 
     @property
+    def root(self) -> str:
+        """``lubtwin/<line>``: the line's namespace, as messages name it."""
+        return self.below()
+
+    @property
     def prefix(self) -> str:
         """``lubtwin/<line>/``."""
         return line_prefix(self.line)

@@ -15,9 +15,8 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from schemas.events import Ack
 from services.bus.client import BusClientError, TwinClient
-from services.bus.codec import json_bytes
+from services.bus.codec import decode_ack, decode_error_report, json_bytes
 from services.bus.keys import LineKeys, rename
 from services.core.handler import TwinHandler
 from services.log.day_log import DayLog, InputRecord
@@ -60,7 +59,7 @@ class _Answers:
 
     def on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            ack = Ack.model_validate_json(sample.payload.to_bytes())
+            ack = decode_ack(sample.payload.to_bytes())
         except ValidationError:
             return
         if ack.kind == "command":
@@ -73,12 +72,13 @@ class _Answers:
 
     def on_error(self, sample: zenoh.Sample) -> None:
         try:
-            report = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            report = {}
-        reason = str(report.get("reason", "?")) if isinstance(report, dict) else "?"
-        if isinstance(report, dict) and str(report.get("topic", "")).endswith("/command/lubricator"):
-            return
+            report = decode_error_report(sample.payload.to_bytes())
+        except ValidationError:
+            reason = "?"
+        else:
+            if report.topic.endswith("/command/lubricator"):
+                return  # commands are answered by their query
+            reason = report.reason
         with self.cond:
             self.errors += 1
             self.reasons[reason.split(":")[0][:80]] += 1
@@ -123,14 +123,14 @@ class BusReport:
         out = [f"warning: {text}" for text in self.warnings]
         if self.not_sent:
             out.append(
-                f"the twin on lubtwin/{self.line} already holds {self.held_before} of "
+                f"the twin on {LineKeys(self.line).root} already holds {self.held_before} of "
                 f"{self.events_in_selection} events of this file (same ids): nothing sent, "
                 "nothing applied"
             )
             return out
         kinds = ", ".join(f"{n} {k}" for k, n in sorted(self.sent.items()))
         speed = f", {self.span_s / self.wall_s:,.0f}x real time" if self.wall_s > 0 else ""
-        out.append(f"sent {self.events_sent} events ({kinds}) to lubtwin/{self.line} in "
+        out.append(f"sent {self.events_sent} events ({kinds}) to {LineKeys(self.line).root} in "
                    f"{self.wall_s:.2f} s (event time {self.span_s:,.0f} s{speed})")
         applied = self.acks - self.duplicates
         out.append(f"acknowledged {self.acks} ({applied} applied, {self.duplicates} duplicates), "
@@ -161,7 +161,7 @@ def query_twin(client: TwinClient, line: LineModel) -> TwinHandler | None:
         return TwinHandler.restore(line, answer.data)
     except TwinError as exc:
         raise ReplayError(
-            f"the twin serving {client.keys.prefix} holds a state of another geometry than "
+            f"the twin serving {client.keys.root} holds a state of another geometry than "
             f"this file's line: {exc}"
         ) from None
 
@@ -213,7 +213,7 @@ def replay_to_bus(
     if wait_for_acks:
         if not client.is_served(timeout_s=PRESENCE_TIMEOUT_S):
             raise ReplayError(
-                f"no twin serves lubtwin/{name} (no daemon token): start one beside the live "
+                f"no twin serves {client.keys.root} (no daemon token): start one beside the live "
                 f"twin, e.g. lubtwin daemon --config {day.config().id} --as-line {name} "
                 f"--from-mcap {day.path} --state-dir <empty dir> --no-http, or publish "
                 "without acks (--no-acks)"
@@ -228,7 +228,7 @@ def replay_to_bus(
             start = start_handler(day, model_line)
             if not start.seen_ids <= twin.seen_ids:
                 report.warnings.append(
-                    f"the twin on lubtwin/{name} does not hold the state this file starts from "
+                    f"the twin on {client.keys.root} does not hold the state this file starts from "
                     f"(seq {start.seq}, {len(start.seen_ids - twin.seen_ids)} of its events "
                     "missing): the end state will differ from the recorded day's; start the "
                     f"daemon with --from-mcap {day.path} to reproduce it"
@@ -267,7 +267,7 @@ def replay_to_bus(
                 and not answers.wait(sent - max_in_flight + 1, answer_timeout_s)
             ):
                 raise ReplayError(
-                    f"the twin on lubtwin/{name} stopped answering: {sent - answers.answered} "
+                    f"the twin on {client.keys.root} stopped answering: {sent - answers.answered} "
                     f"events without an ack or error for {answer_timeout_s:g} s"
                 )
             publisher = publishers.get(key)

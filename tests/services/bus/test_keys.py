@@ -29,6 +29,7 @@ DEMO = LineKeys("demo")
     (DEMO.config, "lubtwin/demo/config"),
     (DEMO.raw_inputs, "lubtwin/demo/inputs/raw"),
     (DEMO.prefix, "lubtwin/demo/"),
+    (DEMO.root, "lubtwin/demo"),
     (line_prefix("north"), "lubtwin/north/"),
 ])
 def test_every_key_is_spelled_as_the_protocol_says(key: str, expected: str) -> None:
