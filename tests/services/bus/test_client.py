@@ -11,7 +11,7 @@ import zenoh
 from services.bus.client import NoAnswer, QueryFailed, StateSnapshot, TwinClient
 from services.bus.codec import field_sample
 from services.bus.keys import LineKeys
-from tests.services.zenoh_util import client_config, free_port, listen_settings
+from tests.services.zenoh_util import client_config, free_port, listen_settings, wait_for
 
 KEYS = LineKeys("demo")
 
@@ -75,6 +75,8 @@ def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
 @pytest.fixture
 def daemon(sessions: tuple[zenoh.Session, zenoh.Session]) -> Iterator[ScriptedDaemon]:
     scripted = ScriptedDaemon(sessions[0])
+    # declarations reach the other session asynchronously; the token is declared last
+    wait_for(lambda: TwinClient(sessions[1], "demo").is_served(0.5), what="the scripted daemon")
     yield scripted
     scripted.close()
 
