@@ -15,8 +15,9 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from schemas.events import Ack
-from services.bus.codec import json_bytes, topic
+from services.bus.client import BusClientError, TwinClient
+from services.bus.codec import decode_ack, decode_error_report, json_bytes
+from services.bus.keys import LineKeys, rename
 from services.core.handler import TwinHandler
 from services.core.state_codec import StateError, restore_handler
 from services.log.day_log import DayLog, InputRecord
@@ -31,6 +32,13 @@ from services.tools.replay import (
     start_handler,
 )
 from twin.line_model import LineModel
+
+PRESENCE_TIMEOUT_S = 2.0
+"""How long to look for the daemon serving the target line (s)."""
+QUERY_TIMEOUT_S = 5.0
+"""How long to wait for the twin's state (s)."""
+COMMAND_TIMEOUT_S = 30.0
+"""How long to wait for a command's answer (s): it is applied in order with the events."""
 
 
 @dataclass
@@ -51,7 +59,7 @@ class _Answers:
 
     def on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            ack = Ack.model_validate_json(sample.payload.to_bytes())
+            ack = decode_ack(sample.payload.to_bytes())
         except ValidationError:
             return
         if ack.kind == "command":
@@ -64,12 +72,13 @@ class _Answers:
 
     def on_error(self, sample: zenoh.Sample) -> None:
         try:
-            report = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            report = {}
-        reason = str(report.get("reason", "?")) if isinstance(report, dict) else "?"
-        if isinstance(report, dict) and str(report.get("topic", "")).endswith("/command/lubricator"):
-            return
+            report = decode_error_report(sample.payload.to_bytes())
+        except ValidationError:
+            reason = "?"
+        else:
+            if report.topic.endswith("/command/lubricator"):
+                return  # commands are answered by their query
+            reason = report.reason
         with self.cond:
             self.errors += 1
             self.reasons[reason.split(":")[0][:80]] += 1
@@ -114,14 +123,14 @@ class BusReport:
         out = [f"warning: {text}" for text in self.warnings]
         if self.not_sent:
             out.append(
-                f"the twin on lubtwin/{self.line} already holds {self.held_before} of "
+                f"the twin on {LineKeys(self.line).root} already holds {self.held_before} of "
                 f"{self.events_in_selection} events of this file (same ids): nothing sent, "
                 "nothing applied"
             )
             return out
         kinds = ", ".join(f"{n} {k}" for k, n in sorted(self.sent.items()))
         speed = f", {self.span_s / self.wall_s:,.0f}x real time" if self.wall_s > 0 else ""
-        out.append(f"sent {self.events_sent} events ({kinds}) to lubtwin/{self.line} in "
+        out.append(f"sent {self.events_sent} events ({kinds}) to {LineKeys(self.line).root} in "
                    f"{self.wall_s:.2f} s (event time {self.span_s:,.0f} s{speed})")
         applied = self.acks - self.duplicates
         out.append(f"acknowledged {self.acks} ({applied} applied, {self.duplicates} duplicates), "
@@ -140,27 +149,20 @@ class BusReport:
         return out
 
 
-def line_is_served(session: zenoh.Session, line: str, timeout_s: float = 2.0) -> bool:
-    """Whether a daemon holds the liveliness token of ``line``."""
-    replies = session.liveliness().get(topic(line, "daemon"), timeout=timeout_s)
-    return any(reply.ok is not None for reply in replies)
-
-
-def query_twin(
-    session: zenoh.Session, line: LineModel, timeout_s: float = 5.0
-) -> TwinHandler | None:
+def query_twin(client: TwinClient, line: LineModel) -> TwinHandler | None:
     """The state of the twin serving ``line`` (its ``state/snapshot``), or None if none answers."""
-    replies = session.get(topic(line.id, "state", "snapshot"), timeout=timeout_s)
-    for reply in replies:
-        if reply.ok is None:
-            continue
-        try:
-            return restore_handler(line, reply.ok.payload.to_bytes())
-        except StateError as exc:
-            raise ReplayError(
-                f"the twin serving lubtwin/{line.id} holds a state this file's line cannot take: {exc}"
-            ) from None
-    return None
+    try:
+        answer = client.snapshot()
+    except BusClientError as exc:
+        raise ReplayError(f"asking the twin's state failed: {exc}") from None
+    if answer is None:
+        return None
+    try:
+        return restore_handler(line, answer.data)
+    except StateError as exc:
+        raise ReplayError(
+            f"the twin serving {client.keys.root} holds a state this file's line cannot take: {exc}"
+        ) from None
 
 
 def _event_id(record: InputRecord) -> str | None:
@@ -206,16 +208,17 @@ def replay_to_bus(
     ids = [i for i in (_event_id(r) for r in records) if i is not None]
     report.events_in_selection = len(ids)
     answers = _Answers(sent_ids=set(ids))
+    client = TwinClient(session, name, timeout_s=QUERY_TIMEOUT_S)
     if wait_for_acks:
-        if not line_is_served(session, name):
+        if not client.is_served(timeout_s=PRESENCE_TIMEOUT_S):
             raise ReplayError(
-                f"no twin serves lubtwin/{name} (no daemon token): start one beside the live "
+                f"no twin serves {client.keys.root} (no daemon token): start one beside the live "
                 f"twin, e.g. lubtwin daemon --config {day.config().id} --as-line {name} "
                 f"--from-mcap {day.path} --state-dir <empty dir> --no-http, or publish "
                 "without acks (--no-acks)"
             )
         model_line = LineModel(config)
-        twin = query_twin(session, model_line)
+        twin = query_twin(client, model_line)
         if twin is not None:
             report.held_before = len(set(ids) & twin.seen_ids)
             if ids and report.held_before == len(ids) and not force:
@@ -224,7 +227,7 @@ def replay_to_bus(
             start = start_handler(day, model_line)
             if not start.seen_ids <= twin.seen_ids:
                 report.warnings.append(
-                    f"the twin on lubtwin/{name} does not hold the state this file starts from "
+                    f"the twin on {client.keys.root} does not hold the state this file starts from "
                     f"(seq {start.seq}, {len(start.seen_ids - twin.seen_ids)} of its events "
                     "missing): the end state will differ from the recorded day's; start the "
                     f"daemon with --from-mcap {day.path} to reproduce it"
@@ -232,8 +235,9 @@ def replay_to_bus(
     declared: list[Any] = []
     try:
         if wait_for_acks:
-            declared.append(session.declare_subscriber(topic(name, "acks"), answers.on_ack))
-            declared.append(session.declare_subscriber(topic(name, "errors"), answers.on_error))
+            keys = LineKeys(name)
+            declared.append(session.declare_subscriber(keys.acks, answers.on_ack))
+            declared.append(session.declare_subscriber(keys.errors, answers.on_error))
         # let our subscriptions reach the daemon, and a new session learn the routes of others
         time.sleep(SETTLE_S)
         publishers: dict[str, zenoh.Publisher] = {}
@@ -248,11 +252,11 @@ def replay_to_bus(
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            key = _rename(record.topic, source, name)
+            key = rename(record.topic, source, name)
             if record.kind == "command":
                 if wait_for_acks:
                     answers.wait(sent, answer_timeout_s)  # commands apply in order
-                if _send_command(session, key, record.payload, command_key):
+                if _send_command(client, record.payload, command_key):
                     report.commands_sent += 1
                 else:
                     report.commands_skipped += 1
@@ -262,7 +266,7 @@ def replay_to_bus(
                 and not answers.wait(sent - max_in_flight + 1, answer_timeout_s)
             ):
                 raise ReplayError(
-                    f"the twin on lubtwin/{name} stopped answering: {sent - answers.answered} "
+                    f"the twin on {client.keys.root} stopped answering: {sent - answers.answered} "
                     f"events without an ack or error for {answer_timeout_s:g} s"
                 )
             publisher = publishers.get(key)
@@ -294,12 +298,7 @@ def replay_to_bus(
     return report
 
 
-def _rename(key: str, source: str, target: str) -> str:
-    prefix = f"lubtwin/{source}/"
-    return f"lubtwin/{target}/{key.removeprefix(prefix)}" if key.startswith(prefix) else key
-
-
-def _send_command(session: zenoh.Session, key: str, payload: bytes, command_key: str | None) -> bool:
+def _send_command(client: TwinClient, payload: bytes, command_key: str | None) -> bool:
     """Send a recorded command with the key; False if there is no key or it was refused."""
     if command_key is None:
         return False
@@ -310,9 +309,9 @@ def _send_command(session: zenoh.Session, key: str, payload: bytes, command_key:
     if not isinstance(body, dict):
         return False
     body["api_key"] = command_key
-    for reply in session.get(key, payload=json_bytes(body), timeout=30.0):
-        if reply.ok is not None:
-            answer = json.loads(reply.ok.payload.to_bytes())
-            return bool(answer.get("accepted"))
-    return False
+    try:
+        answer = client.command(json_bytes(body), timeout_s=COMMAND_TIMEOUT_S)
+    except BusClientError:
+        return False
+    return bool(answer.get("accepted"))
 

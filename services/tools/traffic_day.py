@@ -38,7 +38,7 @@ from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from services.bus.codec import topic
+from services.bus.keys import LineKeys
 from services.core.handler import TwinHandler
 from services.core.inputs import passage_event, reported_dispense_event
 from services.core.state_codec import restore_handler
@@ -167,7 +167,7 @@ def generate_day(
         for d in fired:
             timed.append((d.time_ns, 0, len(timed), _dispense_record(line, model, d)))
         payload = passage_event(passage).model_dump_json(exclude_none=True).encode()
-        record = InputRecord("passage", topic(line.id, "events", "passage"), payload,
+        record = InputRecord("passage", LineKeys(line.id).event("passage"), payload,
                              passage.exit_time_ns, passage.exit_time_ns)
         timed.append((passage.exit_time_ns, 1, len(timed), record))
     timed.sort(key=lambda t: t[:3])
@@ -247,7 +247,7 @@ def fire_lubricators(
 def _dispense_record(line: LineModel, model: TwinModel, dispense: Dispense) -> InputRecord:
     event = reported_dispense_event(dispense, model.settings[dispense.lubricator])
     payload = event.model_dump_json(exclude_none=True).encode()
-    return InputRecord("dispense", topic(line.id, "events", "dispense"), payload,
+    return InputRecord("dispense", LineKeys(line.id).event("dispense"), payload,
                        dispense.time_ns, dispense.time_ns)
 
 
