@@ -28,7 +28,8 @@ from schemas.loading import load_line
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
 from services.core.handler import HandlerSettings
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import DayLog, McapLogError
+from services.log.errors import McapLogError
+from services.log.reader import DayLog
 from services.tools.bus_replay import replay_to_bus
 from services.tools.recorder import Recorder, RecorderError
 from services.tools.replay import (

@@ -45,7 +45,9 @@ from services.core.handler import (
 from services.core.summaries import line_summary, track_summary
 from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import McapDayLog, event_time_of, read_day
+from services.log.layout import event_time_of
+from services.log.reader import read_day
+from services.log.writer import McapDayLog
 from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.line_model import LineModel

@@ -1,0 +1,97 @@
+"""MCAP day logs: every input and output of one line, one file per service day (SPEC §5).
+
+Layout
+------
+``<directory>/<line>/<line>-<YYYY-MM-DD>.mcap``, the date being the service day: the local
+date, in the line's time zone (``config.traffic.time_zone``), of the event time. A file
+started again for a day that already has one (a daemon restart, or after a write failure)
+is a new *part*: ``<line>-<YYYY-MM-DD>.2.mcap``, ``.3.mcap``, ... (``day_files`` lists them
+in order). Every part stands alone: it begins with the line config and the exact twin state
+it started from, so a replay of a part from its snapshot reproduces the twin.
+``write_day_file`` writes a whole file of given inputs in the same layout in one go
+(generated traffic days, ``services.tools.traffic_day``).
+
+Modules (one job each, after the ``mcap`` package's own split)
+--------------------------------------------------------------
+- ``layout``: service days in the line's zone, their bounds, day file names and listing;
+- ``channels``: channel topics, roles and kinds, the JSON Schema of every channel, and the
+  message bodies (snapshot, raw input, field sample) both ways;
+- ``records``: what a file holds as read back (``StartSnapshot``, ``InputRecord``, ...);
+- ``day_file``: one file in this format (``DayFileWriter``), ``write_day_file``;
+- ``writer``: ``McapDayLog``, the live writer (rotation, durability, write failures);
+- ``reader``: ``read_day`` and ``DayLog``;
+- ``recovery``: ``is_unfinished``, ``recover``, ``recover_unfinished``;
+- ``errors``: ``McapLogError``, the one error of the package.
+
+Channels (all ``message_encoding="json"`` with a ``jsonschema`` schema, so Foxglove decodes
+them; each schema and channel is registered once per file):
+
+- ``lubtwin/<line>/config``: the ``LineConfig`` (first message of every file);
+- ``lubtwin/<line>/state/snapshot``: ``{seq, watermark_ns, format: "npz", data}``, the
+  ``TwinHandler.snapshot()`` bytes in base64 (second message; absent where no state was
+  known, e.g. a recorder no twin answered);
+- inputs, under the key they arrived on: ``events/passage``, ``events/dispense``,
+  ``command/lubricator``, each with its pydantic schema; the payload is stored verbatim
+  (a command's ``api_key`` is blanked). A payload that is not a JSON object goes to
+  ``lubtwin/<line>/inputs/raw`` as ``{topic, kind, data}`` (base64) so nothing is lost;
+- outputs, under their bus key: ``friction/<track>/<rail>`` and ``lubricant/<track>/<rail>``
+  as the ``FieldMeta`` fields plus ``data``, the float32 little-endian values in base64
+  (exact); ``summary`` (any object), ``acks`` (``Ack``), ``errors`` (``ErrorReport``).
+
+Channel metadata ``role`` (config, snapshot, input, output) and ``kind`` tell readers what a
+channel holds. Chunks are zstd-compressed. Times are integer nanoseconds since the Unix
+epoch: ``log_time`` is the wall-clock time the daemon received (inputs) or produced
+(outputs) a message, ``publish_time`` its event time; ``sequence`` counts the messages of
+the file from 0, in the order they were logged.
+
+Rotation, in event time
+-----------------------
+Only inputs move the log to another day. ``log_input`` with an event time past the current
+file's day closes the file and opens the new day's, whose snapshot is taken from the state
+source at that moment; so ``log_input`` must be called *before* the handler applies the
+event (the snapshot is then the state the event is applied to). Late events (event time
+before the current day) stay in the current file: the log, like the twin's watermark, never
+goes back. Pass ``event_time_ns=None`` for an input the twin refuses (bad, duplicate): it is
+logged where the log is and cannot move it. A file opened before any event time is known
+(the first message of a fresh twin is an error) is dated by the wall clock, and the first
+input with an event time moves the log to its own day.
+
+Durability and crashes
+----------------------
+``flush(durable=True)`` ends the chunk in progress and calls ``os.fsync`` on the file: every
+message logged before it survives a crash. ``maybe_flush()`` does that once the oldest
+unflushed message is ``flush_interval_s`` old; call it after every batch and when idle.
+Between durable flushes messages can be lost in a crash; the journal, not this log, is the
+daemon's record of truth. A file whose writer died has no summary or footer and MCAP
+readers refuse it. Recover it::
+
+    from services.log.recovery import recover, recover_unfinished
+    recover(Path("logs/demo/demo-2026-12-14.mcap"))  # in place; original kept as .unfinished
+    recover_unfinished(Path("logs/demo"))            # every unfinished file of a directory
+
+``recover`` copies every complete chunk (schemas, channels, messages, times and sequence
+numbers unchanged) into a new, finished file. ``McapDayLog`` runs ``recover_unfinished`` on
+its line directory when it starts (``recover=True``). After a crash the daemon re-applies
+from its journal what the log may have lost, and the next part starts from that state: the
+parts of a day can have a gap in inputs between them, never an input twice (the last ack
+``seq`` of a part against the next part's snapshot ``seq`` shows it).
+
+Reading
+-------
+::
+
+    day = read_day(path)  # services.log.reader; finished files only
+    handler = TwinHandler.restore(LineModel(day.config()), day.snapshot.data)
+    for record in day.inputs():  # kind passage, dispense, command, or an unknown kind
+        handler.handle_raw(record.kind, record.payload, record.topic)
+    for sample in day.fields():  # FieldMeta + float32 values, bit for bit
+        ...
+
+Threads
+-------
+A ``McapDayLog`` is not thread-safe: one thread (the daemon's worker) owns it and makes
+every call, ``close`` included. A write failure (``OSError``: disk full, ...) never reaches
+the caller: it is logged, the file is abandoned (``recover`` it later) and messages are
+dropped and counted until ``retry_after_s`` has passed; then a new part starts from a fresh
+snapshot.
+"""

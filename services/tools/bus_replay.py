@@ -18,7 +18,8 @@ from pydantic import ValidationError
 from schemas.events import Ack
 from services.bus.codec import json_bytes, topic
 from services.core.handler import TwinHandler
-from services.log.day_log import DayLog, InputRecord
+from services.log.reader import DayLog
+from services.log.records import InputRecord
 from services.tools.replay import (
     EVENT_KINDS,
     NS,

@@ -2,7 +2,7 @@
 
 The recorder subscribes to key expressions below ``lubtwin/<line>/`` (default
 ``lubtwin/<line>/events/*``: the inputs; add ``lubtwin/<line>/**`` to take the outputs too)
-and writes what it receives with ``services.log.day_log.McapDayLog`` — the daemon's own day
+and writes what it receives with ``services.log.writer.McapDayLog`` — the daemon's own day
 log — to ``<out>/<line>/<line>-<YYYY-MM-DD>[.<part>].mcap``:
 
 - every file starts with the line config (``--config``, under the recorded line's name) and,
@@ -43,7 +43,8 @@ import zenoh
 from schemas.line import LineConfig
 from services.bus.codec import topic
 from services.core.handler import InputError, TwinHandler, parse_event
-from services.log.day_log import McapDayLog, event_time_of
+from services.log.layout import event_time_of
+from services.log.writer import McapDayLog
 from twin.line_model import LineModel
 from twin.model import TwinError
 

@@ -1,7 +1,7 @@
 """Replay of a recorded (or generated) day: offline into a fresh twin, or onto the bus.
 
 SPEC §5 "Replays and the live twin", "One handler, three drivers". A day file
-(``services.log.day_log``) carries the line config and the twin state it started from; its
+(``services.log``) carries the line config and the twin state it started from; its
 inputs, in the order they were logged, are what a replay feeds.
 
 **Offline** (``replay_offline``): a ``TwinHandler`` restored from the file's start state (an
@@ -60,7 +60,9 @@ from schemas.lubricator import Lubricator, PulseController
 from services.bus.codec import dispense_event
 from services.core.handler import HandlerSettings, InputError, TwinHandler, parse_event
 from services.core.summaries import line_summary, track_summary
-from services.log.day_log import DayLog, InputRecord, McapLogError, read_day
+from services.log.errors import McapLogError
+from services.log.reader import DayLog, read_day
+from services.log.records import InputRecord
 from services.tools.traffic_day import fire_lubricators
 from services.tools.whatif import WhatIfError, apply_change
 from twin.events import Passage

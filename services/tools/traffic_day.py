@@ -2,7 +2,7 @@
 
 ``lubtwin traffic --config demo --date 2026-12-14 --seed 7 --out day.mcap`` writes one local
 service day of the line (SPEC §3 traffic pattern, §5 events) in the day-log format of
-``services.log.day_log`` (``write_day_file``): the line config, the start state (an empty twin,
+``services.log.day_file`` (``write_day_file``): the line config, the start state (an empty twin,
 or a given one), then every input in the order it would be sent.
 
 How the day is made, deterministic for a seed (only ``random.Random(seed).random()`` is
@@ -42,7 +42,9 @@ from schemas.events import DispenseEvent
 from schemas.lubricator import PulseController
 from services.bus.codec import passage_event, topic
 from services.core.handler import TwinHandler
-from services.log.day_log import InputRecord, StartSnapshot, read_day, write_day_file
+from services.log.day_file import write_day_file
+from services.log.reader import read_day
+from services.log.records import InputRecord, StartSnapshot
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
@@ -178,7 +180,7 @@ def generate_day(
 
 
 def write_traffic_day(traffic: TrafficDay, out: Path) -> Path:
-    """Write the day as a day file (``services.log.day_log.write_day_file``); its path."""
+    """Write the day as a day file (``services.log.day_file.write_day_file``); its path."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_day_file(out, traffic.line.config, traffic.inputs, snapshot=traffic.snapshot,

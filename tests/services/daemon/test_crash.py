@@ -27,7 +27,9 @@ from schemas.loading import load_line
 from services.bus.codec import dispense_event, passage_event
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
-from services.log.day_log import day_files, is_unfinished, read_day
+from services.log.layout import day_files
+from services.log.reader import read_day
+from services.log.recovery import is_unfinished
 from tests.services.zenoh_util import free_port, wait_for
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel

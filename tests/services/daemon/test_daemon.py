@@ -340,7 +340,8 @@ def test_every_input_and_output_is_logged_to_mcap_and_replays_to_the_same_state(
 ) -> None:
     from mcap.reader import make_reader
 
-    from services.log.day_log import day_files, read_day
+    from services.log.layout import day_files
+    from services.log.reader import read_day
 
     settings = DaemonSettings(state_dir=tmp_path, zenoh=listen_settings(free_port()))
     groups, expected = day(12)
@@ -398,7 +399,7 @@ def test_every_input_and_output_is_logged_to_mcap_and_replays_to_the_same_state(
 
 
 def test_from_mcap_starts_from_the_state_a_day_file_begins_with(tmp_path: Path) -> None:
-    from services.log.day_log import day_files
+    from services.log.layout import day_files
 
     groups, _ = day(16)
     first = Daemon(

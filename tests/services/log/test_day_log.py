@@ -25,7 +25,6 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 
-import services.log.day_log as mcap_log
 from schemas.events import (
     Ack,
     DispenseEvent,
@@ -35,19 +34,18 @@ from schemas.events import (
     PassageEvent,
 )
 from schemas.line import LineConfig
-from services.log.day_log import (
-    McapDayLog,
-    McapLogError,
+from services.log.channels import schema_bytes
+from services.log.errors import McapLogError
+from services.log.layout import (
     day_bounds_ns,
     day_file_path,
     day_files,
     event_time_of,
-    is_unfinished,
-    read_day,
-    recover,
-    recover_unfinished,
     service_day,
 )
+from services.log.reader import read_day
+from services.log.recovery import is_unfinished, recover, recover_unfinished
+from services.log.writer import McapDayLog
 from twin.line_model import LineModel
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -248,7 +246,7 @@ def _valid(value: Any, schema: dict[str, Any], root: dict[str, Any]) -> bool:
 
 
 def test_the_schema_checker_catches_what_it_should() -> None:
-    root = json.loads(mcap_log.schema_bytes("lubtwin.PassageEvent"))
+    root = json.loads(schema_bytes("lubtwin.PassageEvent"))
     good = json.loads(passage(1, T0))
     validate(good, root, root)
     for bad in ({**good, "exit_time_ns": "1"}, {**good, "extra": 1}, {**good, "track": ""},
@@ -351,7 +349,7 @@ def test_every_channel_is_json_with_a_schema_that_validates_its_messages(
             validate(json.loads(message.data), root, root)
             seen.add(channel.topic)
         assert seen == set(topics)
-    field_schema = json.loads(mcap_log.schema_bytes("lubtwin.FieldSample"))
+    field_schema = json.loads(schema_bytes("lubtwin.FieldSample"))
     assert field_schema["properties"]["data"]["contentEncoding"] == "base64"
     assert set(field_schema["properties"]) == set(FieldMeta.model_fields) | {"data"}
 
@@ -602,7 +600,7 @@ from pathlib import Path
 import numpy as np
 from schemas.loading import load_line
 from tests.services.log.test_day_log import FakeState, Script, log_passages, T0, NS
-from services.log.day_log import McapDayLog
+from services.log.writer import McapDayLog
 
 state = FakeState(watermark_ns=T0)
 mlog = McapDayLog(Path(sys.argv[1]), load_line("demo"), state, chunk_size=32 * 1024)

@@ -14,7 +14,8 @@ from schemas.loading import load_line
 from services.cli.main import main
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import DayLog, day_files, read_day
+from services.log.layout import day_files
+from services.log.reader import DayLog, read_day
 from services.tools.bus_replay import replay_to_bus
 from services.tools.recorder import Recorder, RecorderError
 from services.tools.replay import open_day, replay_offline

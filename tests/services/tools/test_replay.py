@@ -14,7 +14,7 @@ from schemas.loading import ConfigError, load_line
 from services.cli.main import main
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import DayLog, read_day
+from services.log.reader import DayLog, read_day
 from services.tools.bus_replay import replay_to_bus
 from services.tools.replay import (
     ReplayError,

@@ -14,7 +14,9 @@ from schemas.events import DispenseEvent, PassageEvent
 from schemas.loading import load_line
 from services.cli.main import main
 from services.core.handler import TwinHandler
-from services.log.day_log import InputRecord, McapDayLog, read_day
+from services.log.reader import read_day
+from services.log.records import InputRecord
+from services.log.writer import McapDayLog
 from services.tools.traffic_day import TrafficDay, TrafficError, generate_day, start_state, write_traffic_day
 from twin.line_model import LineModel
 

@@ -1,0 +1,240 @@
+"""The channels of a day file: topics, roles and kinds, the JSON Schema of each, message bodies.
+
+Every channel is ``message_encoding="json"`` with a ``jsonschema`` schema, so Foxglove
+decodes it; the package docstring (``services.log``) lists them.
+"""
+
+import base64
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel
+
+from schemas.events import (
+    Ack,
+    DispenseEvent,
+    ErrorReport,
+    FieldMeta,
+    LubricatorCommand,
+    PassageEvent,
+)
+from schemas.line import LineConfig
+from services.log.errors import McapLogError
+from services.log.records import StartSnapshot
+
+
+def topic_prefix(line: str) -> str:
+    """``lubtwin/<line>/``: every topic of a line's day file lies below it."""
+    return f"lubtwin/{line}/"
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One channel of a day file: its topic, ``role`` and ``kind`` metadata, its schema.
+
+    A file registers each (``key``, ``topic``) once, and each schema once.
+    """
+
+    role: str  # config, snapshot, input, output
+    kind: str | None  # passage, dispense, command, raw, field, summary, ack, error, other
+    schema: str  # a name of ``schema_bytes``
+    topic: str
+
+    @property
+    def key(self) -> str:
+        """``role`` or ``role:kind``: with the topic, what a channel is registered under."""
+        return self.role if self.kind is None else f"{self.role}:{self.kind}"
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        """The channel metadata readers select on."""
+        return {"role": self.role} if self.kind is None else {"role": self.role, "kind": self.kind}
+
+
+def config_channel(line: str) -> ChannelSpec:
+    """``lubtwin/<line>/config``: the ``LineConfig``, first message of every file."""
+    return ChannelSpec("config", None, "lubtwin.LineConfig", topic_prefix(line) + "config")
+
+
+def snapshot_channel(line: str) -> ChannelSpec:
+    """``lubtwin/<line>/state/snapshot``: the state the file starts from."""
+    return ChannelSpec(
+        "snapshot", None, "lubtwin.StateSnapshot", topic_prefix(line) + "state/snapshot"
+    )
+
+
+def raw_input_channel(line: str) -> ChannelSpec:
+    """``lubtwin/<line>/inputs/raw``: inputs whose payload is not a JSON object."""
+    return ChannelSpec("input", "raw", "lubtwin.RawInput", topic_prefix(line) + "inputs/raw")
+
+
+_INPUT_MODELS: dict[str, type[BaseModel]] = {
+    "passage": PassageEvent,
+    "dispense": DispenseEvent,
+    "command": LubricatorCommand,
+}
+
+
+def input_channel(kind: str, topic: str) -> ChannelSpec:
+    """An input under the key it arrived on, with its pydantic schema (any object if unknown)."""
+    model = _INPUT_MODELS.get(kind)
+    schema = "lubtwin.JsonObject" if model is None else f"lubtwin.{model.__name__}"
+    return ChannelSpec("input", kind, schema, topic)
+
+
+def output_channel(line: str, topic: str) -> ChannelSpec:
+    """An output under its bus key: field samples, summary, acks, errors, or any object."""
+    rest = topic.removeprefix(topic_prefix(line))
+    head = rest.split("/", 1)[0]
+    if head in ("friction", "lubricant"):
+        kind, schema = "field", "lubtwin.FieldSample"
+    else:
+        kind, schema = {
+            "summary": ("summary", "lubtwin.LineSummary"),
+            "acks": ("ack", "lubtwin.Ack"),
+            "errors": ("error", "lubtwin.ErrorReport"),
+        }.get(rest, ("other", "lubtwin.JsonObject"))
+    return ChannelSpec("output", kind, schema, topic)
+
+
+# ----- schemas ------------------------------------------------------------------------------
+def _snapshot_schema() -> dict[str, Any]:
+    return {
+        "title": "StateSnapshot",
+        "description": "The exact twin state a file starts from (TwinHandler.snapshot()).",
+        "type": "object",
+        "properties": {
+            "seq": {"type": "integer", "minimum": 0,
+                    "description": "Sequence number of the state."},
+            "watermark_ns": {"type": "integer",
+                             "description": "Event time of the state (ns UTC)."},
+            "format": {"const": "npz", "type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64",
+                     "description": "The .npz bytes."},
+        },
+        "required": ["seq", "watermark_ns", "format", "data"],
+        "additionalProperties": False,
+    }
+
+
+def _field_schema() -> dict[str, Any]:
+    schema = FieldMeta.model_json_schema(mode="serialization")
+    schema["title"] = "FieldSample"
+    schema["description"] = (
+        "A field sample: the FieldMeta attachment's fields plus `data`, the payload."
+    )
+    schema["properties"]["data"] = {
+        "type": "string", "contentEncoding": "base64",
+        "description": "The `count` values, float32 little-endian.",
+    }
+    schema["required"] = [*schema["required"], "data"]
+    return schema
+
+
+def _raw_input_schema() -> dict[str, Any]:
+    return {
+        "title": "RawInput",
+        "description": "An input whose payload is not a JSON object, kept byte for byte.",
+        "type": "object",
+        "properties": {
+            "topic": {"type": "string", "description": "Key it arrived on."},
+            "kind": {"type": "string", "description": "passage, dispense, command, ..."},
+            "data": {"type": "string", "contentEncoding": "base64", "description": "Payload."},
+        },
+        "required": ["topic", "kind", "data"],
+        "additionalProperties": False,
+    }
+
+
+def _any_object(title: str, description: str) -> Callable[[], dict[str, Any]]:
+    return lambda: {
+        "title": title, "description": description, "type": "object",
+        "additionalProperties": True,
+    }
+
+
+_SCHEMAS: dict[str, Callable[[], dict[str, Any]]] = {
+    "lubtwin.LineConfig": lambda: LineConfig.model_json_schema(mode="serialization"),
+    "lubtwin.StateSnapshot": _snapshot_schema,
+    "lubtwin.PassageEvent": PassageEvent.model_json_schema,
+    "lubtwin.DispenseEvent": DispenseEvent.model_json_schema,
+    "lubtwin.LubricatorCommand": LubricatorCommand.model_json_schema,
+    "lubtwin.RawInput": _raw_input_schema,
+    "lubtwin.FieldSample": _field_schema,
+    "lubtwin.LineSummary": _any_object(
+        "LineSummary", "Per-track figures, lubricator health and counters of the line."
+    ),
+    "lubtwin.Ack": lambda: Ack.model_json_schema(mode="serialization"),
+    "lubtwin.ErrorReport": lambda: ErrorReport.model_json_schema(mode="serialization"),
+    "lubtwin.JsonObject": _any_object("JsonObject", "A JSON object of no fixed form."),
+}
+"""Schema name -> its JSON Schema; inputs as accepted (validation), outputs as dumped."""
+
+
+@cache
+def schema_bytes(name: str) -> bytes:
+    """The JSON Schema registered under ``name`` (``lubtwin.PassageEvent``, ...), as bytes."""
+    return json.dumps(_SCHEMAS[name](), separators=(",", ":")).encode()
+
+
+# ----- message bodies -----------------------------------------------------------------------
+def as_json_object(payload: bytes) -> dict[str, Any] | None:
+    """The payload as a JSON object, or None if it is not one (it goes to ``inputs/raw``)."""
+    try:
+        data = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def snapshot_message(snapshot: StartSnapshot) -> bytes:
+    """The ``lubtwin.StateSnapshot`` message of a start state."""
+    return json.dumps({
+        "seq": snapshot.seq,
+        "watermark_ns": snapshot.watermark_ns,
+        "format": "npz",
+        "data": base64.b64encode(snapshot.data).decode("ascii"),
+    }, separators=(",", ":")).encode()
+
+
+def decode_snapshot(data: bytes) -> StartSnapshot:
+    """The start state of a ``lubtwin.StateSnapshot`` message."""
+    body = json.loads(data)
+    return StartSnapshot(body["seq"], body["watermark_ns"], base64.b64decode(body["data"]))
+
+
+def raw_input_message(topic: str, kind: str, payload: bytes) -> bytes:
+    """The ``lubtwin.RawInput`` message of an input that is not a JSON object."""
+    return json.dumps({
+        "topic": topic, "kind": kind, "data": base64.b64encode(payload).decode("ascii"),
+    }, separators=(",", ":")).encode()
+
+
+def decode_raw_input(data: bytes) -> tuple[str, str, bytes]:
+    """(kind, topic, payload) of a ``lubtwin.RawInput`` message, the payload byte for byte."""
+    raw = json.loads(data)
+    return raw["kind"], raw["topic"], base64.b64decode(raw["data"])
+
+
+def field_sample_message(meta: FieldMeta, payload: bytes) -> bytes:
+    """The ``lubtwin.FieldSample`` message: the ``FieldMeta`` fields plus ``data`` (base64)."""
+    data = base64.b64encode(payload).decode("ascii")
+    return f'{meta.model_dump_json()[:-1]},"data":"{data}"}}'.encode()
+
+
+def decode_field_sample(data: bytes) -> tuple[FieldMeta, npt.NDArray[np.float32]]:
+    """The ``FieldMeta`` and the float32 values of a ``lubtwin.FieldSample`` message, exactly."""
+    body = json.loads(data)
+    raw = base64.b64decode(body.pop("data"), validate=True)
+    meta = FieldMeta.model_validate(body)
+    values = np.frombuffer(raw, dtype="<f4")
+    if values.shape[0] != meta.count:
+        raise McapLogError(
+            f"field sample holds {values.shape[0]} values, its metadata says {meta.count}"
+        )
+    return meta, values

@@ -1,0 +1,51 @@
+"""What a day file holds, as read back (and as ``write_day_file`` takes it)."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.events import FieldMeta
+
+
+@dataclass(frozen=True)
+class StartSnapshot:
+    """The state a file starts from: feed ``data`` to ``TwinHandler.restore``."""
+
+    seq: int
+    watermark_ns: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    """One logged input: what a replay feeds to the handler (``handle_raw(kind, payload)``)."""
+
+    kind: str
+    topic: str
+    payload: bytes
+    event_time_ns: int
+    """The event's time, or the log's watermark for an input logged without one."""
+    receive_time_ns: int
+
+
+@dataclass(frozen=True)
+class OutputRecord:
+    """One logged output in its bus form (a field sample: float32 payload + attachment)."""
+
+    kind: str
+    topic: str
+    payload: bytes
+    attachment: bytes | None
+    event_time_ns: int
+    log_time_ns: int
+
+
+@dataclass(frozen=True)
+class FieldRecord:
+    """One logged field sample, decoded; ``values`` is read-only."""
+
+    topic: str
+    meta: FieldMeta
+    values: npt.NDArray[np.float32]
+    log_time_ns: int

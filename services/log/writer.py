@@ -1,0 +1,357 @@
+"""``McapDayLog``: the live writer of a line's day files — rotation, durability, failures.
+
+See ``services.log`` for the format, rotation in event time and what a crash leaves.
+"""
+
+import contextlib
+import datetime as dt
+import json
+import logging
+import os
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Protocol
+
+from schemas.events import ErrorReport, FieldMeta
+from schemas.line import LineConfig
+from services.log.channels import (
+    ChannelSpec,
+    as_json_object,
+    config_channel,
+    field_sample_message,
+    input_channel,
+    output_channel,
+    raw_input_channel,
+    raw_input_message,
+    snapshot_channel,
+    snapshot_message,
+    topic_prefix,
+)
+from services.log.day_file import DEFAULT_CHUNK_SIZE, DayFileWriter
+from services.log.layout import NS, day_bounds_ns, day_file_path, fsync_dir, service_day
+from services.log.records import StartSnapshot
+from services.log.recovery import recover_unfinished
+
+log = logging.getLogger(__name__)
+
+_API_KEY = re.compile(r'"api_key"\s*:\s*"(?:[^"\\]|\\.)*(?:"|$)')
+"""An ``api_key`` with a string value, also one cut short by truncation."""
+
+
+class SnapshotSource(Protocol):
+    """What the log needs of the twin: ``TwinHandler`` is one."""
+
+    @property
+    def seq(self) -> int:
+        """Sequence number of the state."""
+
+    @property
+    def watermark_ns(self) -> int:
+        """Event time of the state (ns UTC)."""
+
+    def snapshot(self) -> bytes | None:
+        """The exact full state (``.npz`` bytes); None if no state is known.
+
+        A file opened without a state (a recorder that no twin answered) has no snapshot
+        message; ``read_day`` gives ``snapshot=None`` for it.
+        """
+
+
+class McapDayLog:
+    """Writes the day files of one line; see ``services.log``. One thread owns it.
+
+    ``state`` gives the snapshot a new file starts from (the daemon's ``TwinHandler``);
+    ``line`` is the namespace of the keys (default ``config.id``); ``clock`` gives wall-clock
+    ns (``log_time``, flush intervals).
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        config: LineConfig,
+        state: SnapshotSource,
+        *,
+        line: str | None = None,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        flush_interval_s: float = 2.0,
+        retry_after_s: float = 30.0,
+        clock: Callable[[], int] = time.time_ns,
+        recover: bool = True,
+    ) -> None:
+        self.line = line or config.id
+        self.directory = Path(directory)
+        self.line_dir = self.directory / self.line
+        self.zone = config.traffic.zone
+        self.chunk_size = chunk_size
+        self.flush_interval_ns = int(flush_interval_s * NS)
+        self.retry_after_ns = int(retry_after_s * NS)
+        self.dropped = 0
+        """Messages not logged because of a write failure."""
+        self.failure: OSError | None = None
+        """The last write failure, if any."""
+        self._config_json = config.model_dump_json()
+        self._state = state
+        self._clock = clock
+        self._file: IO[bytes] | None = None
+        self._writer: DayFileWriter | None = None
+        self.path: Path | None = None
+        """The file being written (after ``close``: the last one written)."""
+        self.day: dt.date | None = None
+        """Service day of that file."""
+        self._day_start_ns = self._day_end_ns = 0
+        self._provisional = False
+        self._watermark_ns = 0  # latest input event time logged: the log never goes back
+        self._unflushed_since: int | None = None
+        self._retry_at: int | None = None
+        self.line_dir.mkdir(parents=True, exist_ok=True)
+        if recover:
+            for path in recover_unfinished(self.line_dir):
+                log.warning("recovered unfinished day log %s", path)
+
+    def __enter__(self) -> "McapDayLog":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # ----- files -------------------------------------------------------------------------
+    def needs_rotation(self, event_time_ns: int) -> bool:
+        """Whether an input at this event time starts a new file (no file, or a later day)."""
+        return (
+            self._writer is None
+            or event_time_ns >= self._day_end_ns
+            or (self._provisional and event_time_ns < self._day_start_ns)
+        )
+
+    def open_day(self, event_time_ns: int) -> Path:
+        """Close the current file and start the one of this event time's service day.
+
+        Its first messages are the config and ``state.snapshot()``. ``log_input`` does this
+        by itself; call it directly to open a file ahead of any input. Raises ``OSError``
+        if the file cannot be created (``log_*`` catch it); a later write failure is
+        handled like any other (``failure``).
+        """
+        return self._open(event_time_ns, provisional=False)
+
+    def _open(self, time_ns: int, *, provisional: bool) -> Path:
+        # provisional: opened on the wall clock, before any event time was known; the first
+        # input moves the log to its own day, earlier or later
+        self._close_file()
+        if not provisional:
+            self._watermark_ns = max(self._watermark_ns, time_ns)
+        self._provisional = provisional
+        day = service_day(time_ns, self.zone)
+        part = 1
+        while True:
+            path = day_file_path(self.directory, self.line, day, part)
+            try:
+                file = open(path, "xb")  # noqa: SIM115 - owned until _close_file
+                break
+            except FileExistsError:
+                part += 1
+        self._file, self.path, self.day = file, path, day
+        self._day_start_ns, self._day_end_ns = day_bounds_ns(day, self.zone)
+        day_file = DayFileWriter(file, chunk_size=self.chunk_size)
+        self._writer = day_file
+        day_file.start(self.line, day, self.zone, part)
+        now = self._clock()
+        state_ns = self._state.watermark_ns
+        self._add(config_channel(self.line), now, state_ns, self._config_json.encode())
+        data = self._state.snapshot()
+        if data is not None:
+            snapshot = snapshot_message(StartSnapshot(self._state.seq, state_ns, data))
+            self._add(snapshot_channel(self.line), now, state_ns, snapshot)
+        self.flush(durable=True)
+        fsync_dir(self.line_dir)
+        log.info("day log %s started (state seq %d)", path, self._state.seq)
+        return path
+
+    def close(self) -> None:
+        """Finish the current file (summary, indexes, footer) and make it durable."""
+        try:
+            self._close_file()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _close_file(self) -> None:
+        writer, file = self._writer, self._file
+        self._writer = self._file = None
+        self._unflushed_since = None
+        if writer is None or file is None:
+            return
+        try:
+            writer.finish()
+            file.flush()
+            os.fsync(file.fileno())
+        finally:
+            file.close()
+        log.info("day log %s closed (%d messages)", self.path, writer.sequence)
+
+    # ----- logging -----------------------------------------------------------------------
+    def log_input(
+        self,
+        kind: str,
+        topic: str,
+        payload: bytes,
+        event_time_ns: int | None,
+        receive_time_ns: int | None = None,
+    ) -> None:
+        """Log one input as received; call it before the handler applies it.
+
+        ``kind`` is ``passage``, ``dispense``, ``command`` (or anything else for a message
+        on an unknown key), ``event_time_ns`` the event's own time (``event_time_of``) or
+        None for an input the twin refuses, ``receive_time_ns`` wall-clock ns (default now).
+        """
+        log_time = self._clock() if receive_time_ns is None else receive_time_ns
+        if not self._ready(event_time_ns):
+            return
+        if event_time_ns is not None:
+            self._watermark_ns = max(self._watermark_ns, event_time_ns)
+        publish_time = self._watermark_ns if event_time_ns is None else event_time_ns
+        data = as_json_object(payload)
+        if data is None:
+            if kind == "command":
+                payload = _scrub_api_key_bytes(payload)
+            self._add(raw_input_channel(self.line), log_time, publish_time,
+                      raw_input_message(topic, kind, payload))
+            return
+        if kind == "command" and data.get("api_key") is not None:
+            data["api_key"] = None
+            payload = json.dumps(data, separators=(",", ":")).encode()
+        self._add(input_channel(kind, topic), log_time, publish_time, payload)
+
+    def log_output(
+        self,
+        topic: str,
+        payload: bytes,
+        attachment: bytes | None = None,
+        event_time_ns: int | None = None,
+    ) -> None:
+        """Log one published output as it went on the bus.
+
+        Field samples (``friction/...``, ``lubricant/...``): the float32 payload and the
+        ``FieldMeta`` attachment, logged at the field's own event time. Other outputs are
+        JSON objects; ``event_time_ns`` defaults to the state's watermark.
+        """
+        if not self._ready(None):
+            return
+        channel = output_channel(self.line, topic)
+        if channel.kind == "field":
+            if attachment is None:
+                raise ValueError(f"field sample on {topic} without its FieldMeta attachment")
+            meta = FieldMeta.model_validate_json(attachment)
+            if len(payload) != 4 * meta.count:
+                raise ValueError(
+                    f"field sample on {topic} has {len(payload)} bytes; its FieldMeta says "
+                    f"{meta.count} float32 values ({4 * meta.count} bytes)"
+                )
+            body = field_sample_message(meta, payload)
+            event_time = meta.event_time_ns
+        else:
+            if not payload.lstrip().startswith(b"{"):
+                raise ValueError(f"output on {topic} is not a JSON object: {payload[:40]!r}")
+            body = _scrub_error(payload) if channel.kind == "error" else payload
+            event_time = self._state.watermark_ns if event_time_ns is None else event_time_ns
+        self._add(channel, self._clock(), event_time, body)
+
+    def log_error(self, report: ErrorReport, event_time_ns: int | None = None) -> None:
+        """Log an ``ErrorReport`` published on ``lubtwin/<line>/errors``."""
+        self.log_output(topic_prefix(self.line) + "errors", report.model_dump_json().encode(),
+                        event_time_ns=event_time_ns)
+
+    def flush(self, durable: bool = True) -> None:
+        """End the chunk in progress and write it out; ``durable``: ``os.fsync`` the file."""
+        writer, file = self._writer, self._file
+        if writer is None or file is None:
+            return
+        try:
+            writer.flush()
+            if durable:
+                os.fsync(file.fileno())
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self._unflushed_since = None
+
+    def maybe_flush(self) -> bool:
+        """A durable ``flush`` if a message has waited ``flush_interval_s``; whether it did."""
+        since = self._unflushed_since
+        if since is None or self._clock() - since < self.flush_interval_ns:
+            return False
+        self.flush(durable=True)
+        return True
+
+    # ----- internals ---------------------------------------------------------------------
+    def _ready(self, event_time_ns: int | None) -> bool:
+        """Make sure the right file is open; False if messages are being dropped."""
+        if self._retry_at is not None:
+            if self._clock() < self._retry_at:
+                self.dropped += 1
+                return False
+            self._retry_at = None
+        try:
+            if event_time_ns is not None and self.needs_rotation(event_time_ns):
+                time_ns = max(event_time_ns, self._watermark_ns, self._state.watermark_ns)
+                self.open_day(time_ns)
+            elif self._writer is None:
+                known_ns = max(self._watermark_ns, self._state.watermark_ns)
+                if known_ns:
+                    self.open_day(known_ns)
+                else:
+                    self._open(self._clock(), provisional=True)
+        except OSError as exc:
+            self._fail(exc)
+        if self._writer is None:  # the new file failed already
+            self.dropped += 1
+            return False
+        return True
+
+    def _add(self, channel: ChannelSpec, log_time: int, publish_time: int, data: bytes) -> None:
+        writer = self._writer
+        if writer is None:  # abandoned after a failure earlier in this call
+            self.dropped += 1
+            return
+        try:
+            writer.add(channel, log_time, publish_time, data)
+        except OSError as exc:
+            self.dropped += 1
+            self._fail(exc)
+            return
+        if self._unflushed_since is None:
+            self._unflushed_since = self._clock()
+
+    def _fail(self, exc: OSError) -> None:
+        log.error("day log %s: write failed (%s); messages are dropped for %.0f s, then a "
+                  "new part starts", self.path, exc, self.retry_after_ns / NS)
+        self.failure = exc
+        self._retry_at = self._clock() + self.retry_after_ns
+        file = self._file
+        self._writer = self._file = None
+        self._unflushed_since = None
+        if file is not None:
+            with contextlib.suppress(OSError):
+                file.close()
+
+
+def _scrub_api_key_bytes(payload: bytes) -> bytes:
+    try:
+        text = payload.decode("utf-8")
+    except UnicodeDecodeError:
+        return payload
+    return _API_KEY.sub('"api_key":null', text).encode()
+
+
+def _scrub_error(payload: bytes) -> bytes:
+    """An ``ErrorReport`` with any ``api_key`` in its quoted payload blanked.
+
+    An invalid command is reported with its payload, key included.
+    """
+    report = as_json_object(payload)
+    if report is None or not isinstance(report.get("payload"), str):
+        return payload
+    text = _API_KEY.sub('"api_key":null', report["payload"])
+    if text == report["payload"]:
+        return payload
+    return json.dumps({**report, "payload": text}, separators=(",", ":")).encode()
