@@ -1,6 +1,11 @@
-"""The friction law of the flange contact (seed 000 eq. (1), corrected as SPEC §1 says)."""
+"""The friction law of the flange contact (seed 000 eq. (1), corrected as SPEC §1 says).
+
+``contact_mu`` is the law, once: the kernel calls it for every contact step and
+``friction_mu`` for every segment of a published field, so both agree bit for bit.
+"""
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -9,31 +14,60 @@ from schemas.parameters import TransportParameters
 from twin.jit import jit
 
 
-def friction_mu(lubricant_mg: npt.ArrayLike, params: TransportParameters) -> npt.NDArray[np.float64]:
+class FrictionLaw(NamedTuple):
+    """The parameters of the law, as the jit functions take them (a tuple of floats)."""
+
+    mu_lub: float
+    """Friction coefficient of a saturated contact (-)."""
+    mu_dry: float
+    """Friction coefficient of a dry contact (-)."""
+    c_per_mg: float
+    """Decay rate of mu with the contact's lubricant (1/mg)."""
+    saturation_mg: float
+    """Lubricant (mg) above which the law is exactly ``mu_lub`` (``saturation_mg``)."""
+
+    @classmethod
+    def from_params(cls, params: TransportParameters) -> "FrictionLaw":
+        """The law of a parameter set."""
+        return cls(params.mu_lub, params.mu_dry, params.c_per_mg, saturation_mg(params))
+
+
+@jit
+def contact_mu(lubricant_mg: float, law: FrictionLaw) -> float:
     """Friction coefficient (-) of a contact holding ``lubricant_mg`` (mg) of lubricant.
 
     ``mu = mu_lub + (mu_dry - mu_lub) * exp(-c * V)`` — seed 000 eq. (1) with A = mu_lub,
     B = mu_dry, C = c (the seed's printed labels give a range of 0.5..0.45, contradicting its
-    own results; SPEC §1), capped at mu_dry against rounding. The same libm ``exp`` and the
-    same operation order as the kernel, so the published field and the mu a wheel meets
-    agree bit for bit (numpy's vectorised exp can differ by an ulp).
+    own results; SPEC §1), capped at mu_dry against rounding; ``mu_dry`` without lubricant
+    (and for NaN). Above ``law.saturation_mg`` the result is ``mu_lub`` without evaluating
+    ``exp`` (the same bits, by construction of ``saturation_mg``).
     """
+    if not lubricant_mg > 0.0:
+        return law.mu_dry
+    if lubricant_mg >= law.saturation_mg:
+        return law.mu_lub
+    # math.exp is libm's exp both compiled and under NUMBA_DISABLE_JIT (numpy's vectorised
+    # exp can differ by an ulp); the min() keeps mu <= mu_dry where rounding near V = 0
+    # would exceed it by an ulp
+    return min(law.mu_dry, law.mu_lub + (law.mu_dry - law.mu_lub) * math.exp(
+        -law.c_per_mg * lubricant_mg
+    ))
+
+
+def friction_mu(lubricant_mg: npt.ArrayLike, params: TransportParameters) -> npt.NDArray[np.float64]:
+    """Friction coefficient (-) of contacts holding ``lubricant_mg`` (mg): ``contact_mu`` each."""
     v = np.ascontiguousarray(lubricant_mg, dtype=np.float64)
     out = np.empty_like(v)
-    _friction_field(v.reshape(-1), out.reshape(-1), params.mu_lub, params.mu_dry, params.c_per_mg)
+    _friction_field(v.reshape(-1), out.reshape(-1), FrictionLaw.from_params(params))
     return out
 
 
 @jit
 def _friction_field(
-    v: npt.NDArray[np.float64], out: npt.NDArray[np.float64], mu_lub: float, mu_dry: float,
-    c_per_mg: float,
+    v: npt.NDArray[np.float64], out: npt.NDArray[np.float64], law: FrictionLaw
 ) -> None:
     for i in range(v.shape[0]):
-        if v[i] > 0.0:
-            out[i] = min(mu_dry, mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * v[i]))
-        else:
-            out[i] = mu_dry
+        out[i] = contact_mu(v[i], law)
 
 
 def saturation_mg(params: TransportParameters) -> float:

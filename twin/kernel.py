@@ -1,8 +1,9 @@
 """The lubricant transport kernel of seed 000, section 2 (SPEC §1).
 
-Three levels, after stumpy: ``_transport_rail`` is the numba kernel (arrays and scalars only,
-writes into preallocated outputs, no allocation in the loop); ``transport_rail`` validates,
-prepares and calls it; ``twin.model.TwinModel`` holds the state on top.
+Three levels, after stumpy: ``_transport_rail`` is the numba kernel (arrays, scalars and named
+tuples of them only, writes into preallocated outputs, no allocation in the loop);
+``transport_rail`` validates, prepares and calls it; ``twin.model.TwinModel`` holds the state
+on top. The friction law is ``twin.friction.contact_mu``, the one the published field uses.
 
 One call advances one rail through one passage: every flange-contact wheel of the train runs
 over the rail in order, front wheel first, segment by segment in the direction of travel.
@@ -22,14 +23,13 @@ over by precomputed contact runs (doses there are still applied), and ``exp`` is
 where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
 """
 
-import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from schemas.parameters import TransportParameters
-from twin.friction import saturation_mg
+from twin.friction import FrictionLaw, contact_mu
 from twin.jit import jit
 from twin.wear import wear_rate_ug_per_m_mm2
 
@@ -37,8 +37,7 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 
-@dataclass(frozen=True)
-class ContactRuns:
+class ContactRuns(NamedTuple):
     """Runs of consecutive flange-contact segments per wheel, in CSR form.
 
     Wheel ``w`` is in flange contact on segments ``lo[r] <= i < hi[r]`` for
@@ -68,13 +67,13 @@ class ContactRuns:
         )
 
 
-@dataclass
-class RailPassageOutput:
+class RailPassageOutput(NamedTuple):
     """What one rail's passage produced, all arrays in travel order (segment 0 met first).
 
     ``mu_rec``/``wheel_rec`` hold one row per recorded wheel: ``wheel_rec[r, i]`` is the
     lubricant (mg) the wheel brings into segment ``i`` after any dose there, ``mu_rec[r, i]``
-    the friction coefficient it met there (NaN where it is not in flange contact).
+    the friction coefficient it met there (NaN where it is not in flange contact). The kernel
+    writes into it (``wheel_exit_mg`` holds the lubricant each wheel brings in until then).
     """
 
     energy_j: FloatArray
@@ -83,6 +82,38 @@ class RailPassageOutput:
     wheel_exit_mg: FloatArray
     mu_rec: FloatArray
     wheel_rec: FloatArray
+
+    @classmethod
+    def empty(cls, wheel_mg_in: FloatArray, n_seg: int, n_records: int) -> "RailPassageOutput":
+        """Zeroed outputs (NaN mu records) for a passage whose wheels bring ``wheel_mg_in``."""
+        return cls(
+            energy_j=np.zeros(n_seg),
+            consumed_mg=np.zeros(n_seg),
+            wear_ug=np.zeros(n_seg),
+            wheel_exit_mg=wheel_mg_in,
+            mu_rec=np.full((n_records, n_seg), np.nan),
+            wheel_rec=np.zeros((n_records, n_seg)),
+        )
+
+
+class KernelParameters(NamedTuple):
+    """Everything scalar the kernel needs, built once per line (``from_params``)."""
+
+    friction: FrictionLaw
+    k_consume_mg_per_j: float
+    """Lubricant consumed per joule of friction energy (mg/J; seed 000, 0.003)."""
+    s_wheel: float
+    """Share of a contact's lubricant the wheel carries on (-; seed 000, 0.75)."""
+    dx_m: float
+    """Segment length (m)."""
+
+    @classmethod
+    def from_params(cls, params: TransportParameters, dx_m: float) -> "KernelParameters":
+        """The kernel parameters of a parameter set on segments of ``dx_m`` (m)."""
+        return cls(
+            FrictionLaw.from_params(params), params.k_consume_mg_per_j, params.s_wheel,
+            float(dx_m),
+        )
 
 
 DEFAULT_AREA_MM2 = 50.0
@@ -104,38 +135,21 @@ def check_contact(q_max_j: FloatArray, area_mm2: FloatArray | None) -> None:
 
 @jit
 def _contact_step(
-    wheel_mg: float,
-    rail_mg: float,
-    q_j: float,
-    area_mm2: float,
-    dx_m: float,
-    mu_lub: float,
-    mu_dry: float,
-    c_per_mg: float,
-    k_consume: float,
-    s_wheel: float,
-    saturation: float,
+    wheel_mg: float, rail_mg: float, q_j: float, area_mm2: float, p: KernelParameters,
 ) -> tuple[float, float, float, float, float, float]:
     """One wheel in flange contact over one segment: (wheel, rail, mu, E, consumed, wear)."""
     total = wheel_mg + rail_mg
+    mu = contact_mu(total, p.friction)
+    energy = mu * q_j
     if total > 0.0:
-        if total >= saturation:
-            mu = mu_lub
-        else:
-            # math.exp is libm's exp both compiled and under NUMBA_DISABLE_JIT; the min()
-            # keeps mu <= mu_dry where rounding near total = 0 would exceed it by an ulp
-            mu = min(mu_dry, mu_lub + (mu_dry - mu_lub) * math.exp(-c_per_mg * total))
-        energy = mu * q_j
-        consumed = min(total, k_consume * energy)
+        consumed = min(total, p.k_consume_mg_per_j * energy)
         total -= consumed
-        wheel_mg = s_wheel * total
+        wheel_mg = p.s_wheel * total
         rail_mg = total - wheel_mg
-    else:
-        mu = mu_dry
-        energy = mu_dry * q_j
+    else:  # a dry contact dissipates mu_dry q_max and moves nothing
         consumed = 0.0
     # thesis eq. 22 with Iw = E / (dx A) (N/mm²); wear mass = rate * dx * A (µg)
-    wear = wear_rate_ug_per_m_mm2(energy / (dx_m * area_mm2)) * dx_m * area_mm2
+    wear = wear_rate_ug_per_m_mm2(energy / (p.dx_m * area_mm2)) * p.dx_m * area_mm2
     return wheel_mg, rail_mg, mu, energy, consumed, wear
 
 
@@ -144,27 +158,17 @@ def _transport_rail(
     rail_mg: FloatArray,
     q_max_j: FloatArray,
     area_mm2: FloatArray,
-    run_ptr: IntArray,
-    run_lo: IntArray,
-    run_hi: IntArray,
+    runs: ContactRuns,
     dose_seg: IntArray,
     dose_mg: FloatArray,
-    wheel_mg: FloatArray,
     record_row: IntArray,
-    mu_rec: FloatArray,
-    wheel_rec: FloatArray,
-    energy_j: FloatArray,
-    consumed_mg: FloatArray,
-    wear_ug: FloatArray,
-    dx_m: float,
-    mu_lub: float,
-    mu_dry: float,
-    c_per_mg: float,
-    k_consume: float,
-    s_wheel: float,
-    saturation: float,
+    out: RailPassageOutput,
+    p: KernelParameters,
 ) -> None:
     n_wheels, n_seg = q_max_j.shape
+    wheel_mg, mu_rec, wheel_rec = out.wheel_exit_mg, out.mu_rec, out.wheel_rec
+    energy_j, consumed_mg, wear_ug = out.energy_j, out.consumed_mg, out.wear_ug
+    run_ptr, run_lo, run_hi = runs
     n_doses = dose_seg.shape[0]
     for w in range(n_wheels):
         carried = wheel_mg[w]
@@ -180,8 +184,7 @@ def _transport_rail(
                 q = q_max_j[w, i]
                 if q > 0.0:
                     carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
-                        carried, rail_mg[i], q, area_mm2[w, i], dx_m, mu_lub, mu_dry,
-                        c_per_mg, k_consume, s_wheel, saturation,
+                        carried, rail_mg[i], q, area_mm2[w, i], p
                     )
                     mu_rec[row, i] = mu
                     energy_j[i] += energy
@@ -200,8 +203,7 @@ def _transport_rail(
                         carried += dose_mg[w, k]
                         k += 1
                     carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
-                        carried, rail_mg[i], q_max_j[w, i], area_mm2[w, i], dx_m, mu_lub,
-                        mu_dry, c_per_mg, k_consume, s_wheel, saturation,
+                        carried, rail_mg[i], q_max_j[w, i], area_mm2[w, i], p
                     )
                     energy_j[i] += energy
                     consumed_mg[i] += consumed
@@ -215,9 +217,8 @@ def _transport_rail(
 def transport_rail(
     rail_mg: FloatArray,
     q_max_j: FloatArray,
-    params: TransportParameters,
+    params: KernelParameters,
     *,
-    dx_m: float,
     area_mm2: FloatArray | None = None,
     runs: ContactRuns | None = None,
     dose_seg: npt.ArrayLike = (),
@@ -234,6 +235,8 @@ def transport_rail(
     call (SPEC §1 step 0). ``wheel_mg_in`` is the lubricant each wheel brings into segment 0
     (zero for a whole track; a chunk passes on the previous chunk's ``wheel_exit_mg``).
     ``area_mm2`` (wheels × segments) is the contact area for the wear index (default 50 mm²).
+    ``params`` are the law's and the line's scalars (``KernelParameters.from_params``, built
+    once per line).
     """
     q = np.ascontiguousarray(q_max_j, dtype=np.float64)
     if q.ndim != 2 or rail_mg.shape != (q.shape[1],):
@@ -274,18 +277,7 @@ def transport_rail(
                 f"got {record_wheels}"
             )
         record_row[wheel] = row
-    out = RailPassageOutput(
-        energy_j=np.zeros(n_seg),
-        consumed_mg=np.zeros(n_seg),
-        wear_ug=np.zeros(n_seg),
-        wheel_exit_mg=carried,
-        mu_rec=np.full((len(record_wheels), n_seg), np.nan),
-        wheel_rec=np.zeros((len(record_wheels), n_seg)),
-    )
-    _transport_rail(
-        rail_mg, q, area, runs.ptr, runs.lo, runs.hi, segs, np.ascontiguousarray(doses),
-        carried, record_row, out.mu_rec, out.wheel_rec, out.energy_j, out.consumed_mg,
-        out.wear_ug, float(dx_m), params.mu_lub, params.mu_dry, params.c_per_mg,
-        params.k_consume_mg_per_j, params.s_wheel, saturation_mg(params),
-    )
+    out = RailPassageOutput.empty(carried, n_seg, len(record_wheels))
+    _transport_rail(rail_mg, q, area, runs, segs, np.ascontiguousarray(doses), record_row, out,
+                    params)
     return out

@@ -20,7 +20,7 @@ from twin.contact import PassageContact, RailContact
 from twin.events import Dispense, Passage
 from twin.friction import friction_mu
 from twin.geometry import RAILS
-from twin.kernel import transport_rail
+from twin.kernel import KernelParameters, transport_rail
 from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -164,6 +164,7 @@ class TwinModel:
         self.track_passages: dict[str, int] = {track: 0 for track in line.geometry}
         self._hash = geometry_hash(line)
         self._dry: dict[int, tuple[RailContact, FloatArray, FloatArray]] = {}
+        self._kernel_params = KernelParameters.from_params(line.params.transport, line.dx_m)
 
     # ----- reading -----------------------------------------------------------------------
     @property
@@ -401,8 +402,7 @@ class TwinModel:
         out = transport_rail(
             travel_state,
             rail_contact.q_max_j,
-            self.line.params.transport,
-            dx_m=self.line.dx_m,
+            self._kernel_params,
             area_mm2=rail_contact.area_mm2,
             runs=rail_contact.runs,
             dose_seg=dose_seg,

@@ -15,8 +15,8 @@ from pydantic import ValidationError
 from schemas.parameters import TransportParameters
 from tests.naive import NaiveResult, naive_transport
 from tests.twin._helpers import JIT_DISABLED
-from twin.friction import friction_mu, saturation_mg
-from twin.kernel import ContactRuns, RailPassageOutput, transport_rail
+from twin.friction import FrictionLaw, contact_mu, friction_mu, saturation_mg
+from twin.kernel import ContactRuns, KernelParameters, RailPassageOutput, transport_rail
 
 EXAMPLES = 40 if JIT_DISABLED else 100
 SETTINGS = settings(
@@ -125,8 +125,7 @@ def run_kernel(case: Case) -> tuple[np.ndarray, RailPassageOutput]:
     out = transport_rail(
         rail,
         case.q_max_j,
-        case.params,
-        dx_m=case.dx_m,
+        KernelParameters.from_params(case.params, case.dx_m),
         area_mm2=case.area_mm2,
         dose_seg=case.dose_seg,
         dose_mg=case.dose_mg,
@@ -248,8 +247,7 @@ def test_chunking_invariance(case: Case, cut_shares: list[float]) -> None:
         out = transport_rail(
             rail[lo:hi],  # a contiguous view: updated in place
             case.q_max_j[:, lo:hi],
-            case.params,
-            dx_m=case.dx_m,
+            KernelParameters.from_params(case.params, case.dx_m),
             area_mm2=None if case.area_mm2 is None else case.area_mm2[:, lo:hi],
             dose_seg=[case.dose_seg[k] - lo for k in inside],
             dose_mg=case.dose_mg[:, inside],
@@ -275,10 +273,10 @@ def test_explicit_runs_equal_derived_runs() -> None:
     q = np.where(rng.random((3, 60)) < 0.4, 0.0, rng.uniform(1.0, 900.0, (3, 60)))
     rail = rng.uniform(0.0, 20.0, 60)
     a, b = rail.copy(), rail.copy()
-    params = TransportParameters()
-    out_a = transport_rail(a, q, params, dx_m=1.0, dose_seg=[5], dose_mg=[[9.0], [0.0], [3.0]])
+    params = KernelParameters.from_params(TransportParameters(), 1.0)
+    out_a = transport_rail(a, q, params, dose_seg=[5], dose_mg=[[9.0], [0.0], [3.0]])
     out_b = transport_rail(
-        b, q, params, dx_m=1.0, runs=ContactRuns.from_q_max(q), dose_seg=[5],
+        b, q, params, runs=ContactRuns.from_q_max(q), dose_seg=[5],
         dose_mg=[[9.0], [0.0], [3.0]],
     )
     assert np.array_equal(a, b)
@@ -301,7 +299,7 @@ def test_contact_runs_csr() -> None:
 def test_dry_rail_without_dose_is_unchanged(case: Case) -> None:
     rail = np.zeros(case.n_seg)
     out = transport_rail(
-        rail, case.q_max_j, case.params, dx_m=case.dx_m, area_mm2=case.area_mm2,
+        rail, case.q_max_j, KernelParameters.from_params(case.params, case.dx_m), area_mm2=case.area_mm2,
         record_wheels=case.record_wheels,
     )
     assert np.array_equal(rail, np.zeros(case.n_seg))
@@ -326,7 +324,7 @@ def test_geometric_decay_on_clean_rail(s_wheel: float) -> None:
     q = np.full((1, n_seg), 1e-12)
     rail = np.zeros(n_seg)
     out = transport_rail(
-        rail, q, params, dx_m=1.0, dose_seg=[0], dose_mg=[[dose]], record_wheels=(0,)
+        rail, q, KernelParameters.from_params(params, 1.0), dose_seg=[0], dose_mg=[[dose]], record_wheels=(0,)
     )
     expected_wheel = dose * s_wheel ** np.arange(n_seg)
     np.testing.assert_allclose(out.wheel_rec[0], expected_wheel, rtol=1e-9)
@@ -342,7 +340,7 @@ def test_dose_out_of_contact_is_carried_on() -> None:
     params = TransportParameters()
     q = np.array([[0.0, 0.0, 0.0, 500.0, 500.0]])
     rail = np.zeros(5)
-    out = transport_rail(rail, q, params, dx_m=1.0, dose_seg=[1], dose_mg=[[80.0]],
+    out = transport_rail(rail, q, KernelParameters.from_params(params, 1.0), dose_seg=[1], dose_mg=[[80.0]],
                          record_wheels=(0,))
     assert out.wheel_rec[0].tolist()[:4] == [0.0, 80.0, 80.0, 80.0]
     assert rail[:3].tolist() == [0.0, 0.0, 0.0]
@@ -355,7 +353,7 @@ def test_lubricant_rides_across_a_tangent() -> None:
     params = TransportParameters()
     q = np.array([[300.0, 0.0, 0.0, 0.0, 300.0]])
     rail = np.array([40.0, 7.0, 7.0, 7.0, 0.0])
-    out = transport_rail(rail, q, params, dx_m=1.0, record_wheels=(0,))
+    out = transport_rail(rail, q, KernelParameters.from_params(params, 1.0), record_wheels=(0,))
     assert out.wheel_rec[0, 1] == out.wheel_rec[0, 2] == out.wheel_rec[0, 3] == out.wheel_rec[0, 4]
     assert out.wheel_rec[0, 1] > 0.0
     assert rail[1:4].tolist() == [7.0, 7.0, 7.0]
@@ -365,7 +363,8 @@ def test_lubricant_rides_across_a_tangent() -> None:
 def test_full_consumption_clamps_at_zero() -> None:
     params = TransportParameters(k_consume_mg_per_j=1.0)
     rail = np.array([2.0])
-    out = transport_rail(rail, np.array([[3000.0]]), params, dx_m=1.0, record_wheels=(0,))
+    kernel = KernelParameters.from_params(params, 1.0)
+    out = transport_rail(rail, np.array([[3000.0]]), kernel, record_wheels=(0,))
     assert rail.tolist() == [0.0]
     assert out.consumed_mg.tolist() == [2.0]
     assert out.wheel_exit_mg.tolist() == [0.0]
@@ -377,7 +376,7 @@ def test_rail_is_updated_in_place_and_inputs_are_not() -> None:
     q_copy = q.copy()
     wheel_in = np.array([10.0, 0.0])
     rail = np.zeros(4)
-    out = transport_rail(rail, q, params, dx_m=1.0, wheel_mg_in=wheel_in)
+    out = transport_rail(rail, q, KernelParameters.from_params(params, 1.0), wheel_mg_in=wheel_in)
     assert rail.sum() > 0.0
     assert np.array_equal(q, q_copy)
     assert wheel_in.tolist() == [10.0, 0.0]
@@ -386,6 +385,7 @@ def test_rail_is_updated_in_place_and_inputs_are_not() -> None:
 
 # ----- validation ----------------------------------------------------------------------------
 PARAMS = TransportParameters()
+KERNEL = KernelParameters.from_params(PARAMS, 1.0)
 
 
 @pytest.mark.parametrize(
@@ -413,46 +413,63 @@ def test_invalid_input_raises(kwargs: dict, match: str) -> None:
     args.update(kwargs)
     rail, q = args.pop("rail_mg"), args.pop("q_max_j")
     with pytest.raises(ValueError, match=match):
-        transport_rail(rail, q, PARAMS, dx_m=1.0, **args)
+        transport_rail(rail, q, KERNEL, **args)
 
 
 def test_transposed_dose_mg_is_rejected() -> None:
     q = np.full((3, 4), 100.0)
     with pytest.raises(ValueError, match="dose_mg"):
-        transport_rail(np.zeros(4), q, PARAMS, dx_m=1.0, dose_seg=[0, 2], dose_mg=np.ones((2, 3)))
+        transport_rail(np.zeros(4), q, KERNEL, dose_seg=[0, 2], dose_mg=np.ones((2, 3)))
 
 
 def test_wheel_mg_in_of_wrong_length_is_rejected() -> None:
     q = np.full((3, 4), 100.0)
     with pytest.raises(ValueError, match="wheel_mg_in"):
-        transport_rail(np.zeros(4), q, PARAMS, dx_m=1.0, wheel_mg_in=np.ones(5))
+        transport_rail(np.zeros(4), q, KERNEL, wheel_mg_in=np.ones(5))
 
 
 def test_record_wheels_out_of_range_is_rejected() -> None:
     q = np.full((3, 4), 100.0)
     with pytest.raises(ValueError, match="record_wheels"):
-        transport_rail(np.zeros(4), q, PARAMS, dx_m=1.0, record_wheels=(3,))
+        transport_rail(np.zeros(4), q, KERNEL, record_wheels=(3,))
 
 
 def test_negative_q_max_is_rejected() -> None:
     q = np.array([[-5.0, 100.0, 100.0, 100.0]])
     with pytest.raises(ValueError, match="q_max_j"):
-        transport_rail(np.full(4, 10.0), q, PARAMS, dx_m=1.0)
+        transport_rail(np.full(4, 10.0), q, KERNEL)
 
 
 # ----- friction law --------------------------------------------------------------------------
+def exp_mu(v: float, params: TransportParameters) -> float:
+    """``contact_mu`` with the saturation shortcut off: exp evaluated at every ``v``."""
+    return contact_mu(v, FrictionLaw.from_params(params)._replace(saturation_mg=math.inf))
+
+
 def test_saturation_mg_defaults() -> None:
     """About 75 mg with the defaults (SPEC §1); it is a safe bound: mu is mu_lub above it."""
     params = TransportParameters()
     sat = saturation_mg(params)
     assert 75.0 <= sat <= 77.5
-    assert friction_mu(sat, params) == params.mu_lub
-    assert friction_mu(math.nextafter(sat, math.inf), params) == params.mu_lub
-    assert friction_mu(sat + 1e-9, params) == params.mu_lub
-    assert friction_mu(sat * 10.0, params) == params.mu_lub
+    assert exp_mu(sat, params) == params.mu_lub
+    assert exp_mu(math.nextafter(sat, math.inf), params) == params.mu_lub
+    assert exp_mu(sat + 1e-9, params) == params.mu_lub
+    assert exp_mu(sat * 10.0, params) == params.mu_lub
     # not so generous that the law is still above mu_lub well below the bound
+    assert exp_mu(sat - 2.0 / params.c_per_mg, params) > params.mu_lub
     assert friction_mu(sat - 2.0 / params.c_per_mg, params) > params.mu_lub
     assert friction_mu(0.0, params) == params.mu_dry
+
+
+def test_friction_mu_is_seed_000_eq_1() -> None:
+    """The field and the scalar law against the formula written out here (seed 000 eq. (1))."""
+    params = TransportParameters(mu_lub=0.1, mu_dry=0.6, c_per_mg=0.25)
+    v = [0.0, 0.5, 1.0, 4.0, 10.0, 40.0, 200.0]
+    expected = [0.6 if x == 0.0 else min(0.6, 0.1 + 0.5 * math.exp(-0.25 * x)) for x in v]
+    assert friction_mu(np.array(v), params).tolist() == expected
+    law = FrictionLaw.from_params(params)
+    assert [contact_mu(x, law) for x in v] == expected
+    assert contact_mu(math.nan, law) == 0.6  # no lubricant known: dry
 
 
 @settings(max_examples=100, deadline=None)
@@ -497,7 +514,7 @@ def test_friction_mu_matches_kernel_bit_for_bit() -> None:
     lubricant = np.linspace(1e-3, 80.0, 4001)
     rail = lubricant.copy()
     q = np.full((1, lubricant.size), 1e-12)
-    out = transport_rail(rail, q, params, dx_m=1.0, record_wheels=(0,))
+    out = transport_rail(rail, q, KernelParameters.from_params(params, 1.0), record_wheels=(0,))
     assert np.all(out.wheel_rec[0] < 1e-290)
     assert np.array_equal(friction_mu(lubricant, params), out.mu_rec[0])
 
