@@ -24,13 +24,13 @@ oracle: ``tests/naive.py`` on a slice of (b) (3 passages over 5 or 10 km of one 
 Timings, single-threaded wall clock after a JIT warm-up, best of ``--repeat``:
 
 - *end to end*: the whole ``TwinModel.apply_passage`` loop with ``controller_dispenses``;
-- *of which transport_rail calls*: the kernel calls inside that loop (timed by a wrapper
-  patched over ``twin.model.transport_rail``);
+- *of which transport_rail calls*: the kernel calls inside that loop (a timed
+  ``transport_rail`` handed to the model as its ``transport``);
 - *kernel only*: ``twin.kernel.transport_rail`` replayed on the inputs captured from the loop
   (``RailContact`` arrays and runs, doses and rail deposits precomputed); the target applies
   to this figure;
-- *raw*: the numba kernel ``_transport_rail`` itself on the same inputs, outputs allocated
-  once (what is left without the public function's validation and allocation);
+- *raw*: the kernel itself (``transport_rail_into``, unchecked) on the same inputs, outputs
+  allocated once (what is left without the public function's validation and allocation);
 - *raw, exp saturation shortcut off* and *raw, no wheel recorded*: what the saturation
   shortcut saves, and what the two recorded wheels' full-length records cost.
 
@@ -51,7 +51,6 @@ import math
 import resource
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,8 +61,6 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-import twin.kernel as kernel_module  # noqa: E402
-import twin.model as model_module  # noqa: E402
 from schemas.line import LineConfig  # noqa: E402
 from schemas.loading import load_consist, load_line  # noqa: E402
 from schemas.lubricator import LubricatorPlacement, PerWheelController  # noqa: E402
@@ -71,12 +68,19 @@ from tests.naive import naive_transport  # noqa: E402
 from twin.contact import RailContact  # noqa: E402
 from twin.controllers import controller_dispenses  # noqa: E402
 from twin.events import Passage  # noqa: E402
-from twin.friction import saturation_mg  # noqa: E402
+from twin.friction import contact_mu  # noqa: E402
 from twin.geometry import build_track_geometry  # noqa: E402
 from twin.jit import jit  # noqa: E402
-from twin.kernel import transport_rail  # noqa: E402
+from twin.kernel import (  # noqa: E402
+    ContactRuns,
+    KernelParameters,
+    RailPassageOutput,
+    record_rows,
+    transport_rail,
+    transport_rail_into,
+)
 from twin.line_model import LineModel  # noqa: E402
-from twin.model import TwinModel  # noqa: E402
+from twin.model import PassageResult, TwinModel  # noqa: E402
 from twin.placement import place_lubricators  # noqa: E402
 from twin.traffic import passages_for_day  # noqa: E402
 
@@ -99,7 +103,7 @@ def peak_rss_mib() -> float:
 
 @dataclass
 class KernelCall:
-    """One ``transport_rail`` call of ``TwinModel._advance``, with what it needs to replay."""
+    """One ``transport_rail`` call of a passage, with what it needs to replay."""
 
     key: RailKey
     reverse: bool
@@ -116,50 +120,43 @@ class KernelCall:
         return len(self.contact.flange_wheels) * self.contact.q_max_j.shape[1]
 
 
-class CapturingTwin(TwinModel):
-    """A TwinModel that can record every kernel call, and times them.
+class TimedTransport:
+    """``transport_rail`` timed call by call: the rail kernel handed to ``TwinModel``."""
 
-    With ``capture`` off it is a plain TwinModel plus the timing wrapper (a perf_counter pair
-    per kernel call), so the end-to-end loop is timed without the capture's own work.
-    """
-
-    def __init__(self, line: LineModel, capture: bool) -> None:
-        super().__init__(line)
-        self.capture = capture
-        self.calls: list[KernelCall] = []
+    def __init__(self) -> None:
         self.kernel_s = 0.0
-        self._pending: dict[str, Any] = {}
 
-    def _advance(  # type: ignore[no-untyped-def]
-        self, passage, contact, rail, rail_contact, deposit, doses, n_seg
-    ):
-        if self.capture:
-            seg = np.flatnonzero(deposit)
-            self._pending = {
-                "key": (passage.track, rail), "reverse": contact.reverse,
-                "contact": rail_contact, "deposit_seg": seg, "deposit_mg": deposit[seg].copy(),
-            }
-        return super()._advance(passage, contact, rail, rail_contact, deposit, doses, n_seg)
-
-
-def _timed_transport(twin_model: CapturingTwin) -> Callable[..., Any]:
-    def wrapper(rail_mg, q_max_j, params, **kwargs):  # type: ignore[no-untyped-def]
+    def __call__(self, *args: Any, **kwargs: Any) -> RailPassageOutput:
         start = time.perf_counter()
-        out = transport_rail(rail_mg, q_max_j, params, **kwargs)
-        twin_model.kernel_s += time.perf_counter() - start
-        if twin_model.capture:
-            p = twin_model._pending
-            twin_model.calls.append(
-                KernelCall(
-                    p["key"], p["reverse"], p["contact"], p["deposit_seg"], p["deposit_mg"],
-                    np.asarray(kwargs["dose_seg"], dtype=np.int64).reshape(-1),
-                    np.ascontiguousarray(kwargs["dose_mg"], dtype=np.float64),
-                    tuple(kwargs["record_wheels"]),
-                )
-            )
+        out = transport_rail(*args, **kwargs)
+        self.kernel_s += time.perf_counter() - start
         return out
 
-    return wrapper
+
+def kernel_calls(line: LineModel, result: PassageResult) -> list[KernelCall]:
+    """The kernel calls a passage made, rebuilt from what ``apply_passage`` reported.
+
+    The deposit and the wheel doses are the model's (track order), turned into travel order
+    as the model does; a dose of 0 mg to a wheel is left out (adding 0 changes no bit).
+    """
+    passage = result.passage
+    contact = line.contact(passage.track, passage.direction, passage.consist)
+    n_seg = line.geometry[passage.track].n_segments
+    calls = []
+    for rail, rr in result.rails.items():
+        rc = contact.rails[rail]
+        travel = sorted({contact.travel_index(s, n_seg) for _, s, _ in rr.wheel_doses})
+        column = {s: j for j, s in enumerate(travel)}
+        dose_mg = np.zeros((rc.q_max_j.shape[0], len(travel)))
+        for wheel, segment, mg in rr.wheel_doses:
+            dose_mg[wheel, column[contact.travel_index(segment, n_seg)]] = mg
+        deposit_seg = np.flatnonzero(rr.rail_deposit_mg)
+        calls.append(KernelCall(
+            (passage.track, rail), contact.reverse, rc, deposit_seg,
+            rr.rail_deposit_mg[deposit_seg].copy(), np.asarray(travel, dtype=np.int64), dose_mg,
+            tuple(dict.fromkeys(rr.recorded_wheels)),
+        ))
+    return calls
 
 
 @dataclass
@@ -168,30 +165,28 @@ class EndToEnd:
     nominal: int
     loop_s: float
     kernel_s: float
-    model: CapturingTwin
+    model: TwinModel
+    calls: list[KernelCall]
 
 
 def run_end_to_end(line: LineModel, passages: list[Passage], *, capture: bool) -> EndToEnd:
-    """The apply_passage loop with controller dispenses, kernel calls timed by a wrapper.
-
-    Patches ``twin.model.transport_rail`` for the duration of the loop (restored after).
-    """
-    model = CapturingTwin(line, capture)
-    original = model_module.transport_rail
-    model_module.transport_rail = _timed_transport(model)  # type: ignore[assignment]
-    try:
-        start = time.perf_counter()
-        for passage in passages:
-            model.apply_passage(passage, controller_dispenses(model, passage))
-        loop_s = time.perf_counter() - start
-    finally:
-        model_module.transport_rail = original  # type: ignore[assignment]
+    """The apply_passage loop with controller dispenses, the kernel timed through the model's
+    ``transport`` hook; ``capture``: also rebuild every kernel call (outside the timing)."""
+    transport = TimedTransport()
+    model = TwinModel(line, transport=transport)
+    calls: list[KernelCall] = []
+    start = time.perf_counter()
+    for passage in passages:
+        result = model.apply_passage(passage, controller_dispenses(model, passage))
+        if capture:
+            calls.extend(kernel_calls(line, result))
+    loop_s = time.perf_counter() - start
     nominal = sum(
         len(rc.flange_wheels) * rc.q_max_j.shape[1]
         for p in passages
         for rc in line.contact(p.track, p.direction, p.consist).rails.values()
     )
-    return EndToEnd(len(passages), nominal, loop_s, model.kernel_s, model)
+    return EndToEnd(len(passages), nominal, loop_s, transport.kernel_s, model, calls)
 
 
 # ----- replaying the captured calls -----------------------------------------------------------
@@ -205,7 +200,7 @@ def replay_public(
     line: LineModel, calls: list[KernelCall]
 ) -> tuple[float, dict[RailKey, np.ndarray]]:
     """``twin.kernel.transport_rail`` on the captured inputs; returns (kernel s, final state)."""
-    params = line.params.transport
+    params = KernelParameters.from_params(line.params.transport, line.dx_m)
     state = _fresh_state(line)
     elapsed = 0.0
     for call in calls:
@@ -215,7 +210,7 @@ def replay_public(
         rc = call.contact
         start = time.perf_counter()
         transport_rail(
-            travel, rc.q_max_j, params, dx_m=line.dx_m, area_mm2=rc.area_mm2, runs=rc.runs,
+            travel, rc.q_max_j, params, area_mm2=rc.area_mm2, runs=rc.runs,
             dose_seg=call.dose_seg, dose_mg=call.dose_mg, record_wheels=call.record_wheels,
         )
         elapsed += time.perf_counter() - start
@@ -227,19 +222,19 @@ def replay_public(
 def replay_raw(
     line: LineModel, calls: list[KernelCall], *, saturation: float | None = None
 ) -> tuple[float, dict[RailKey, np.ndarray]]:
-    """The numba kernel itself on the captured inputs, outputs preallocated once per shape.
+    """``twin.kernel.transport_rail_into`` on the captured inputs, outputs allocated once per shape.
 
     The per-segment outputs accumulate across calls here (they are not read); the rail state,
     the only thing carried from call to call, evolves exactly as in the model.
     ``saturation`` overrides the exp shortcut's threshold (``inf``: always evaluate exp,
     bit-identical results by construction of ``twin.friction.saturation_mg``).
     """
-    kernel = kernel_module._transport_rail
-    params = line.params.transport
-    sat = saturation_mg(params) if saturation is None else saturation
+    params = KernelParameters.from_params(line.params.transport, line.dx_m)
+    if saturation is not None:
+        params = params._replace(friction=params.friction._replace(saturation_mg=saturation))
     state = _fresh_state(line)
-    buffers: dict[tuple[int, int, int], tuple[np.ndarray, ...]] = {}
-    record_rows: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
+    buffers: dict[tuple[int, int, int], RailPassageOutput] = {}
+    rows_of: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
     elapsed = 0.0
     for call in calls:
         rail = state[call.key]
@@ -248,29 +243,18 @@ def replay_raw(
         rc = call.contact
         n_wheels, n_seg = rc.q_max_j.shape
         n_rec = len(call.record_wheels)
-        buf = buffers.get((n_wheels, n_seg, n_rec))
-        if buf is None:
-            buf = (
-                np.zeros(n_wheels),
-                np.full((n_rec, n_seg), np.nan), np.zeros((n_rec, n_seg)),
-                np.zeros(n_seg), np.zeros(n_seg), np.zeros(n_seg),
-            )
-            buffers[(n_wheels, n_seg, n_rec)] = buf
-        rows = record_rows.get((n_wheels, call.record_wheels))
+        out = buffers.get((n_wheels, n_seg, n_rec))
+        if out is None:
+            out = RailPassageOutput.empty(np.zeros(n_wheels), n_seg, n_rec)
+            buffers[(n_wheels, n_seg, n_rec)] = out
+        rows = rows_of.get((n_wheels, call.record_wheels))
         if rows is None:
-            rows = np.full(n_wheels, -1, dtype=np.int64)
-            for row, wheel in enumerate(call.record_wheels):
-                rows[wheel] = row
-            record_rows[(n_wheels, call.record_wheels)] = rows
-        carried, mu_rec, wheel_rec, energy, consumed, wear = buf
-        carried[:] = 0.0
+            rows = record_rows(n_wheels, call.record_wheels)
+            rows_of[(n_wheels, call.record_wheels)] = rows
+        out.wheel_exit_mg[:] = 0.0
         start = time.perf_counter()
-        kernel(
-            travel, rc.q_max_j, rc.area_mm2, rc.runs.ptr, rc.runs.lo, rc.runs.hi,
-            call.dose_seg, call.dose_mg, carried, rows, mu_rec, wheel_rec, energy, consumed,
-            wear, line.dx_m, params.mu_lub, params.mu_dry, params.c_per_mg,
-            params.k_consume_mg_per_j, params.s_wheel, sat,
-        )
+        transport_rail_into(travel, rc.q_max_j, rc.area_mm2, rc.runs, call.dose_seg,
+                            call.dose_mg, rows, out, params)
         elapsed += time.perf_counter() - start
         if call.reverse:
             rail[:] = travel[::-1]
@@ -453,6 +437,7 @@ def oracle_slice(
     oracle gets plain lists (converted before timing) and the call's flange-contact wheels.
     """
     params = line.params.transport
+    kernel_params = KernelParameters.from_params(params, line.dx_m)
     on_rail = [k for k, c in enumerate(calls) if c.key == key and not c.reverse]
     chosen = on_rail[first_call:first_call + passages]
     _, state = replay_raw(line, calls[: chosen[0]])
@@ -489,7 +474,7 @@ def oracle_slice(
     for rc, segs, mg, dseg, dmg in work:
         q = np.ascontiguousarray(rc.q_max_j[:, lo:hi])
         kernel_inputs.append((
-            q, np.ascontiguousarray(rc.area_mm2[:, lo:hi]), kernel_module.ContactRuns.from_q_max(q),
+            q, np.ascontiguousarray(rc.area_mm2[:, lo:hi]), ContactRuns.from_q_max(q),
             segs, np.ascontiguousarray(mg), dseg, dmg, (rc.flange_wheels[0], rc.flange_wheels[-1]),
         ))
     best = math.inf
@@ -498,7 +483,7 @@ def oracle_slice(
         t0 = time.perf_counter()
         for q, area, runs, segs, mg, dseg, dmg, rec in kernel_inputs:
             fast[dseg] += dmg
-            transport_rail(fast, q, params, dx_m=line.dx_m, area_mm2=area, runs=runs,
+            transport_rail(fast, q, kernel_params, area_mm2=area, runs=runs,
                            dose_seg=segs, dose_mg=mg, record_wheels=rec)
         best = min(best, time.perf_counter() - t0)
     rc0 = work[0][0]
@@ -519,14 +504,14 @@ def oracle_slice(
 def _count_work(
     rail_mg: np.ndarray, q_max_j: np.ndarray, run_ptr: np.ndarray, run_lo: np.ndarray,
     run_hi: np.ndarray, dose_seg: np.ndarray, dose_mg: np.ndarray, record_row: np.ndarray,
-    mu_lub: float, mu_dry: float, c_per_mg: float, k_consume: float, s_wheel: float,
-    saturation: float, counts: np.ndarray,
+    p: KernelParameters, counts: np.ndarray,
 ) -> None:
     """The product kernel's loop structure and state update, counting what it does.
 
     ``counts``: [contact steps, of which exp evaluated, of which dry (no lubricant),
     out-of-contact segments walked by recorded wheels]. The rail state evolves exactly as in
-    ``twin.kernel._transport_rail`` (same operations in the same order).
+    ``twin.kernel._transport_rail`` (the same friction law, ``contact_mu``, and the same
+    operations in the same order).
     """
     n_wheels, n_seg = q_max_j.shape
     n_doses = dose_seg.shape[0]
@@ -555,15 +540,13 @@ def _count_work(
             if q > 0.0:
                 counts[0] += 1
                 total = carried + rail_mg[i]
+                mu = contact_mu(total, p.friction)
                 if total > 0.0:
-                    if total >= saturation:
-                        mu = mu_lub
-                    else:
+                    if total < p.friction.saturation_mg:
                         counts[1] += 1
-                        mu = mu_lub + (mu_dry - mu_lub) * np.exp(-c_per_mg * total)
                     energy = mu * q
-                    total -= min(total, k_consume * energy)
-                    carried = s_wheel * total
+                    total -= min(total, p.k_consume_mg_per_j * energy)
+                    carried = p.s_wheel * total
                     rail_mg[i] = total - carried
                 else:
                     counts[2] += 1
@@ -575,8 +558,7 @@ def work_profile(
     line: LineModel, calls: list[KernelCall]
 ) -> tuple[np.ndarray, dict[RailKey, np.ndarray]]:
     """Counts of ``_count_work`` over all captured calls, and the final state (to check)."""
-    params = line.params.transport
-    sat = saturation_mg(params)
+    params = KernelParameters.from_params(line.params.transport, line.dx_m)
     state = _fresh_state(line)
     counts = np.zeros(4, dtype=np.int64)
     for call in calls:
@@ -584,13 +566,10 @@ def work_profile(
         rail[call.deposit_seg] += call.deposit_mg
         travel = np.ascontiguousarray(rail[::-1]) if call.reverse else rail
         rc = call.contact
-        rows = np.full(rc.q_max_j.shape[0], -1, dtype=np.int64)
-        for row, wheel in enumerate(call.record_wheels):
-            rows[wheel] = row
+        rows = record_rows(rc.q_max_j.shape[0], call.record_wheels)
         _count_work(
             travel, rc.q_max_j, rc.runs.ptr, rc.runs.lo, rc.runs.hi, call.dose_seg,
-            call.dose_mg, rows, params.mu_lub, params.mu_dry, params.c_per_mg,
-            params.k_consume_mg_per_j, params.s_wheel, sat, counts,
+            call.dose_mg, rows, params, counts,
         )
         if call.reverse:
             rail[:] = travel[::-1]
@@ -640,7 +619,7 @@ class Workload:
 
 def measure(
     line: LineModel, passages: list[Passage], repeat: int
-) -> tuple[Workload, CapturingTwin]:
+) -> tuple[Workload, EndToEnd]:
     """Time one workload every way, count its work and check every replay's final state.
 
     End to end: one capturing run, then best of ``repeat`` plain runs. Kernel only, raw and
@@ -650,7 +629,7 @@ def measure(
     timed = [run_end_to_end(line, passages, capture=False) for _ in range(repeat)]
     loop_s = min(r.loop_s for r in timed)
     kernel_s = min(r.kernel_s for r in timed)
-    calls = first.model.calls
+    calls = first.calls
     reference = model_state(first.model)
     states = []
     unrecorded = [dataclasses.replace(call, record_wheels=()) for call in calls]
@@ -670,7 +649,7 @@ def measure(
     return Workload(
         first.nominal, len(calls), loop_s, kernel_s, public_s, raw_s, no_sat_s, unrecorded_s,
         counts, ok,
-    ), first.model
+    ), first
 
 
 def print_workload(w: Workload) -> None:
@@ -678,7 +657,7 @@ def print_workload(w: Workload) -> None:
     print(table_row("end to end: apply_passage loop + dispenses", w.nominal, w.loop_s, w.calls))
     print(table_row("  of which transport_rail calls", w.nominal, w.in_loop_kernel_s, w.calls))
     print(table_row("kernel only: transport_rail on precomputed", w.nominal, w.public_s, w.calls))
-    print(table_row("raw numba _transport_rail, outputs reused", w.nominal, w.raw_s, w.calls))
+    print(table_row("raw: transport_rail_into, outputs reused", w.nominal, w.raw_s, w.calls))
     print(table_row("raw, exp saturation shortcut off", w.nominal, w.raw_no_sat_s, w.calls))
     print(table_row("raw, no wheel recorded (records cost)", w.nominal, w.unrecorded_s, w.calls))
     contact, exp, dry, walked = (int(x) for x in w.counts)
@@ -708,7 +687,7 @@ def main(argv: list[str] | None = None) -> int:
     demo = LineModel(load_line("demo"))
     day = passages_for_day(demo, DEMO_DAY)
     run_end_to_end(demo, day[:6], capture=False)
-    warm_calls = run_end_to_end(demo, day[:2], capture=True).model.calls
+    warm_calls = run_end_to_end(demo, day[:2], capture=True).calls
     replay_raw(demo, warm_calls, saturation=math.inf)
     work_profile(demo, warm_calls)
     print(f"JIT warm-up (compile or load from cache) {time.perf_counter() - t0:.2f} s")
@@ -735,7 +714,8 @@ def main(argv: list[str] | None = None) -> int:
     rss_built = peak_rss_mib()
     geo = line.geometry["T1"]
     curved = float(np.count_nonzero(geo.curvature_1_m) * geo.dx_m)
-    b, b_model = measure(line, passages, repeat)
+    b, b_run = measure(line, passages, repeat)
+    b_model = b_run.model
     rss_b = peak_rss_mib()
     b_rails = line.contact("T1", "forward", consist).rails
     flange = {r: len(rc.flange_wheels) for r, rc in b_rails.items()}
@@ -747,7 +727,7 @@ def main(argv: list[str] | None = None) -> int:
     print_workload(b)
     print(f"  lubricant on the rails after the run: {b_model.total_on_rails_mg() / 1e6:.1f} kg")
     print(f"  memory: contact arrays {contact_bytes(line) / 2**20:.0f} MiB, rail state "
-          f"{sum(a.nbytes for a in b_model._rail_mg.values()) / 2**20:.1f} MiB; peak RSS "
+          f"{sum(a.nbytes for a in model_state(b_model).values()) / 2**20:.1f} MiB; peak RSS "
           f"{rss_built:.0f} MiB after building, {rss_b:.0f} MiB after the run")
 
     if args.profile:
@@ -766,7 +746,7 @@ def main(argv: list[str] | None = None) -> int:
     rc_key = line.contact("T1", "forward", consist).rails["right"]
     lo, hi = representative_window(rc_key, 5_000 if args.quick else 10_000)
     oracle = oracle_slice(
-        line, b_model.calls, key=key, first_call=max(n_b // 4 - 2, 0),
+        line, b_run.calls, key=key, first_call=max(n_b // 4 - 2, 0),
         passages=3, lo=lo, hi=hi,
     )
     oracle_rate = oracle.nominal / oracle.oracle_s

@@ -23,6 +23,7 @@ over by precomputed contact runs (doses there are still applied), and ``exp`` is
 where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
 """
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -269,6 +270,15 @@ def transport_rail(
         raise ValueError(
             f"wheel_mg_in must hold {n_wheels} finite non-negative values (mg), got {carried!r}"
         )
+    record_row = record_rows(n_wheels, record_wheels)
+    out = RailPassageOutput.empty(carried, n_seg, len(record_wheels))
+    _transport_rail(rail_mg, q, area, runs, segs, np.ascontiguousarray(doses), record_row, out,
+                    params)
+    return out
+
+
+def record_rows(n_wheels: int, record_wheels: tuple[int, ...]) -> IntArray:
+    """Per wheel, its row in the records (-1: not recorded); refuses repeated or unknown wheels."""
     record_row = np.full(n_wheels, -1, dtype=np.int64)
     for row, wheel in enumerate(record_wheels):
         if not 0 <= wheel < n_wheels or record_row[wheel] >= 0:
@@ -277,7 +287,28 @@ def transport_rail(
                 f"got {record_wheels}"
             )
         record_row[wheel] = row
-    out = RailPassageOutput.empty(carried, n_seg, len(record_wheels))
-    _transport_rail(rail_mg, q, area, runs, segs, np.ascontiguousarray(doses), record_row, out,
-                    params)
-    return out
+    return record_row
+
+
+def transport_rail_into(
+    rail_mg: FloatArray,
+    q_max_j: FloatArray,
+    area_mm2: FloatArray,
+    runs: ContactRuns,
+    dose_seg: IntArray,
+    dose_mg: FloatArray,
+    record_row: IntArray,
+    out: RailPassageOutput,
+    params: KernelParameters,
+) -> None:
+    """The kernel itself, unchecked, writing into ``out`` (its outputs accumulate).
+
+    For callers that prepared every argument the way ``transport_rail`` does (contiguous
+    float64/int64 arrays, ``record_rows``, ``RailPassageOutput.empty``) and reuse them: the
+    kernel benchmark's raw figure. ``out.wheel_exit_mg`` is the lubricant the wheels bring in.
+    """
+    _transport_rail(rail_mg, q_max_j, area_mm2, runs, dose_seg, dose_mg, record_row, out, params)
+
+
+RailTransport = Callable[..., RailPassageOutput]
+"""What ``TwinModel`` calls for each rail of a passage: ``transport_rail``'s signature."""

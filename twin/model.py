@@ -20,7 +20,7 @@ from twin.contact import PassageContact, RailContact
 from twin.events import Dispense, Passage
 from twin.friction import friction_mu
 from twin.geometry import RAILS
-from twin.kernel import KernelParameters, transport_rail
+from twin.kernel import KernelParameters, RailTransport, transport_rail
 from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -147,8 +147,13 @@ def geometry_hash(line: LineModel) -> str:
 class TwinModel:
     """Rail lubricant of a line, advanced passage by passage."""
 
-    def __init__(self, line: LineModel) -> None:
+    def __init__(self, line: LineModel, *, transport: RailTransport = transport_rail) -> None:
+        """A twin of ``line`` with clean rails; ``transport`` is its rail kernel.
+
+        A benchmark passes a timed ``transport_rail``; everyone else keeps the default.
+        """
         self.line = line
+        self._transport = transport
         self._rail_mg: dict[RailKey, FloatArray] = {
             key: np.zeros(line.geometry[key[0]].n_segments) for key in line.rails
         }
@@ -399,7 +404,7 @@ class TwinModel:
         wheels = rail_contact.flange_wheels
         recorded = (wheels[0], wheels[-1]) if wheels else ()
         unique = tuple(dict.fromkeys(recorded))  # one kernel row per wheel
-        out = transport_rail(
+        out = self._transport(
             travel_state,
             rail_contact.q_max_j,
             self._kernel_params,
