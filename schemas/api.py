@@ -109,6 +109,15 @@ class CurveInfo(ApiResponse):
     outer_rail: RailSide
 
 
+QUANTITY_UNITS: dict[str, str] = {
+    "mu": "-",
+    "lubricant": "mg/segment",
+    "chainage": "m",
+    "event_time": "ns UTC",
+}
+"""The units a page shows next to the quantities of a line (``LinePublic.units``)."""
+
+
 class TrackPublic(ApiResponse):
     """A track of a line."""
 
@@ -130,6 +139,17 @@ class LinePublic(ApiResponse):
     tracks: list[TrackPublic]
     seq: int = Field(ge=0, description="Sequence number of the current state.")
     event_time_ns: int = Field(ge=0, description="Watermark: latest event time seen (ns UTC).")
+    mu_lub: float = Field(
+        gt=0.0, le=1.0,
+        description="Friction coefficient of a fully lubricated flange contact (-): mu's floor.",
+    )
+    mu_dry: float = Field(
+        gt=0.0, le=1.0, description="Friction coefficient of a dry flange contact (-): mu's ceiling.",
+    )
+    units: dict[str, str] = Field(
+        default_factory=lambda: dict(QUANTITY_UNITS),
+        description="Unit of each quantity the line's responses and stream carry.",
+    )
 
 
 class LastEventPublic(ApiResponse):

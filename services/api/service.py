@@ -676,7 +676,8 @@ class TwinService:
         return LinePublic(
             id=line, name=config.name, time_zone=config.traffic.time_zone,
             consists=[c.id for c in config.consists], tracks=tracks, seq=view.seq,
-            event_time_ns=view.watermark_ns,
+            event_time_ns=view.watermark_ns, mu_lub=model.params.transport.mu_lub,
+            mu_dry=model.params.transport.mu_dry,
         )
 
     def state(self, line: str) -> dict[str, Any]:

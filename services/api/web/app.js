@@ -14,7 +14,6 @@
   const DRAW_EVERY_MS = 150;
   const TABLE_EVERY_MS = 400;
   const STREAM_INTERVAL_MS = 250;
-  const MU_RANGE = [0.1, 0.47];
   const SHARP_RADIUS_M = 1000;
 
   // Everything the page knows; window.lubtwin for tests and the curious.
@@ -392,9 +391,20 @@
       .map((l) => ({ x: l.chainage_m, color: lubricatorColor(l), lub: l }));
   }
 
+  // The line's own friction bounds (LinePublic.mu_lub, mu_dry): a line with another mu_dry
+  // gets its own scale.
+  function muBounds() {
+    return [state.line.mu_lub, state.line.mu_dry];
+  }
+
   function muPanel(series) {
+    const [lo, hi] = muBounds();
+    const pad = 0.06 * (hi - lo);
+    const step = hi - lo > 0.2 ? 0.1 : 0.05;
+    const ticks = [];
+    for (let t = Math.ceil((lo - pad) / step) * step; t <= hi + pad; t += step) ticks.push(+t.toFixed(2));
     return {
-      label: "μ (–)", yMin: MU_RANGE[0], yMax: MU_RANGE[1], ticks: [0.15, 0.25, 0.35, 0.45],
+      label: `μ (${state.line.units.mu})`, yMin: lo - pad, yMax: hi + pad, ticks,
       format: (t) => t.toFixed(2), series,
     };
   }
@@ -535,7 +545,8 @@
   // ----- curve table ---------------------------------------------------------------------
   function muCell(mu) {
     // from lubricated (green) to dry (red)
-    const t = Math.min(1, Math.max(0, (mu - 0.127) / (0.45 - 0.127)));
+    const [lo, hi] = muBounds();
+    const t = Math.min(1, Math.max(0, (mu - lo) / (hi - lo)));
     const hue = 130 - 125 * t;
     return el("span", { class: "mu", style: `background:hsl(${hue} 65% 88%)`, text: mu.toFixed(3) });
   }
