@@ -23,7 +23,7 @@ from services.cli.daemon import START_ERRORS, start_with_api
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import DayLog
+from services.log.reader import DayLog
 from services.tools.bus_replay import replay_to_bus
 from services.tools.replay import ReplayError, open_day
 

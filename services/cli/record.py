@@ -13,7 +13,7 @@ from schemas.loading import load_line
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
-from services.log.day_log import McapLogError
+from services.log.errors import McapLogError
 from services.tools.recorder import Recorder, RecorderError
 
 

@@ -22,7 +22,8 @@ from services.cli.progress import Step, progress_bar
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
 from services.core.handler import HandlerSettings
 from services.daemon.settings import DaemonSettings
-from services.log.day_log import DayLog, McapLogError
+from services.log.errors import McapLogError
+from services.log.reader import DayLog
 from services.tools.bus_replay import replay_to_bus
 from services.tools.replay import (
     DayRun,

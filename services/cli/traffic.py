@@ -10,7 +10,7 @@ from pathlib import Path
 
 from schemas.loading import load_line
 from services.cli.exits import fail
-from services.log.day_log import McapLogError
+from services.log.errors import McapLogError
 from services.tools.traffic_day import (
     TrafficError,
     TrafficSettings,

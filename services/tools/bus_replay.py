@@ -20,7 +20,8 @@ from services.bus.codec import decode_ack, decode_error_report, json_bytes
 from services.bus.keys import LineKeys, rename
 from services.core.handler import TwinHandler
 from services.core.state_codec import StateError, restore_handler
-from services.log.day_log import DayLog, InputRecord
+from services.log.reader import DayLog
+from services.log.records import InputRecord
 from services.tools.replay import (
     EVENT_KINDS,
     NS,

@@ -28,7 +28,9 @@ from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.core.state_codec import restore_handler
-from services.log.day_log import day_files, is_unfinished, read_day
+from services.log.layout import day_files
+from services.log.reader import read_day
+from services.log.recovery import is_unfinished
 from tests.services.zenoh_util import free_port, wait_for
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
