@@ -46,6 +46,11 @@ def recover(path: Path, output: Path | None = None) -> Path:
     ``<name>.unfinished``. Schemas, channels, metadata, message times and sequence numbers
     are kept; what follows the last complete chunk is lost.
     """
+    return _recover(path, output)[0]
+
+
+def _recover(path: Path, output: Path | None) -> tuple[Path, int]:
+    """``recover``, and how many messages the finished file holds."""
     path = Path(path)
     target = Path(output) if output is not None else path.with_name(path.name + ".recovering")
     messages = 0
@@ -100,13 +105,26 @@ def recover(path: Path, output: Path | None = None) -> Path:
         target = path
         fsync_dir(path.parent)
     log.warning("recovered %d messages of %s into %s", messages, path, target)
-    return target
+    return target, messages
 
 
 def recover_unfinished(directory: Path) -> list[Path]:
-    """``recover`` (in place) every unfinished ``*.mcap`` file in a directory; their paths."""
+    """``recover`` (in place) every unfinished ``*.mcap`` file in a directory; their paths.
+
+    A file killed before its first chunk (config and start state) reached the disk holds no
+    message, and no input can have been logged to it (inputs follow that durable flush): its
+    empty recovery is removed, so every day file a reader meets starts with its config. The
+    original stays beside it as ``<name>.unfinished``.
+    """
     done = []
     for path in sorted(Path(directory).glob("*.mcap")):
-        if is_unfinished(path):
-            done.append(recover(path))
+        if not is_unfinished(path):
+            continue
+        recovered, messages = _recover(path, None)
+        if messages == 0:
+            recovered.unlink()
+            fsync_dir(recovered.parent)
+            log.warning("%s held no complete chunk (killed while starting): removed", recovered)
+            continue
+        done.append(recovered)
     return done

@@ -203,3 +203,23 @@ def test_unfinished_files_are_not_readable_without_recovery(
         read_day(mlog.path)
     mlog.close()
     assert len(read_inputs(mlog.path)) == 2
+
+
+def test_a_file_killed_before_its_start_was_durable_is_set_aside_not_left_without_config(
+    tmp_path: Path, demo_config: LineConfig
+) -> None:
+    """SIGKILL between creating a part and its first fsync: no config, no input can be in it."""
+    state = FakeState(watermark_ns=T0)
+    with McapDayLog(tmp_path, demo_config, state) as mlog:
+        path = mlog.open_day(T0)
+    finished = path.read_bytes()
+    opened_without_chunk = finished[:40]  # the header and the start of the first chunk
+    path.write_bytes(opened_without_chunk)
+    kept = tmp_path / "demo" / "kept-2026-12-14.mcap"
+    with McapDayLog(tmp_path / "other", demo_config, state) as other:
+        log_passages(other, state, Script(), [T0])
+    assert other.path is not None
+    kept.write_bytes(other.path.read_bytes()[:-200])  # its footer cut, its chunks whole
+    assert recover_unfinished(path.parent) == [kept]
+    assert not path.exists() and path.with_name(path.name + ".unfinished").exists()
+    assert read_day(kept).config().id == demo_config.id
