@@ -52,8 +52,10 @@ KNOWN = {
     "lubricator": sorted(demo_line().lubricators),
     "consist": ["metro_3car"],
 }
+# Finite floats only: the client cannot encode inf as JSON (non-JSON bodies are tested apart).
 JUNK: Strategy = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,
                                                                 max_size=3),
     max_leaves=6,
