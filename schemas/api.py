@@ -7,12 +7,12 @@ unknown fields are errors, NaN and infinities are refused. Times are integer nan
 since the Unix epoch, UTC, as on the bus (``schemas.events``).
 """
 
-from typing import Annotated, Literal, Self
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from schemas.events import EVENT_ID
-from schemas.lubricator import Controller, RailSide
+from schemas.lubricator import Controller, LubricatorChange, RailSide
 from schemas.summary import LubricatorHealthReport
 
 API_VERSION = "v1"
@@ -160,38 +160,6 @@ class FieldPublic(ApiResponse):
 
 
 # ----- lubricators ------------------------------------------------------------------------
-
-
-class LubricatorChange(ApiRequest):
-    """Changes of a lubricator's controller settings; only the given fields change.
-
-    ``controller`` replaces the whole controller first (it may change its type); the other
-    fields then apply to it. ``dose_g`` is the grease per flange-contact wheel of a
-    ``per_wheel`` controller, or per shot (all pulses) of a ``pulses`` controller, whose
-    pulse volume is scaled to give it.
-    """
-
-    controller: Controller | None = Field(None, description="New controller, replacing the old.")
-    dose_g: float | None = Field(
-        None, gt=0.0, le=100.0,
-        description="Dose (g): per flange wheel (per_wheel) or per shot (pulses).",
-    )
-    pulses: int | None = Field(None, ge=1, le=50, description="Pulses per shot (pulses only).")
-    every_n_trains: int | None = Field(
-        None, ge=1, le=1000, description="Fire on every N-th passing train.",
-    )
-    enabled: bool | None = Field(None, description="Switch the lubricator on or off.")
-
-    @model_validator(mode="after")
-    def _changes_something(self) -> Self:
-        if all(
-            getattr(self, name) is None
-            for name in ("controller", "dose_g", "pulses", "every_n_trains", "enabled")
-        ):
-            raise ValueError(
-                "give at least one of controller, dose_g, pulses, every_n_trains, enabled"
-            )
-        return self
 
 
 class LubricatorUpdate(LubricatorChange):

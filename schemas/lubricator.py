@@ -1,8 +1,8 @@
 """Lubricators and their controllers (SPEC §3)."""
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Self
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.common import ConfigModel
 
@@ -33,7 +33,11 @@ class PulseController(ConfigModel):
     @property
     def shot_mass_g(self) -> float:
         """Mass of one shot, all pulses (g)."""
-        return self.pulses * self.pulse_volume_cm3 * self.grease_density_g_cm3
+        return self.mass_g(self.pulses)
+
+    def mass_g(self, pulses: int) -> float:
+        """Mass of ``pulses`` pulses of this controller (g), e.g. a shot as a dispense reports it."""
+        return pulses * self.pulse_volume_cm3 * self.grease_density_g_cm3
 
 
 Controller = Annotated[PerWheelController | PulseController, Field(discriminator="type")]
@@ -85,3 +89,39 @@ class LubricatorPlacement(ConfigModel):
     controller: Controller = PerWheelController()
     applicator_length_m: float = Field(1.0, gt=0.0, le=50.0, description="Applicator length (m).")
     reservoir: Reservoir = Reservoir()
+
+
+class LubricatorChange(BaseModel):
+    """Changes of a lubricator's controller settings; only the given fields change.
+
+    ``controller`` replaces the whole controller first (it may change its type); the other
+    fields then apply to it. ``dose_g`` is the grease per flange-contact wheel of a
+    ``per_wheel`` controller, or per shot (all pulses) of a ``pulses`` controller, whose
+    pulse volume is scaled to give it.
+    """
+
+    # the base of the API's what-if overrides and live changes, and an entry of a replay's
+    # override file: strict like a request body (no unknown fields, finite floats)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    controller: Controller | None = Field(None, description="New controller, replacing the old.")
+    dose_g: float | None = Field(
+        None, gt=0.0, le=100.0,
+        description="Dose (g): per flange wheel (per_wheel) or per shot (pulses).",
+    )
+    pulses: int | None = Field(None, ge=1, le=50, description="Pulses per shot (pulses only).")
+    every_n_trains: int | None = Field(
+        None, ge=1, le=1000, description="Fire on every N-th passing train.",
+    )
+    enabled: bool | None = Field(None, description="Switch the lubricator on or off.")
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> Self:
+        if all(
+            getattr(self, name) is None
+            for name in ("controller", "dose_g", "pulses", "every_n_trains", "enabled")
+        ):
+            raise ValueError(
+                "give at least one of controller, dose_g, pulses, every_n_trains, enabled"
+            )
+        return self

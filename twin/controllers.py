@@ -2,15 +2,19 @@
 
 In the live twin grease enters only through reported dispenses; a controller is the model of
 what a lubricator is set to do. These functions turn settings into the dispenses a passage
-would get, for the offline simulator, traffic days and what-if queries alike.
+would get, for the offline simulator, traffic days, override replays and what-if queries
+alike; ``fire_lubricators`` also times them as the train passes each lubricator.
 """
 
 from collections.abc import Collection
+from dataclasses import replace
 
 from schemas.lubricator import Lubricator, PerWheelController, PulseController
 from twin.contact import PassageContact
 from twin.events import Dispense, Passage
 from twin.model import TwinModel
+
+NS_PER_MS = 1_000_000
 
 
 def lubricator_dispenses(
@@ -94,3 +98,40 @@ def apply_with_controllers(
         model.apply_passage(passage, dispenses)
         applied.append((passage, dispenses))
     return applied
+
+
+def fire_lubricators(
+    model: TwinModel, passage: Passage, only: Collection[str] | None = None, id_tag: str = ""
+) -> list[Dispense]:
+    """The shots the track's lubricators (or ``only`` these) fire for a passage, by settings.
+
+    Timed as the train passes each lubricator (between entry and exit, at the fraction of
+    the run where it stands, to the millisecond), ids
+    ``<line>/dispense/<train>/<lubricator>/<n>`` (plus ``id_tag``), with the reservoir level
+    after each shot; counters and reservoirs are ``model``'s, which is not changed.
+    ``TwinError`` for a passage the line cannot take.
+    """
+    line = model.line
+    length_m = line.geometry[passage.track].length_m
+    fired: list[Dispense] = []
+    shots_of: dict[str, int] = {}  # shots so far per lubricator, to number them
+    level_of: dict[str, float] = {}  # reservoir after the shots so far (g)
+    for shot in controller_dispenses(model, passage, only):
+        lub_id = shot.lubricator
+        lub = model.settings[lub_id]
+        along_m = lub.chainage_m if passage.direction == "forward" else length_m - lub.chainage_m
+        fraction = min(1.0, max(0.0, along_m / length_m))
+        time_ns = passage.entry_time_ns + round(
+            fraction * (passage.exit_time_ns - passage.entry_time_ns) / NS_PER_MS
+        ) * NS_PER_MS
+        number = shots_of.get(lub_id, 0)
+        shots_of[lub_id] = number + 1
+        level_g = max(0.0, level_of.get(lub_id, model.reservoir_g[lub_id]) - shot.mass_g)
+        level_of[lub_id] = level_g
+        fired.append(replace(
+            shot,
+            event_id=f"{line.id}/dispense/{passage.train_id}/{lub_id}/{number}{id_tag}",
+            time_ns=time_ns,
+            reservoir_kg=round(level_g / 1000.0, 4),
+        ))
+    return fired

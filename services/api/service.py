@@ -82,10 +82,9 @@ from services.tools.whatif import (
     WhatIfLimits,
     WhatIfTimeout,
     WhatIfTooLarge,
-    apply_change,
-    dose_g,
 )
 from twin.line_model import LineModel
+from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 from twin.model import TwinError
 
 log = logging.getLogger(__name__)
@@ -828,7 +827,7 @@ class TwinService:
         view = self.source.view(line)
         try:
             changed = apply_change(view.settings[lubricator], update, ("body",))
-        except WhatIfError as exc:
+        except SettingsChangeError as exc:
             raise InvalidRequest(exc.message, loc=list(exc.loc)) from None
         key = self.source.command_key
         assert key is not None

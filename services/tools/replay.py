@@ -13,10 +13,10 @@ the file: replaying it twice, or through a daemon, gives the same bytes.
 
 **What-if on a recorded day** (``overrides``, ``load_overrides``): lubricator settings in a
 YAML file (``lubricators: {<id or pattern>: <change>}``; a change as in the what-if API,
-``schemas.api.LubricatorChange``: ``controller`` as in the line config, or ``dose_g``,
+``schemas.lubricator.LubricatorChange``: ``controller`` as in the line config, or ``dose_g``,
 ``pulses``, ``every_n_trains``, ``enabled``), validated like a config. The overridden
 lubricators' recorded dispenses are dropped; before every recorded passage they get the
-dispenses their new settings give it (``services.tools.traffic_day.fire_lubricators``: the same
+dispenses their new settings give it (``twin.controllers.fire_lubricators``: the same
 generator a traffic day uses, on the replaying twin's counters), timed as the train passes
 them. Commands in the file that would change an overridden lubricator are skipped.
 
@@ -52,20 +52,19 @@ import yaml
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from schemas.api import LubricatorChange
 from schemas.events import DispenseEvent, LubricatorCommand, PassageEvent
 from schemas.line import LineConfig
 from schemas.loading import ConfigError, _describe
-from schemas.lubricator import Lubricator, PulseController
+from schemas.lubricator import Lubricator, LubricatorChange, PulseController
 from services.bus.codec import dispense_event
 from services.core.handler import HandlerSettings, InputError, TwinHandler, parse_event
 from services.core.summaries import line_summary, track_summary
 from services.log.day_log import DayLog, InputRecord, McapLogError, read_day
-from services.tools.traffic_day import fire_lubricators
-from services.tools.whatif import WhatIfError, apply_change
+from twin.controllers import fire_lubricators
 from twin.events import Passage
 from twin.geometry import RAILS
 from twin.line_model import LineModel
+from twin.lubricator_change import SettingsChangeError, apply_change
 from twin.model import PassageResult, TwinError, TwinModel
 from twin.summary import (
     contact_area_length_mm2_m,
@@ -238,7 +237,7 @@ def load_overrides(path: Path, line: LineModel) -> dict[str, Lubricator]:
     for lub_id, (key, change) in chosen.items():
         try:
             settings[lub_id] = apply_change(line.lubricators[lub_id], change)
-        except WhatIfError as exc:
+        except SettingsChangeError as exc:
             raise ConfigError(f"{path}: lubricators.{key}: {exc.message}") from None
     return settings
 
@@ -414,7 +413,7 @@ def _count_grease(run: DayRun, handler: TwinHandler, event: DispenseEvent) -> No
     else:
         controller = handler.model.settings[event.lubricator].controller
         assert isinstance(controller, PulseController) and event.pulses is not None
-        mass_g = event.pulses * controller.pulse_volume_cm3 * controller.grease_density_g_cm3
+        mass_g = controller.mass_g(event.pulses)
     run.grease_g[event.lubricator] += mass_g
     run.shots[event.lubricator] += 1
 

@@ -17,7 +17,7 @@ drawn, whose sequence Python keeps stable across versions):
   (``measured_speed_share``) of the trains reports its measured mean speed over the track
   (``mean_speed_m_s``), which the twin uses to scale the profile.
 - **Dispenses**: before each passage (in exit order) every lubricator of its track is asked
-  what its settings make it do (``twin.controllers.lubricator_dispenses``, with the counters
+  what its settings make it do (``twin.controllers.fire_lubricators``, with the counters
   and reservoir of the state so far); a shot is fired while the train passes the
   lubricator — between entry and exit, at the fraction of the run where the lubricator
   stands — names the train, reports ``pulses`` (a pulses controller) or ``mass_g``, and the
@@ -34,7 +34,6 @@ import datetime as dt
 import logging
 import random
 from collections import Counter
-from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -43,7 +42,7 @@ from schemas.lubricator import PulseController
 from services.bus.codec import passage_event, topic
 from services.core.handler import TwinHandler
 from services.log.day_log import InputRecord, StartSnapshot, read_day, write_day_file
-from twin.controllers import controller_dispenses
+from twin.controllers import fire_lubricators
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
 from twin.model import TwinError, TwinModel
@@ -207,41 +206,6 @@ def _fire(line: LineModel, model: TwinModel, passage: Passage) -> list[Dispense]
     except TwinError as exc:
         raise TrafficError(f"the traffic pattern of line {line.id} runs a train the line "
                            f"cannot take: {exc}") from None
-
-
-def fire_lubricators(
-    model: TwinModel, passage: Passage, only: Collection[str] | None = None, id_tag: str = ""
-) -> list[Dispense]:
-    """The shots the track's lubricators (or ``only`` these) fire for a passage, by settings.
-
-    Timed as the train passes each lubricator, ids ``<line>/dispense/<train>/<lubricator>/<n>``
-    (plus ``id_tag``), with the reservoir level after each shot; counters and reservoirs
-    are ``model``'s, which is not changed. ``TwinError`` for a passage the line cannot take.
-    """
-    line = model.line
-    length_m = line.geometry[passage.track].length_m
-    fired: list[Dispense] = []
-    shots_of: dict[str, int] = {}  # shots so far per lubricator, to number them
-    level_of: dict[str, float] = {}  # reservoir after the shots so far (g)
-    for shot in controller_dispenses(model, passage, only):
-        lub_id = shot.lubricator
-        lub = model.settings[lub_id]
-        along_m = lub.chainage_m if passage.direction == "forward" else length_m - lub.chainage_m
-        fraction = min(1.0, max(0.0, along_m / length_m))
-        time_ns = passage.entry_time_ns + round(
-            fraction * (passage.exit_time_ns - passage.entry_time_ns) / MS
-        ) * MS
-        number = shots_of.get(lub_id, 0)
-        shots_of[lub_id] = number + 1
-        level_g = max(0.0, level_of.get(lub_id, model.reservoir_g[lub_id]) - shot.mass_g)
-        level_of[lub_id] = level_g
-        fired.append(replace(
-            shot,
-            event_id=f"{line.id}/dispense/{passage.train_id}/{lub_id}/{number}{id_tag}",
-            time_ns=time_ns,
-            reservoir_kg=round(level_g / 1000.0, 4),
-        ))
-    return fired
 
 
 def _dispense_record(line: LineModel, model: TwinModel, dispense: Dispense) -> InputRecord:

@@ -52,7 +52,6 @@ from schemas.api import (
     Horizon,
     HorizonPublic,
     HoursHorizon,
-    LubricatorChange,
     LubricatorFigures,
     LubricatorWhatIf,
     PassagesHorizon,
@@ -63,7 +62,7 @@ from schemas.api import (
     WhatIfTotals,
 )
 from schemas.events import MAX_TIME_NS
-from schemas.lubricator import Lubricator, PerWheelController, PulseController
+from schemas.lubricator import Lubricator
 from services.bus.codec import dispense_event, passage_event
 from services.core.handler import HandlerSettings, TwinHandler
 from twin.contact import PassageContact
@@ -71,6 +70,7 @@ from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.geometry import RAILS, CurveSpan
 from twin.line_model import LineModel
+from twin.lubricator_change import SettingsChangeError, apply_change
 from twin.model import TwinError
 from twin.summary import (
     contact_area_length_mm2_m,
@@ -115,61 +115,6 @@ class WhatIfTimeout(WhatIfError):
     """The what-if ran out of its time budget."""
 
     code = "whatif_timeout"
-
-
-# ----- settings changes -----------------------------------------------------------------
-
-
-def dose_g(lubricator: Lubricator) -> float:
-    """A lubricator's dose (g): per flange wheel (``per_wheel``) or per shot (``pulses``)."""
-    controller = lubricator.controller
-    if isinstance(controller, PerWheelController):
-        return controller.dose_g
-    return controller.shot_mass_g
-
-
-def apply_change(lubricator: Lubricator, change: LubricatorChange, loc: Loc = ()) -> Lubricator:
-    """The lubricator with ``change`` applied (see ``LubricatorChange``).
-
-    ``WhatIfError`` if a field does not fit the controller, naming that field under ``loc``.
-    """
-    controller = change.controller if change.controller is not None else lubricator.controller
-    updates: dict[str, Any] = {}
-    if change.every_n_trains is not None:
-        updates["every_n_trains"] = change.every_n_trains
-    if change.pulses is not None:
-        if not isinstance(controller, PulseController):
-            raise WhatIfError(
-                f"lubricator {lubricator.id} has a {controller.type} controller: pulses apply to "
-                "a pulses controller (give controller to change its type, or dose_g)",
-                (*loc, "pulses"),
-            )
-        updates["pulses"] = change.pulses
-    if change.dose_g is not None:
-        if isinstance(controller, PerWheelController):
-            updates["dose_g"] = change.dose_g
-        else:
-            pulses = updates.get("pulses", controller.pulses)
-            updates["pulse_volume_cm3"] = change.dose_g / (pulses * controller.grease_density_g_cm3)
-    if updates:
-        try:
-            controller = type(controller).model_validate({**controller.model_dump(), **updates})
-        except ValidationError as exc:
-            problem = exc.errors()[0]
-            name = str(problem["loc"][0]) if problem["loc"] else "controller"
-            field_name = "dose_g" if name == "pulse_volume_cm3" else name
-            detail = (
-                f"a shot of {change.dose_g} g needs a pulse volume of "
-                f"{updates['pulse_volume_cm3']:.3g} cm³: {problem['msg']}"
-                if name == "pulse_volume_cm3" else problem["msg"]
-            )
-            raise WhatIfError(
-                f"lubricator {lubricator.id}: {field_name}: {detail}", (*loc, field_name)
-            ) from None
-    changes: dict[str, Any] = {"controller": controller}
-    if change.enabled is not None:
-        changes["enabled"] = change.enabled
-    return lubricator.model_copy(update=changes)
 
 
 # ----- horizons --------------------------------------------------------------------------
@@ -639,7 +584,10 @@ class WhatIfEngine:
                     + (f" ({len(known)} in all)" if len(known) > 30 else ""),
                     ("overrides", lub_id),
                 )
-            settings[lub_id] = apply_change(current[lub_id], change, ("overrides", lub_id))
+            try:
+                settings[lub_id] = apply_change(current[lub_id], change, ("overrides", lub_id))
+            except SettingsChangeError as exc:
+                raise WhatIfError(exc.message, exc.loc) from None
         return settings
 
     # ----- the answer ------------------------------------------------------------------

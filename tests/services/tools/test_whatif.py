@@ -8,7 +8,6 @@ import pytest
 
 from schemas.api import (
     HoursHorizon,
-    LubricatorOverride,
     PassagesHorizon,
     PassageSpec,
     TrainsHorizon,
@@ -16,7 +15,6 @@ from schemas.api import (
 )
 from schemas.events import MAX_TIME_NS, LubricatorCommand
 from schemas.loading import load_line
-from schemas.lubricator import PerWheelController, PulseController
 from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
 from services.tools.whatif import (
@@ -26,7 +24,6 @@ from services.tools.whatif import (
     WhatIfLimits,
     WhatIfTimeout,
     WhatIfTooLarge,
-    apply_change,
     horizon_start,
     plan_horizon,
 )
@@ -237,30 +234,3 @@ def test_oversized_horizons_and_long_runs_are_refused() -> None:
     with pytest.raises(WhatIfError, match="unknown lubricator") as info:
         engine.run(state, request({"type": "trains", "trains": 2}, L99={"enabled": False}))
     assert info.value.loc == ("overrides", "L99")
-
-
-def test_settings_changes_fit_the_controller() -> None:
-    pulses = demo_line().lubricators["T1-C4-1"]
-    assert isinstance(pulses.controller, PulseController)
-    shot = apply_change(pulses, LubricatorOverride(dose_g=3.0))
-    assert isinstance(shot.controller, PulseController)
-    assert shot.controller.shot_mass_g == pytest.approx(3.0)
-    assert shot.controller.pulses == pulses.controller.pulses
-    changed = apply_change(pulses, LubricatorOverride(pulses=4, every_n_trains=2, enabled=False))
-    assert isinstance(changed.controller, PulseController)
-    assert (changed.controller.pulses, changed.controller.every_n_trains) == (4, 2)
-    assert changed.enabled is False and pulses.enabled is True
-    with pytest.raises(WhatIfError, match="pulse volume") as info:
-        apply_change(pulses, LubricatorOverride(dose_g=100.0, pulses=1), ("overrides", "x"))
-    assert info.value.loc == ("overrides", "x", "dose_g")
-    wheel = LineModel(load_line("seed000")).lubricators
-    per_wheel = next(iter(wheel.values()))
-    assert isinstance(per_wheel.controller, PerWheelController)
-    dosed = apply_change(per_wheel, LubricatorOverride(dose_g=3.0))
-    assert isinstance(dosed.controller, PerWheelController) and dosed.controller.dose_g == 3.0
-    with pytest.raises(WhatIfError, match="per_wheel controller") as info:
-        apply_change(per_wheel, LubricatorOverride(pulses=2))
-    assert info.value.loc == ("pulses",)
-    swapped = apply_change(per_wheel, LubricatorOverride(
-        controller=PulseController(pulses=1, every_n_trains=2), pulses=3))
-    assert isinstance(swapped.controller, PulseController) and swapped.controller.pulses == 3
