@@ -62,9 +62,19 @@ def lubricated_length_m(
     return float(np.count_nonzero(lubricated_mask(span, params))) * dx_m
 
 
-def _span_sum(values: FloatArray | None, first: int, end: int) -> float:
+def span_sum(values: FloatArray | None, first: int, end: int) -> float:
     """Sum of ``values[first:end]``; 0 when there is no passage (``values is None``)."""
     return 0.0 if values is None else float(values[first:end].sum())
+
+
+def friction_span(
+    mu_field: FloatArray, first: int, end: int, mu_dry: float
+) -> tuple[float, float, float]:
+    """(min, mean, max) of the published friction over ``[first, end)`` (-); ``mu_dry`` if empty."""
+    mu = mu_field[first:end]
+    if not mu.size:
+        return mu_dry, mu_dry, mu_dry
+    return float(mu.min()), float(mu.mean()), float(mu.max())
 
 
 def _track_order(values: npt.NDArray[Any], reverse: bool) -> npt.NDArray[Any]:
@@ -122,8 +132,8 @@ def zone_summary(
     line = model.line
     lo, hi = zone.first_segment, zone.end_segment
     lubricator = line.lubricators[zone.lubricator]
-    energy = _span_sum(None if rail_result is None else rail_result.energy_j, lo, hi)
-    dry = _span_sum(None if rail_result is None else rail_result.dry_energy_j, lo, hi)
+    energy = span_sum(None if rail_result is None else rail_result.energy_j, lo, hi)
+    dry = span_sum(None if rail_result is None else rail_result.dry_energy_j, lo, hi)
     reservoir_kg = model.reservoir_g[zone.lubricator] / 1000.0
     return ZoneSummary(
         lubricator=zone.lubricator,
@@ -134,8 +144,8 @@ def zone_summary(
         applied_mg=0.0 if rail_result is None else float(
             rail_result.dosed_by.get(zone.lubricator, 0.0)
         ),
-        consumed_mg=_span_sum(None if rail_result is None else rail_result.consumed_mg, lo, hi),
-        on_rail_mg=_span_sum(model.rail_mg(zone.track, zone.rail), lo, hi),
+        consumed_mg=span_sum(None if rail_result is None else rail_result.consumed_mg, lo, hi),
+        on_rail_mg=span_sum(model.rail_mg(zone.track, zone.rail), lo, hi),
         lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
         energy_j=energy,
         dry_energy_j=dry,
@@ -238,11 +248,11 @@ def curve_summary(
     """
     line = model.line
     lo, hi = curve.first_segment, curve.end_segment
-    mu = mu_field[lo:hi]
+    mu_min, mu_mean, mu_max = friction_span(mu_field, lo, hi, line.params.transport.mu_dry)
     rr = rail_result
 
     def passage_sum(name: str) -> float:
-        return 0.0 if rr is None else _span_sum(getattr(rr, name), lo, hi)
+        return 0.0 if rr is None else span_sum(getattr(rr, name), lo, hi)
 
     energy, dry = passage_sum("energy_j"), passage_sum("dry_energy_j")
     wear, dry_wear = passage_sum("wear_ug"), passage_sum("dry_wear_ug")
@@ -259,11 +269,11 @@ def curve_summary(
         radius_m=float(curve.radius_m),
         start_m=float(curve.start_m),
         end_m=float(curve.end_m),
-        mu_min=float(mu.min()) if mu.size else line.params.transport.mu_dry,
-        mu_mean=float(mu.mean()) if mu.size else line.params.transport.mu_dry,
-        mu_max=float(mu.max()) if mu.size else line.params.transport.mu_dry,
+        mu_min=mu_min,
+        mu_mean=mu_mean,
+        mu_max=mu_max,
         lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
-        on_rail_mg=_span_sum(model.rail_mg(track, curve.outer_rail), lo, hi),
+        on_rail_mg=span_sum(model.rail_mg(track, curve.outer_rail), lo, hi),
         energy_j=energy,
         dry_energy_j=dry,
         energy_saving_j=dry - energy,

@@ -40,7 +40,7 @@ import fnmatch
 import json
 import logging
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,12 +66,8 @@ from twin.geometry import RAILS
 from twin.line_model import LineModel
 from twin.lubricator_change import SettingsChangeError, apply_change
 from twin.model import PassageResult, TwinError, TwinModel
-from twin.summary import (
-    contact_area_length_mm2_m,
-    lubricated_length_m,
-    mean_wear_index_n_mm2,
-    regime_name,
-)
+from twin.results import CurveAreas, RunResults, curve_end, curve_lubricators, curve_run, run_totals
+from twin.summary import lubricated_length_m
 
 log = logging.getLogger(__name__)
 
@@ -244,37 +240,6 @@ def load_overrides(path: Path, line: LineModel) -> dict[str, Lubricator]:
 
 # ----- the offline run -------------------------------------------------------------------------
 @dataclass
-class TrackDay:
-    """What one track went through over the replayed day; arrays in track chainage order.
-
-    Energies J, lubricant mg, wear µg; ``timeline``: (exit time ns, lubricated length m
-    per curve) after every passage.
-    """
-
-    track: str
-    passages: int = 0
-    energy_j: dict[str, FloatArray] = field(default_factory=dict)
-    dry_energy_j: dict[str, FloatArray] = field(default_factory=dict)
-    consumed_mg: dict[str, FloatArray] = field(default_factory=dict)
-    wear_ug: dict[str, FloatArray] = field(default_factory=dict)
-    area_length_mm2_m: dict[str, float] = field(default_factory=dict)
-    timeline: list[tuple[int, dict[str, float]]] = field(default_factory=list)
-
-    @classmethod
-    def empty(cls, line: LineModel, track: str) -> "TrackDay":
-        """Zeroed accumulators of one track."""
-        n = line.geometry[track].n_segments
-
-        def zeros() -> dict[str, FloatArray]:
-            return {rail: np.zeros(n) for rail in RAILS}
-
-        return cls(
-            track, 0, zeros(), zeros(), zeros(), zeros(),
-            {curve.id: 0.0 for curve in line.curves(track)},
-        )
-
-
-@dataclass
 class DayRun:
     """A finished offline replay: the twin at the end, what was fed, the day's figures."""
 
@@ -283,12 +248,10 @@ class DayRun:
     handler: TwinHandler
     start_seq: int | None
     start_mu: dict[tuple[str, str], FloatArray]
+    results: RunResults
+    """What the twin's accepted inputs did: per track, and grease per lubricator."""
     inputs: Counter[str] = field(default_factory=Counter)
     """Inputs fed, by kind."""
-    grease_g: defaultdict[str, float] = field(default_factory=lambda: defaultdict(float))
-    """Grease of the dispenses the twin accepted, per lubricator (g)."""
-    shots: Counter[str] = field(default_factory=Counter)
-    tracks: dict[str, TrackDay] = field(default_factory=dict)
     overrides: dict[str, Lubricator] = field(default_factory=dict)
     replaced_dispenses: int = 0
     generated_dispenses: int = 0
@@ -333,13 +296,13 @@ def replay_offline(
     run = DayRun(
         day.path, line, handler, None if day.snapshot is None else day.snapshot.seq,
         {key: model.mu_field(*key) for key in line.rails},
-        tracks={track: TrackDay.empty(line, track) for track in line.geometry},
+        RunResults.empty(line),
         overrides=dict(overrides or {}),
     )
     for lub_id, settings in run.overrides.items():
         model.settings[lub_id] = settings
     overridden = set(run.overrides)
-    areas: dict[int, tuple[object, dict[str, float]]] = {}
+    areas = CurveAreas(line)
     source = file_line(day)
     for record in (selection or Selection()).select(day.inputs(), source):
         event = _parse(record)
@@ -414,59 +377,20 @@ def _count_grease(run: DayRun, handler: TwinHandler, event: DispenseEvent) -> No
         controller = handler.model.settings[event.lubricator].controller
         assert isinstance(controller, PulseController) and event.pulses is not None
         mass_g = controller.mass_g(event.pulses)
-    run.grease_g[event.lubricator] += mass_g
-    run.shots[event.lubricator] += 1
+    run.results.add_dispense(event.lubricator, mass_g)
 
 
-def _curve_outer(line: LineModel) -> dict[tuple[str, str], list[str]]:
-    """(track, curve) -> the lubricators standing in the curve."""
-    return {
-        (track, curve.id): sorted(
-            lub.id for lub in line.lubricators.values()
-            if lub.track == track
-            and curve.first_segment <= line.lubricator_segment(lub) < curve.end_segment
-        )
-        for track in line.geometry
-        for curve in line.curves(track)
-    }
-
-
-def _accumulate(
-    run: DayRun, handler: TwinHandler, event: PassageEvent,
-    areas: dict[int, tuple[object, dict[str, float]]],
-) -> None:
-    """Add an applied passage's figures to its track's day (its own result only)."""
+def _accumulate(run: DayRun, handler: TwinHandler, event: PassageEvent, areas: CurveAreas) -> None:
+    """Add an applied passage's figures to its track's sums (its own result only)."""
     result: PassageResult | None = handler.last_results.get(event.track)
     if result is None or result.passage.event_id != event.event_id:
         return  # put in its place among later ones: the re-applied newest is the result
-    day = run.tracks[event.track]
-    day.passages += 1
-    for rail, rail_result in result.rails.items():
-        day.energy_j[rail] += rail_result.energy_j
-        day.dry_energy_j[rail] += rail_result.dry_energy_j
-        day.consumed_mg[rail] += rail_result.consumed_mg
-        day.wear_ug[rail] += rail_result.wear_ug
-    model, line = handler.model, run.line
-    contact = model.passage_contact(result.passage)
-    cached = areas.get(id(contact))
-    if cached is None or cached[0] is not contact:
-        cached = (contact, {
-            curve.id: contact_area_length_mm2_m(
-                contact, curve.outer_rail, curve.first_segment, curve.end_segment, line.dx_m
-            )[0]
-            for curve in line.curves(event.track)
-        })
-        areas[id(contact)] = cached  # holds the contact: its id is not reused meanwhile
-    for curve_id, area in cached[1].items():
-        day.area_length_mm2_m[curve_id] += area
-    params = line.params.transport
-    fields = {rail: model.mu_field(event.track, rail) for rail in RAILS}
-    day.timeline.append((event.exit_time_ns, {
-        curve.id: lubricated_length_m(
-            fields[curve.outer_rail], params, line.dx_m, curve.first_segment, curve.end_segment
-        )
-        for curve in line.curves(event.track)
-    }))
+    model = handler.model
+    track = run.results.tracks[event.track]
+    track.add_passage(result, areas.of(model.passage_contact(result.passage), event.track))
+    track.add_lengths(
+        run.line, event.exit_time_ns, {rail: model.mu_field(event.track, rail) for rail in RAILS}
+    )
 
 
 # ----- what the offline run writes ---------------------------------------------------------------
@@ -480,38 +404,29 @@ def curve_figures(run: DayRun) -> list[dict[str, Any]]:
     """
     line, model = run.line, run.handler.model
     params, dx = line.params.transport, line.dx_m
-    curve_lubs = _curve_outer(line)
+    standing = curve_lubricators(line)
     rows = []
     for track in line.geometry:
-        day = run.tracks[track]
         for curve in line.curves(track):
-            lo, hi, rail = curve.first_segment, curve.end_segment, curve.outer_rail
-            mu = model.mu_field(track, rail)[lo:hi]
-            energy = float(day.energy_j[rail][lo:hi].sum())
-            dry = float(day.dry_energy_j[rail][lo:hi].sum())
-            iw = mean_wear_index_n_mm2(energy, day.area_length_mm2_m[curve.id])
-            lengths = [lengths[curve.id] for _, lengths in day.timeline]
-            lubs = curve_lubs[(track, curve.id)]
+            rail = curve.outer_rail
+            lubs = standing[(track, curve.id)]
+            end = curve_end(curve, model.mu_field(track, rail), model.rail_mg(track, rail), params, dx)
+            day = curve_run(run.results, track, curve, lubs)
             rows.append({
                 "curve": curve.id, "track": track, "outer_rail": rail,
                 "radius_m": float(curve.radius_m), "start_m": float(curve.start_m),
                 "end_m": float(curve.end_m), "lubricators": lubs,
                 "end": {
-                    "mu_min": float(mu.min()), "mu_mean": float(mu.mean()),
-                    "mu_max": float(mu.max()),
-                    "lubricated_length_m": lubricated_length_m(
-                        model.mu_field(track, rail), params, dx, lo, hi
-                    ),
-                    "on_rail_g": float(model.rail_mg(track, rail)[lo:hi].sum()) / 1000.0,
+                    "mu_min": end.mu_min, "mu_mean": end.mu_mean, "mu_max": end.mu_max,
+                    "lubricated_length_m": end.lubricated_length_m, "on_rail_g": end.on_rail_g,
                 },
                 "day": {
-                    "passages": day.passages,
-                    "grease_g": float(sum(run.grease_g[lub] for lub in lubs)),
-                    "consumed_g": float(day.consumed_mg[rail][lo:hi].sum()) / 1000.0,
-                    "energy_j": energy, "dry_energy_j": dry, "energy_saving_j": dry - energy,
-                    "wear_ug": float(day.wear_ug[rail][lo:hi].sum()),
-                    "wear_index_n_mm2": iw, "wear_regime": regime_name(iw),
-                    "lubricated_length_mean_m": float(np.mean(lengths)) if lengths else 0.0,
+                    "passages": day.passages, "grease_g": day.grease_g,
+                    "consumed_g": day.consumed_g, "energy_j": day.energy_j,
+                    "dry_energy_j": day.dry_energy_j, "energy_saving_j": day.energy_saving_j,
+                    "wear_ug": day.wear_ug, "wear_index_n_mm2": day.wear_index_n_mm2,
+                    "wear_regime": day.wear_regime,
+                    "lubricated_length_mean_m": run.results.tracks[track].mean_length_m(curve.id),
                 },
             })
     return rows
@@ -520,15 +435,14 @@ def curve_figures(run: DayRun) -> list[dict[str, Any]]:
 def day_totals(run: DayRun) -> dict[str, Any]:
     """Line totals of the day: grease (g), consumed (g), energy and saving (J), lubricated m."""
     line, model = run.line, run.handler.model
-    energy = sum(float(a.sum()) for d in run.tracks.values() for a in d.energy_j.values())
-    dry = sum(float(a.sum()) for d in run.tracks.values() for a in d.dry_energy_j.values())
-    consumed = sum(float(a.sum()) for d in run.tracks.values() for a in d.consumed_mg.values())
+    totals = run_totals([run.results])
     return {
-        "grease_g": float(sum(run.grease_g.values())),
-        "shots": int(sum(run.shots.values())),
-        "consumed_g": consumed / 1000.0,
+        "grease_g": totals.grease_g,
+        "shots": totals.shots,
+        "consumed_g": totals.consumed_g,
         "on_rail_g": model.total_on_rails_mg() / 1000.0,
-        "energy_j": energy, "dry_energy_j": dry, "energy_saving_j": dry - energy,
+        "energy_j": totals.energy_j, "dry_energy_j": totals.dry_energy_j,
+        "energy_saving_j": totals.energy_saving_j,
         "lubricated_length_m": float(sum(
             lubricated_length_m(model.mu_field(*key), line.params.transport, line.dx_m)
             for key in line.rails
@@ -570,8 +484,8 @@ def summary_document(run: DayRun, baseline: DayRun | None = None) -> dict[str, A
         "totals": day_totals(run),
         "curves": curve_figures(run),
         "lubricators": {
-            lub_id: {**health, "grease_g": float(run.grease_g[lub_id]),
-                     "shots": int(run.shots[lub_id])}
+            lub_id: {**health, "grease_g": float(run.results.grease_g.get(lub_id, 0.0)),
+                     "shots": int(run.results.shots.get(lub_id, 0))}
             for lub_id, health in handler.lubricator_health().items()
         },
         "tracks": {track: track_summary(handler, track) for track in line.geometry},
@@ -668,15 +582,15 @@ def _timeline_figure(run: DayRun, track: str, path: Path, baseline: DayRun | Non
     zone = run.line.config.traffic.zone
     fig, ax = plt.subplots(figsize=figures.FIGSIZE_IN)
     curves = [c for c in run.line.curves(track)
-              if any(lengths[c.id] > 0 for _, lengths in run.tracks[track].timeline)
+              if any(lengths[c.id] > 0 for _, lengths in run.results.tracks[track].timeline)
               or (baseline is not None
-                  and any(lengths[c.id] > 0 for _, lengths in baseline.tracks[track].timeline))]
+                  and any(lengths[c.id] > 0 for _, lengths in baseline.results.tracks[track].timeline))]
     colours = figures._colours(len(curves))  # noqa: SLF001 - the same palette as the others
     for curve, colour in zip(curves, colours, strict=True):
         for source, style, suffix in ((run, "-", ""), (baseline, "--", " (recorded)")):
             if source is None:
                 continue
-            timeline = source.tracks[track].timeline
+            timeline = source.results.tracks[track].timeline
             hours = [_local_hours(t, zone) for t, _ in timeline]
             ax.plot(hours, [lengths[curve.id] for _, lengths in timeline], style, color=colour,
                     lw=1.0, label=f"{curve.id}{suffix}" if len(curves) <= 12 else None)

@@ -39,8 +39,8 @@ from twin.events import Dispense, Passage
 from twin.geometry import RAILS
 from twin.line_model import LineModel
 from twin.model import PassageResult, RailResult, TwinModel
+from twin.results import RunResults
 from twin.summary import (
-    RailBalance,
     curve_summaries,
     lubricated_length_m,
     rail_balance,
@@ -161,7 +161,6 @@ class RailRecord:
     dose_wheel: list[int] = field(default_factory=list)
     dose_segment: list[int] = field(default_factory=list)
     dose_mg: list[float] = field(default_factory=list)
-    balance: RailBalance | None = None  # cumulative since the start (mg)
 
     SERIES = (
         "rail_deposit_mg", "rail_mg", "first_wheel_mu", "first_wheel_mg", "last_wheel_mu",
@@ -253,7 +252,12 @@ class Simulation:
     model: TwinModel
     records: dict[RailKey, RailRecord]
     passages: list[dict[str, Any]]
-    dispensed_g: dict[str, float]  # per lubricator, over the run (g)
+    results: RunResults  # sums over the run, grease per lubricator, cumulative balances
+
+    @property
+    def dispensed_g(self) -> dict[str, float]:
+        """Grease each lubricator fired over the run (g)."""
+        return self.results.grease_g
 
     @property
     def scenario(self) -> dict[str, Any]:
@@ -300,28 +304,30 @@ def run_simulation(
         key=lambda item: (item[0].exit_time_ns, item[0].track, item[0].event_id),
     )
     summaries = []
-    dispensed_g = {lub: 0.0 for lub in line.lubricators}
+    results = RunResults.empty(line, lubricators=line.lubricators)
     for index, (passage, k) in enumerate(order):
         before = {rail: float(model.rail_mg(passage.track, rail).sum()) for rail in RAILS}
         dispenses = scenario_dispenses(model, passage, k, lubricate)
         result = model.apply_passage(passage, dispenses)
         for dispense in dispenses:
-            dispensed_g[dispense.lubricator] += dispense.mass_g
+            results.add_dispense(dispense.lubricator, dispense.mass_g)
+        results.tracks[passage.track].add_passage(result)
         summaries.append(
-            _passage_summary(model, records, result, index, k, before, dispenses)
+            _passage_summary(model, records, results, result, index, k, before, dispenses)
         )
         log.debug("applied %s with %d dispenses", passage.event_id, len(dispenses))
         if progress is not None:
             progress()
     log.info("simulated %d passages on line %s (%s)", len(order), line.id, lubricate)
     return Simulation(
-        line, config_path, lubricate, trains, plans, model, records, summaries, dispensed_g
+        line, config_path, lubricate, trains, plans, model, records, summaries, results
     )
 
 
 def _passage_summary(
     model: TwinModel,
     records: dict[RailKey, RailRecord],
+    results: RunResults,
     result: PassageResult,
     index: int,
     k: int,
@@ -337,8 +343,8 @@ def _passage_summary(
         after = model.rail_mg(track, rail)
         record.record(k, rail_result, after)
         balance = rail_balance(rail_result, before[rail], float(after.sum()))
-        record.balance = balance if record.balance is None else record.balance.then(balance)
-        rails[rail] = {"passage": balance.to_dict(), "cumulative": record.balance.to_dict()}
+        cumulative = results.tracks[track].add_balance(balance)
+        rails[rail] = {"passage": balance.to_dict(), "cumulative": cumulative.to_dict()}
     zone = model.line.config.traffic.zone
     return {
         "index": index,
@@ -427,7 +433,7 @@ def totals(sim: Simulation) -> dict[str, Any]:
     for track in sim.plans:
         rails = {}
         for rail in RAILS:
-            balance = sim.records[(track, rail)].balance
+            balance = sim.results.tracks[track].balance.get(rail)
             rails[rail] = {
                 "lubricated_length_m": lubricated_length_m(
                     model.mu_field(track, rail), params, line.dx_m
@@ -438,11 +444,11 @@ def totals(sim: Simulation) -> dict[str, Any]:
         lubs = [lub for lub in line.lubricators.values() if lub.track == track]
         out[track] = {
             "lubricated_length_m": sum(r["lubricated_length_m"] for r in rails.values()),
-            "grease_used_g": float(sum(sim.dispensed_g[lub.id] for lub in lubs)),
+            "grease_used_g": sim.results.grease_of(lub.id for lub in lubs),
             "rails": rails,
             "lubricators": {
                 lub.id: {
-                    "dispensed_g": sim.dispensed_g[lub.id],
+                    "dispensed_g": sim.results.grease_g[lub.id],
                     "reservoir_kg": model.reservoir_g[lub.id] / 1000.0,
                     "low_level": model.reservoir_g[lub.id] / 1000.0 < lub.reservoir.low_level_kg,
                 }

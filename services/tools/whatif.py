@@ -65,19 +65,14 @@ from schemas.events import MAX_TIME_NS
 from schemas.lubricator import Lubricator
 from services.bus.codec import dispense_event, passage_event
 from services.core.handler import HandlerSettings, TwinHandler
-from twin.contact import PassageContact
 from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.geometry import RAILS, CurveSpan
 from twin.line_model import LineModel
 from twin.lubricator_change import SettingsChangeError, apply_change
 from twin.model import TwinError
-from twin.summary import (
-    contact_area_length_mm2_m,
-    lubricated_length_m,
-    mean_wear_index_n_mm2,
-    regime_name,
-)
+from twin.results import CurveAreas, RunResults, curve_end, curve_lubricators, curve_run, run_totals
+from twin.summary import lubricated_length_m
 from twin.traffic import passages_between
 
 log = logging.getLogger(__name__)
@@ -307,39 +302,23 @@ class StateCopy:
 
 
 @dataclass
-class TrackRun:
-    """What one track did over a horizon; arrays per rail in track chainage order.
+class HorizonRun:
+    """What one track did over a horizon: the run's sums and the state at its end.
 
-    Energies in J, lubricant in mg, wear in µg, grease in g, reservoir levels in kg.
+    End fields per rail in track chainage order: published mu (-), lubricant (mg);
+    reservoir levels in kg; the lubricators' settings the run used.
     """
 
-    track: str
-    passages: int
-    energy_j: dict[str, FloatArray]
-    dry_energy_j: dict[str, FloatArray]
-    wear_ug: dict[str, FloatArray]
-    consumed_mg: dict[str, FloatArray]
-    mu_sum: dict[str, FloatArray]  # sum over passages of the published mu after each
-    lubricated_count: dict[str, FloatArray]  # passages after which a segment was lubricated
+    results: RunResults
     end_mu: dict[str, FloatArray]
     end_rail_mg: dict[str, FloatArray]
-    area_length_mm2_m: dict[str, float]  # per curve: sum of dx*A over flange contacts
-    grease_g: dict[str, float]
-    shots: dict[str, int]
     reservoir_kg: dict[str, float]
     settings: dict[str, Lubricator]
 
-    @classmethod
-    def empty(cls, track: str, n_segments: int) -> "TrackRun":
-        """Zero accumulators for a track of ``n_segments``."""
-
-        def zeros() -> dict[str, FloatArray]:
-            return {rail: np.zeros(n_segments) for rail in RAILS}
-
-        return cls(
-            track, 0, zeros(), zeros(), zeros(), zeros(), zeros(), zeros(), {}, {}, {},
-            {}, {}, {}, {},
-        )
+    @property
+    def passages(self) -> int:
+        """Passages run."""
+        return sum(t.passages for t in self.results.tracks.values())
 
 
 @dataclass(frozen=True)
@@ -396,16 +375,8 @@ class WhatIfEngine:
         self._baselines = _Lru(self.limits.cache_entries)
         self._plans = _Lru(self.limits.cache_entries)
         self._settings = _Lru(4)
-        self._areas: dict[int, tuple[PassageContact, dict[str, float]]] = {}
-        segment = line.lubricator_segment
-        self._curve_lubricators: dict[tuple[str, str], list[str]] = {
-            (track, curve.id): sorted(
-                lub.id for lub in line.lubricators.values()
-                if lub.track == track and curve.first_segment <= segment(lub) < curve.end_segment
-            )
-            for track in line.geometry
-            for curve in line.curves(track)
-        }
+        self._areas = CurveAreas(line)
+        self._curve_lubricators = curve_lubricators(line)
 
     # ----- entry point -----------------------------------------------------------------
     def run(
@@ -426,7 +397,7 @@ class WhatIfEngine:
             t for t in tracks
             if any(s.track == t and s != current[k] for k, s in scenario_settings.items())
         ]
-        baseline: dict[str, TrackRun] = {}
+        baseline: dict[str, HorizonRun] = {}
         cached = True
         for track in tracks:
             key = (state.seq, state.watermark_ns, plan.passages, track)
@@ -478,7 +449,7 @@ class WhatIfEngine:
         passages: Sequence[Passage],
         overrides: Mapping[str, Lubricator],
         deadline: float | None = None,
-    ) -> TrackRun:
+    ) -> HorizonRun:
         """Drive a fresh copy of ``state`` through one track's passages; the figures.
 
         Each passage is preceded by the dispenses its lubricators' settings (with
@@ -487,13 +458,10 @@ class WhatIfEngine:
         handler = self._restore(state)
         model = handler.model
         model.settings.update(overrides)
-        geometry = self.line.geometry[track]
-        run = TrackRun.empty(track, geometry.n_segments)
         mu_mid = self.line.params.transport.mu_mid
         on_track = [lub_id for lub_id, lub in model.settings.items() if lub.track == track]
-        run.grease_g = dict.fromkeys(on_track, 0.0)
-        run.shots = dict.fromkeys(on_track, 0)
-        run.area_length_mm2_m = {curve.id: 0.0 for curve in self.line.curves(track)}
+        results = RunResults.empty(self.line, [track], on_track)
+        sums = results.tracks[track]
         for k, passage in enumerate(passages):
             if deadline is not None and k % 8 == 0 and time.monotonic() > deadline:
                 raise WhatIfTimeout(
@@ -512,53 +480,30 @@ class WhatIfEngine:
                     raise WhatIfError(
                         f"dispense {dispense.event_id} was refused by the twin", ("horizon",)
                     )
-                run.grease_g[dispense.lubricator] += dispense.mass_g
-                run.shots[dispense.lubricator] += 1
+                results.add_dispense(dispense.lubricator, dispense.mass_g)
             out = handler.handle(arrival)
             if not out.accepted:
                 reason = out.errors[0].reason if out.errors else "a duplicate event id"
                 raise WhatIfError(f"passage {passage.event_id} was refused: {reason}", ("horizon",))
-            result = handler.last_results[track]
-            for rail, rail_result in result.rails.items():
-                run.energy_j[rail] += rail_result.energy_j
-                run.dry_energy_j[rail] += rail_result.dry_energy_j
-                run.wear_ug[rail] += rail_result.wear_ug
-                run.consumed_mg[rail] += rail_result.consumed_mg
+            sums.add_passage(
+                handler.last_results[track], self._areas.of(model.passage_contact(passage), track)
+            )
             for update in out.fields:  # the published fields after the passage (float32)
                 if update.track == track:
-                    run.mu_sum[update.rail] += update.mu
-                    run.lubricated_count[update.rail] += update.mu < mu_mid
-            for curve_id, area in self._curve_areas(model.passage_contact(passage), track).items():
-                run.area_length_mm2_m[curve_id] += area
-            run.passages += 1
-        for rail in RAILS:
-            run.end_mu[rail] = model.mu_field(track, rail)
-            run.end_rail_mg[rail] = np.array(model.rail_mg(track, rail))
-        run.reservoir_kg = {lub_id: model.reservoir_g[lub_id] / 1000.0 for lub_id in on_track}
-        run.settings = {lub_id: model.settings[lub_id] for lub_id in on_track}
-        return run
+                    sums.add_published_field(update.rail, update.mu, mu_mid)
+        return HorizonRun(
+            results,
+            end_mu={rail: model.mu_field(track, rail) for rail in RAILS},
+            end_rail_mg={rail: np.array(model.rail_mg(track, rail)) for rail in RAILS},
+            reservoir_kg={lub_id: model.reservoir_g[lub_id] / 1000.0 for lub_id in on_track},
+            settings={lub_id: model.settings[lub_id] for lub_id in on_track},
+        )
 
     def _restore(self, state: StateCopy) -> TwinHandler:
         try:
             return TwinHandler.restore(self.line, state.snapshot, self.handler_settings)
         except TwinError as exc:
             raise WhatIfError(f"the twin state does not fit line {self.line.id}: {exc}") from None
-
-    def _curve_areas(self, contact: PassageContact, track: str) -> dict[str, float]:
-        """Per curve of ``track``: sum of dx*A over the passage's flange contacts (m·mm²)."""
-        found = self._areas.get(id(contact))
-        if found is None or found[0] is not contact:
-            areas = {
-                curve.id: contact_area_length_mm2_m(
-                    contact, curve.outer_rail, curve.first_segment, curve.end_segment,
-                    self.line.dx_m,
-                )[0]
-                for curve in self.line.curves(track)
-            }
-            # the entry holds the contact, so its id cannot be reused meanwhile
-            found = (contact, areas)
-            self._areas[id(contact)] = found
-        return found[1]
 
     # ----- request checks --------------------------------------------------------------
     def _tracks(self, tracks: list[str] | None) -> list[str]:
@@ -598,8 +543,8 @@ class WhatIfEngine:
         plan: Plan,
         tracks: list[str],
         rerun: list[str],
-        baseline: dict[str, TrackRun],
-        scenario: dict[str, TrackRun],
+        baseline: dict[str, HorizonRun],
+        scenario: dict[str, HorizonRun],
         cached: bool,
     ) -> WhatIfResponse:
         curves = []
@@ -615,8 +560,8 @@ class WhatIfEngine:
                     end_m=curve.end_m,
                     lubricators=lubs,
                     changed=track in rerun,
-                    baseline=self._curve_figures(baseline[track], curve, lubs),
-                    scenario=self._curve_figures(scenario[track], curve, lubs),
+                    baseline=self._curve_figures(baseline[track], track, curve, lubs),
+                    scenario=self._curve_figures(scenario[track], track, curve, lubs),
                 ))
         overridden = set(request.overrides)
         lubricators = [
@@ -669,43 +614,41 @@ class WhatIfEngine:
             fields=fields,
         )
 
-    def _curve_figures(self, run: TrackRun, curve: CurveSpan, lubricators: list[str]) -> CurveFigures:
+    def _curve_figures(
+        self, run: HorizonRun, track: str, curve: CurveSpan, lubricators: list[str]
+    ) -> CurveFigures:
         lo, hi, rail = curve.first_segment, curve.end_segment, curve.outer_rail
         params, dx = self.line.params.transport, self.line.dx_m
-        mu_end = run.end_mu[rail][lo:hi]
-        length_end = lubricated_length_m(run.end_mu[rail], params, dx, lo, hi)
-        if run.passages:
-            mu_mean_horizon = float(run.mu_sum[rail][lo:hi].mean()) / run.passages
-            length_mean = float(run.lubricated_count[rail][lo:hi].sum()) * dx / run.passages
+        end = curve_end(curve, run.end_mu[rail], run.end_rail_mg[rail], params, dx)
+        sums = run.results.tracks[track]
+        if sums.passages:
+            mu_mean_horizon, length_mean = sums.published_means(rail, lo, hi, dx)
         else:
-            mu_mean_horizon, length_mean = float(mu_end.mean()), length_end
-        energy = float(run.energy_j[rail][lo:hi].sum())
-        dry = float(run.dry_energy_j[rail][lo:hi].sum())
-        area = run.area_length_mm2_m.get(curve.id, 0.0)
-        iw = mean_wear_index_n_mm2(energy, area)
-        mu_min, mu_max = float(mu_end.min()), float(mu_end.max())
+            mu_mean_horizon, length_mean = end.mu_mean, end.lubricated_length_m
+        figures = curve_run(run.results, track, curve, lubricators)
         # a mean of equal values can round past them: keep it within the bounds it lies in
         return CurveFigures(
-            lubricated_length_m=length_end,
+            lubricated_length_m=end.lubricated_length_m,
             lubricated_length_mean_m=length_mean,
-            mu_min=mu_min,
-            mu_mean=min(mu_max, max(mu_min, float(mu_end.mean()))),
-            mu_max=mu_max,
+            mu_min=end.mu_min,
+            mu_mean=min(end.mu_max, max(end.mu_min, end.mu_mean)),
+            mu_max=end.mu_max,
             mu_mean_horizon=min(params.mu_dry, max(params.mu_lub, mu_mean_horizon)),
-            grease_g=sum(run.grease_g.get(lub, 0.0) for lub in lubricators),
-            consumed_g=max(0.0, float(run.consumed_mg[rail][lo:hi].sum()) / 1000.0),
-            on_rail_g=max(0.0, float(run.end_rail_mg[rail][lo:hi].sum()) / 1000.0),
-            energy_j=energy,
-            dry_energy_j=dry,
-            energy_saving_j=dry - energy,
-            wear_ug=float(run.wear_ug[rail][lo:hi].sum()),
-            wear_index_n_mm2=iw,
-            wear_regime=regime_name(iw),
-            dry_wear_regime=regime_name(mean_wear_index_n_mm2(dry, area)),
+            grease_g=figures.grease_g,
+            consumed_g=max(0.0, figures.consumed_g),
+            on_rail_g=max(0.0, end.on_rail_g),
+            energy_j=figures.energy_j,
+            dry_energy_j=figures.dry_energy_j,
+            energy_saving_j=figures.energy_saving_j,
+            wear_ug=figures.wear_ug,
+            wear_index_n_mm2=figures.wear_index_n_mm2,
+            wear_regime=figures.wear_regime,
+            dry_wear_regime=figures.dry_wear_regime,
         )
 
-    def _lubricator_figures(self, run: TrackRun, lub_id: str) -> LubricatorFigures:
+    def _lubricator_figures(self, run: HorizonRun, lub_id: str) -> LubricatorFigures:
         settings = run.settings[lub_id]
+        sums = run.results.tracks[settings.track]
         params, dx = self.line.params.transport, self.line.dx_m
         length, saving = 0.0, 0.0
         for rail in settings.rails:
@@ -715,27 +658,25 @@ class WhatIfEngine:
                 lo, hi = zone.first_segment, zone.end_segment
                 length += lubricated_length_m(run.end_mu[rail], params, dx, lo, hi)
                 saving += float(
-                    run.dry_energy_j[rail][lo:hi].sum() - run.energy_j[rail][lo:hi].sum()
+                    sums.dry_energy_j[rail][lo:hi].sum() - sums.energy_j[rail][lo:hi].sum()
                 )
         return LubricatorFigures(
             controller=settings.controller,
             enabled=settings.enabled,
-            grease_g=run.grease_g[lub_id],
-            shots=run.shots[lub_id],
+            grease_g=run.results.grease_g[lub_id],
+            shots=run.results.shots[lub_id],
             reservoir_kg=max(0.0, run.reservoir_kg[lub_id]),
             zone_lubricated_length_m=length,
             zone_energy_saving_j=saving,
         )
 
     @staticmethod
-    def _totals(runs: list[TrackRun]) -> TotalsFigures:
-        energy = sum(float(a.sum()) for run in runs for a in run.energy_j.values())
-        dry = sum(float(a.sum()) for run in runs for a in run.dry_energy_j.values())
-        consumed = sum(float(a.sum()) for run in runs for a in run.consumed_mg.values())
+    def _totals(runs: list[HorizonRun]) -> TotalsFigures:
+        totals = run_totals([run.results for run in runs])
         return TotalsFigures(
-            grease_g=sum(sum(run.grease_g.values()) for run in runs),
-            consumed_g=max(0.0, consumed / 1000.0),
-            energy_j=energy,
-            dry_energy_j=dry,
-            energy_saving_j=dry - energy,
+            grease_g=totals.grease_g,
+            consumed_g=max(0.0, totals.consumed_g),
+            energy_j=totals.energy_j,
+            dry_energy_j=totals.dry_energy_j,
+            energy_saving_j=totals.energy_saving_j,
         )

@@ -88,7 +88,7 @@ def test_selection_by_topic_and_event_time() -> None:
     passages = list(Selection(topics=("events/passage",)).select(demo_day().inputs(), "demo"))
     assert len(passages) == 390 and {r.kind for r in passages} == {"passage"}
     run = replay_offline(demo_day(), line=line(), selection=Selection(topics=("events/passage",)))
-    assert run.handler.counters.passages_applied == 390 and not run.grease_g
+    assert run.handler.counters.passages_applied == 390 and not run.results.grease_g
     assert run.handler.model.total_on_rails_mg() == 0.0  # no grease without dispenses
 
 
@@ -182,14 +182,14 @@ def test_override_replaces_the_recorded_dosing_of_the_overridden_lubricators(tmp
     what_if = replay_offline(demo_day(), line=line(), overrides=overrides)
     again = replay_offline(demo_day(), line=line(), overrides=overrides)
     assert what_if.handler.snapshot() == again.handler.snapshot()
-    recorded = base.shots["T1-C4-1"] + base.shots["T2-C2-1"]
+    recorded = base.results.shots["T1-C4-1"] + base.results.shots["T2-C2-1"]
     assert what_if.replaced_dispenses == recorded
-    assert what_if.shots["T1-C4-1"] == 196 and what_if.generated_dispenses == 196
-    assert what_if.grease_g["T1-C4-1"] == pytest.approx(196 * 3 * 1.4 * 0.9)
-    assert what_if.grease_g["T2-C2-1"] == 0.0
+    assert what_if.results.shots["T1-C4-1"] == 196 and what_if.generated_dispenses == 196
+    assert what_if.results.grease_g["T1-C4-1"] == pytest.approx(196 * 3 * 1.4 * 0.9)
+    assert what_if.results.grease_g.get("T2-C2-1", 0.0) == 0.0
     for lub in line().lubricators:  # the others keep their recorded shots
         if lub not in overrides:
-            assert what_if.shots[lub] == base.shots[lub]
+            assert what_if.results.shots.get(lub) == base.results.shots.get(lub)
     model, base_model = what_if.handler.model, base.handler.model
     c4 = next(c for c in line().curves("T1") if c.id == "C4")
     rail = c4.outer_rail
@@ -202,8 +202,8 @@ def test_override_replaces_the_recorded_dosing_of_the_overridden_lubricators(tmp
     files = write_offline_outputs(what_if, tmp_path / "out", baseline=base, figures=False)
     summary = json.loads(next(f for f in files if f.name == "summary.json").read_text())
     assert summary["override"]["lubricators"]["T1-C4-1"]["controller"]["every_n_trains"] == 1
-    assert summary["recorded"]["totals"]["grease_g"] == pytest.approx(sum(base.grease_g.values()))
-    assert summary["totals"]["grease_g"] == pytest.approx(sum(what_if.grease_g.values()))
+    assert summary["recorded"]["totals"]["grease_g"] == pytest.approx(sum(base.results.grease_g.values()))
+    assert summary["totals"]["grease_g"] == pytest.approx(sum(what_if.results.grease_g.values()))
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,303 @@
+"""Results of a run of passages: per track, per curve and per line (SPEC §3, §4).
+
+One accumulator for every offline driver — the simulator, an offline replay, a what-if
+horizon: ``RunResults`` adds up what each applied passage did (``PassageResult``) and the
+grease each lubricator fired; ``curve_run``, ``curve_end`` and ``run_totals`` turn the sums
+into the figures the tools report. The arithmetic of one passage's figures
+(``twin.summary``) is the same: spans are summed as ``float(values[lo:hi].sum())``, the
+mean wear index is ``sum E / sum dx A`` (``mean_wear_index_n_mm2``).
+
+Units: energies J, lubricant on rails mg, grease g, wear µg, lengths m, contact area
+m·mm², friction coefficients dimensionless.
+"""
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.parameters import TransportParameters
+from twin.contact import PassageContact
+from twin.geometry import RAILS, CurveSpan
+from twin.line_model import LineModel
+from twin.model import PassageResult
+from twin.summary import (
+    RailBalance,
+    contact_area_length_mm2_m,
+    friction_span,
+    lubricated_length_m,
+    mean_wear_index_n_mm2,
+    regime_name,
+    span_sum,
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass
+class TrackResults:
+    """Sums over the passages of one track; arrays per rail in track chainage order.
+
+    Beside the sums, two records of the friction field after each passage, each kept by
+    the driver that reports it: ``timeline`` (exit time ns, lubricated length m per curve;
+    ``add_lengths``) and per-segment sums of the published field (``mu_sum``,
+    ``lubricated_count``; ``add_published_field``). ``balance``: the cumulative mass
+    balance per rail, for drivers that chain one (``add_balance``).
+    """
+
+    track: str
+    energy_j: dict[str, FloatArray]
+    dry_energy_j: dict[str, FloatArray]
+    consumed_mg: dict[str, FloatArray]
+    wear_ug: dict[str, FloatArray]
+    area_length_mm2_m: dict[str, float]  # per curve: sum of dx*A over flange contacts
+    passages: int = 0
+    timeline: list[tuple[int, dict[str, float]]] = field(default_factory=list)
+    mu_sum: dict[str, FloatArray] = field(default_factory=dict)
+    lubricated_count: dict[str, FloatArray] = field(default_factory=dict)
+    balance: dict[str, RailBalance] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, line: LineModel, track: str) -> "TrackResults":
+        """Zeroed sums of one track."""
+        n = line.geometry[track].n_segments
+
+        def zeros() -> dict[str, FloatArray]:
+            return {rail: np.zeros(n) for rail in RAILS}
+
+        return cls(
+            track, zeros(), zeros(), zeros(), zeros(),
+            {curve.id: 0.0 for curve in line.curves(track)},
+            mu_sum=zeros(), lubricated_count=zeros(),
+        )
+
+    def add_passage(
+        self, result: PassageResult, curve_areas: Mapping[str, float] | None = None
+    ) -> None:
+        """Add a passage's energies, consumption and wear, and its curves' contact areas."""
+        self.passages += 1
+        for rail, rail_result in result.rails.items():
+            self.energy_j[rail] += rail_result.energy_j
+            self.dry_energy_j[rail] += rail_result.dry_energy_j
+            self.consumed_mg[rail] += rail_result.consumed_mg
+            self.wear_ug[rail] += rail_result.wear_ug
+        for curve_id, area in (curve_areas or {}).items():
+            self.area_length_mm2_m[curve_id] += area
+
+    def add_lengths(
+        self, line: LineModel, exit_time_ns: int, mu_fields: Mapping[str, FloatArray]
+    ) -> None:
+        """Record each curve's lubricated length (m) in ``mu_fields`` (per rail) at a time."""
+        params = line.params.transport
+        self.timeline.append((exit_time_ns, {
+            curve.id: lubricated_length_m(
+                mu_fields[curve.outer_rail], params, line.dx_m, curve.first_segment,
+                curve.end_segment,
+            )
+            for curve in line.curves(self.track)
+        }))
+
+    def add_published_field(self, rail: str, mu: npt.NDArray[np.floating], mu_mid: float) -> None:
+        """Add a rail's published field after a passage (any float dtype) to the sums."""
+        self.mu_sum[rail] += mu
+        self.lubricated_count[rail] += mu < mu_mid
+
+    def add_balance(self, balance: RailBalance) -> RailBalance:
+        """Chain a passage's mass balance onto its rail's; the cumulative balance."""
+        before = self.balance.get(balance.rail)
+        self.balance[balance.rail] = balance if before is None else before.then(balance)
+        return self.balance[balance.rail]
+
+    def mean_length_m(self, curve_id: str) -> float:
+        """A curve's lubricated length averaged over ``timeline`` (m); 0 without passages."""
+        lengths = [lengths[curve_id] for _, lengths in self.timeline]
+        return float(np.mean(lengths)) if lengths else 0.0
+
+    def published_means(self, rail: str, lo: int, hi: int, dx_m: float) -> tuple[float, float]:
+        """(mean published mu (-), mean lubricated length (m)) of ``[lo, hi)`` over the passages.
+
+        From ``add_published_field``; only defined after at least one passage.
+        """
+        mu_mean = float(self.mu_sum[rail][lo:hi].mean()) / self.passages
+        length_mean = float(self.lubricated_count[rail][lo:hi].sum()) * dx_m / self.passages
+        return mu_mean, length_mean
+
+
+@dataclass
+class RunResults:
+    """A run's sums: per track (``TrackResults``) and the grease each lubricator fired.
+
+    ``grease_g``/``shots`` per lubricator, in the order they were first counted (or
+    ``lubricators``' order, when given: those start at zero). Sums of them follow that order.
+    """
+
+    tracks: dict[str, TrackResults]
+    grease_g: dict[str, float] = field(default_factory=dict)
+    shots: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def empty(
+        cls, line: LineModel, tracks: Iterable[str] | None = None, lubricators: Iterable[str] = ()
+    ) -> "RunResults":
+        """Zeroed sums of ``tracks`` (default every track of the line)."""
+        chosen = line.geometry if tracks is None else tracks
+        seeded = list(lubricators)
+        return cls(
+            {track: TrackResults.empty(line, track) for track in chosen},
+            dict.fromkeys(seeded, 0.0), dict.fromkeys(seeded, 0),
+        )
+
+    def add_dispense(self, lubricator: str, mass_g: float) -> None:
+        """Count one shot of ``mass_g`` grams by ``lubricator``."""
+        self.grease_g[lubricator] = self.grease_g.get(lubricator, 0.0) + mass_g
+        self.shots[lubricator] = self.shots.get(lubricator, 0) + 1
+
+    def grease_of(self, lubricators: Iterable[str]) -> float:
+        """Grease fired by ``lubricators`` together (g)."""
+        return float(sum(self.grease_g.get(lub, 0.0) for lub in lubricators))
+
+
+class CurveAreas:
+    """Per curve of a track, ``sum dx*A`` over a passage's flange contacts (m·mm²), cached.
+
+    Contacts are cached by the line model (one per track, direction and consist), so the
+    areas of a contact are computed once; an entry holds its contact, so the id it is
+    keyed by cannot be reused meanwhile.
+    """
+
+    def __init__(self, line: LineModel) -> None:
+        self.line = line
+        self._areas: dict[int, tuple[PassageContact, dict[str, float]]] = {}
+
+    def of(self, contact: PassageContact, track: str) -> dict[str, float]:
+        """The areas of every curve of ``track`` under ``contact``."""
+        found = self._areas.get(id(contact))
+        if found is None or found[0] is not contact:
+            found = (contact, {
+                curve.id: contact_area_length_mm2_m(
+                    contact, curve.outer_rail, curve.first_segment, curve.end_segment,
+                    self.line.dx_m,
+                )[0]
+                for curve in self.line.curves(track)
+            })
+            self._areas[id(contact)] = found
+        return found[1]
+
+
+def curve_lubricators(line: LineModel) -> dict[tuple[str, str], list[str]]:
+    """(track, curve) -> the lubricators standing in the curve, sorted."""
+    segment = line.lubricator_segment
+    return {
+        (track, curve.id): sorted(
+            lub.id for lub in line.lubricators.values()
+            if lub.track == track and curve.first_segment <= segment(lub) < curve.end_segment
+        )
+        for track in line.geometry
+        for curve in line.curves(track)
+    }
+
+
+# ----- figures ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CurveEnd:
+    """A curve's outer rail in a state: published friction (-), lubricated length (m), grease (g)."""
+
+    mu_min: float
+    mu_mean: float
+    mu_max: float
+    lubricated_length_m: float
+    on_rail_g: float
+
+
+def curve_end(
+    curve: CurveSpan, mu_field: FloatArray, rail_mg: FloatArray, params: TransportParameters,
+    dx_m: float,
+) -> CurveEnd:
+    """Figures of ``curve`` from its outer rail's published field and lubricant (mg)."""
+    lo, hi = curve.first_segment, curve.end_segment
+    mu_min, mu_mean, mu_max = friction_span(mu_field, lo, hi, params.mu_dry)
+    return CurveEnd(
+        mu_min=mu_min,
+        mu_mean=mu_mean,
+        mu_max=mu_max,
+        lubricated_length_m=lubricated_length_m(mu_field, params, dx_m, lo, hi),
+        on_rail_g=span_sum(rail_mg, lo, hi) / 1000.0,
+    )
+
+
+@dataclass(frozen=True)
+class CurveRun:
+    """A curve's outer rail over a run: sums and the run's mean wear index (N/mm²).
+
+    Grease of the lubricators standing in the curve and consumed grease (g), friction
+    energy and the saving against dry (J), wear (µg).
+    """
+
+    passages: int
+    grease_g: float
+    consumed_g: float
+    energy_j: float
+    dry_energy_j: float
+    energy_saving_j: float
+    wear_ug: float
+    wear_index_n_mm2: float
+    wear_regime: str
+    dry_wear_index_n_mm2: float
+    dry_wear_regime: str
+
+
+def curve_run(
+    results: RunResults, track: str, curve: CurveSpan, lubricators: Sequence[str]
+) -> CurveRun:
+    """Figures of ``curve`` over the run; ``lubricators`` those standing in it."""
+    sums = results.tracks[track]
+    lo, hi, rail = curve.first_segment, curve.end_segment, curve.outer_rail
+    energy = span_sum(sums.energy_j[rail], lo, hi)
+    dry = span_sum(sums.dry_energy_j[rail], lo, hi)
+    area = sums.area_length_mm2_m.get(curve.id, 0.0)
+    iw = mean_wear_index_n_mm2(energy, area)
+    iw_dry = mean_wear_index_n_mm2(dry, area)
+    return CurveRun(
+        passages=sums.passages,
+        grease_g=results.grease_of(lubricators),
+        consumed_g=span_sum(sums.consumed_mg[rail], lo, hi) / 1000.0,
+        energy_j=energy,
+        dry_energy_j=dry,
+        energy_saving_j=dry - energy,
+        wear_ug=span_sum(sums.wear_ug[rail], lo, hi),
+        wear_index_n_mm2=iw,
+        wear_regime=regime_name(iw),
+        dry_wear_index_n_mm2=iw_dry,
+        dry_wear_regime=regime_name(iw_dry),
+    )
+
+
+@dataclass(frozen=True)
+class RunTotals:
+    """Every track of one or more runs: grease (g) and shots, consumed (g), energies (J)."""
+
+    grease_g: float
+    shots: int
+    consumed_g: float
+    energy_j: float
+    dry_energy_j: float
+    energy_saving_j: float
+
+
+def run_totals(runs: Sequence[RunResults]) -> RunTotals:
+    """Totals over ``runs`` (each of its own tracks), tracks and rails in their order."""
+    tracks = [t for run in runs for t in run.tracks.values()]
+    energy = sum(float(a.sum()) for t in tracks for a in t.energy_j.values())
+    dry = sum(float(a.sum()) for t in tracks for a in t.dry_energy_j.values())
+    consumed = sum(float(a.sum()) for t in tracks for a in t.consumed_mg.values())
+    return RunTotals(
+        grease_g=float(sum(sum(run.grease_g.values()) for run in runs)),
+        shots=int(sum(sum(run.shots.values()) for run in runs)),
+        consumed_g=consumed / 1000.0,
+        energy_j=energy,
+        dry_energy_j=dry,
+        energy_saving_j=dry - energy,
+    )
