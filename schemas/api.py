@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from schemas.events import EVENT_ID
 from schemas.lubricator import Controller, LubricatorChange, RailSide
-from schemas.summary import LubricatorHealthReport
+from schemas.summary import CurveSummary, LubricatorHealthReport, ZoneSummary
 
 API_VERSION = "v1"
 MAX_HORIZON_HOURS = 336.0
@@ -130,6 +130,18 @@ class LinePublic(ApiResponse):
     tracks: list[TrackPublic]
     seq: int = Field(ge=0, description="Sequence number of the current state.")
     event_time_ns: int = Field(ge=0, description="Watermark: latest event time seen (ns UTC).")
+
+
+class CurveSummaryPublic(CurveSummary):
+    """A curve over its outer rail, as the state summary holds it (units in the names)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class ZoneSummaryPublic(ZoneSummary):
+    """A lubricator's zone on one rail, as the state summary holds it (units in the names)."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 class LastEventPublic(ApiResponse):

@@ -1,14 +1,67 @@
 """The summary message a daemon publishes on ``lubtwin/<line>/summary`` (SPEC §3, §5).
 
-Curves and zones are the ``twin.summary`` figures (units in their docstrings); this module
-only wraps them into the message so that its JSON Schema can be generated.
+Curves and zones carry the fields of the ``twin.summary`` figures (``CurveSummary.to_dict``,
+``ZoneSummary.to_dict``; definitions and units there and in the docstrings here). The models
+are the shape of the message, so that its JSON Schema is generated; they do not depend on the
+model. (Field descriptions would change the published schema: the units live in the names.)
 """
 
 from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from twin.summary import CurveSummary, ZoneSummary
+
+class ZoneSummary(BaseModel):
+    """A lubricator's zone on one rail after a passage (SPEC §1, §3, §4).
+
+    Chainages in m; masses in mg, except the reservoir level in kg; energies in J.
+    """
+
+    lubricator: str
+    track: str
+    rail: str
+    start_m: float  # chainage of the zone's first segment's start (m)
+    end_m: float  # chainage of the zone's end (m), exclusive
+    applied_mg: float  # entered this rail from this lubricator in the passage (mg)
+    consumed_mg: float  # consumed by friction in the zone in the passage (mg)
+    on_rail_mg: float  # left on the rail in the zone after the passage (mg)
+    lubricated_length_m: float  # published mu < mu_mid in the zone (m)
+    energy_j: float  # frictional energy of the passage in the zone, all wheels (J)
+    dry_energy_j: float  # the same for a dry passage (J)
+    energy_saving_j: float  # dry_energy_j - energy_j (J)
+    reservoir_kg: float  # the lubricator's reservoir level (kg)
+    low_level: bool  # reservoir below its low-level alert threshold
+
+
+class CurveSummary(BaseModel):
+    """A curve's outer rail after a passage (SPEC §3 "Curves", §4).
+
+    Friction coefficients (-), lengths (m), lubricant (mg), energies (J), wear (µg), wear
+    index (N/mm², the area-weighted mean over the passage's flange contacts, module docs).
+    """
+
+    curve: str
+    track: str
+    outer_rail: str
+    radius_m: float
+    start_m: float
+    end_m: float
+    mu_min: float  # published field over the outer rail (-)
+    mu_mean: float
+    mu_max: float
+    lubricated_length_m: float
+    on_rail_mg: float
+    energy_j: float
+    dry_energy_j: float
+    energy_saving_j: float
+    wear_ug: float
+    dry_wear_ug: float
+    wear_saving_ug: float
+    flange_contact_length_m: float  # metres where at least one wheel is in flange contact
+    wear_index_n_mm2: float
+    wear_regime: str
+    dry_wear_index_n_mm2: float
+    dry_wear_regime: str
 
 
 class TrackSummaryReport(BaseModel):

@@ -40,6 +40,7 @@ from typing_extensions import override
 from schemas.api import (
     API_VERSION,
     CurveInfo,
+    CurveSummaryPublic,
     FieldPublic,
     LastEventPublic,
     LinePublic,
@@ -51,6 +52,7 @@ from schemas.api import (
     VersionPublic,
     WhatIfRequest,
     WhatIfResponse,
+    ZoneSummaryPublic,
 )
 from schemas.events import FieldMeta, LubricatorCommand
 from schemas.line import LineConfig
@@ -683,20 +685,22 @@ class TwinService:
         self._line(line)
         return self.source.summary(line)
 
-    def curves(self, line: str, track: str | None) -> list[dict[str, Any]]:
+    def curves(self, line: str, track: str | None) -> list[CurveSummaryPublic]:
         """Per-curve summaries over the outer rails, optionally of one track."""
         model = self._line(line)
         if track is not None:
             self._track(model, track)
         summary = self.source.summary(line)
         return [
-            curve
+            CurveSummaryPublic.model_validate(curve)
             for track_id, figures in summary["tracks"].items()
             if track is None or track_id == track
             for curve in figures["curves"]
         ]
 
-    def zones(self, line: str, track: str | None, lubricator: str | None) -> list[dict[str, Any]]:
+    def zones(
+        self, line: str, track: str | None, lubricator: str | None
+    ) -> list[ZoneSummaryPublic]:
         """Per-lubricator zone summaries, optionally of one track or one lubricator."""
         model = self._line(line)
         if track is not None:
@@ -705,7 +709,7 @@ class TwinService:
             raise NotFound(self._unknown_lubricator(model, lubricator))
         summary = self.source.summary(line)
         return [
-            zone
+            ZoneSummaryPublic.model_validate(zone)
             for track_id, figures in summary["tracks"].items()
             if track is None or track_id == track
             for zone in figures["zones"]

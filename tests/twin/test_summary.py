@@ -223,3 +223,22 @@ def test_rail_balance_closes_and_chains(line: LineModel) -> None:
     assert json.loads(json.dumps(right.to_dict()))["residual_mg"] == right.residual_mg
     with pytest.raises(ValueError, match="same rail"):
         right.then(cumulative["left"])
+
+
+def test_the_summary_message_models_carry_the_figures_field_for_field(line: LineModel) -> None:
+    # schemas.summary mirrors these dataclasses without importing them: the same fields, in
+    # the same order (the message's JSON), and a real summary validates
+    from dataclasses import fields
+
+    from schemas import summary as message
+    from twin import summary as figures
+
+    for model, dataclass_type in ((message.CurveSummary, figures.CurveSummary),
+                                  (message.ZoneSummary, figures.ZoneSummary)):
+        assert list(model.model_fields) == [f.name for f in fields(dataclass_type)]
+    twin = TwinModel(line)
+    result = twin.apply_passage(passage(), [])
+    for curve in curve_summaries(twin, "T1", result):
+        assert message.CurveSummary.model_validate(curve.to_dict()).model_dump() == curve.to_dict()
+    for zone in zone_summaries(twin, "T1", result):
+        assert message.ZoneSummary.model_validate(zone.to_dict()).model_dump() == zone.to_dict()

@@ -5,13 +5,12 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
-from schemas.api import FieldPublic, LastEventPublic
+from schemas.api import CurveSummaryPublic, FieldPublic, LastEventPublic, ZoneSummaryPublic
 from schemas.lubricator import RailSide
 from schemas.summary import SummaryMessage
 from services.api.deps import ServiceDep
 from services.api.errors import InvalidRequest
 from services.api.routers.common import errors
-from twin.summary import CurveSummary, ZoneSummary
 
 router = APIRouter(prefix="/v1/lines/{line}/state", tags=["state"])
 
@@ -46,16 +45,16 @@ def get_last_event(line: str, service: ServiceDep) -> LastEventPublic:
 
 
 @router.get(
-    "/curves", response_model=list[CurveSummary], summary="Per-curve summaries",
+    "/curves", response_model=list[CurveSummaryPublic], summary="Per-curve summaries",
     responses=errors(404, 422, 503),
 )
-def get_curves(line: str, service: ServiceDep, track: TrackQuery = None) -> list[dict[str, Any]]:
+def get_curves(line: str, service: ServiceDep, track: TrackQuery = None) -> list[CurveSummaryPublic]:
     """Every curve over its outer rail (units in the field names: m, mg, J, µg, N/mm²)."""
     return service.curves(line, track)
 
 
 @router.get(
-    "/zones", response_model=list[ZoneSummary], summary="Per-lubricator zone summaries",
+    "/zones", response_model=list[ZoneSummaryPublic], summary="Per-lubricator zone summaries",
     responses=errors(404, 422, 503),
 )
 def get_zones(
@@ -65,7 +64,7 @@ def get_zones(
     lubricator: Annotated[
         str | None, Query(min_length=1, max_length=64, description="Only this lubricator.")
     ] = None,
-) -> list[dict[str, Any]]:
+) -> list[ZoneSummaryPublic]:
     """Every lubricator's zone per rail: from it to the next lubricator downstream."""
     return service.zones(line, track, lubricator)
 
