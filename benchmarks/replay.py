@@ -53,7 +53,9 @@ def cli_wall_s(out_dir: Path, *extra: str) -> float:
 def phases() -> dict[str, float]:
     """Times of the phases in this process (s), and the day's event span."""
     t0 = time.perf_counter()
-    from services.tools.replay import open_day, replay_offline, write_offline_outputs
+    from services.tools.replay.day import open_day
+    from services.tools.replay.offline import replay_offline
+    from services.tools.replay.outputs import write_offline_outputs
 
     t1 = time.perf_counter()
     day = open_day(DAY_FILE)
@@ -83,7 +85,8 @@ def bus_replay() -> None:
 
     from services.bus.settings import ZenohSettings
     from services.tools.bus_replay import replay_to_bus
-    from services.tools.replay import open_day, replay_offline
+    from services.tools.replay.day import open_day
+    from services.tools.replay.offline import replay_offline
 
     day = open_day(DAY_FILE)
     port = free_loopback_port()

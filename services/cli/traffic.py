@@ -31,20 +31,18 @@ from services.daemon.settings import DaemonSettings
 from services.log.day_log import DayLog, McapLogError
 from services.tools.bus_replay import replay_to_bus
 from services.tools.recorder import Recorder, RecorderError
-from services.tools.replay import (
-    DayRun,
+from services.tools.replay.day import (
     ReplayError,
     Selection,
-    day_totals,
     file_line,
-    load_overrides,
     open_day,
     parse_time,
     replay_config,
-    replay_offline,
     service_day_of,
-    write_offline_outputs,
 )
+from services.tools.replay.offline import DayRun, replay_offline
+from services.tools.replay.outputs import day_totals, write_offline_outputs
+from services.tools.replay.overrides import load_overrides
 from services.tools.traffic_day import (
     TrafficError,
     TrafficSettings,

@@ -19,7 +19,7 @@ from schemas.events import Ack
 from services.bus.codec import json_bytes, topic
 from services.core.handler import TwinHandler
 from services.log.day_log import DayLog, InputRecord
-from services.tools.replay import (
+from services.tools.replay.day import (
     EVENT_KINDS,
     NS,
     SETTLE_S,

@@ -17,7 +17,8 @@ from services.daemon.settings import DaemonSettings
 from services.log.day_log import DayLog, day_files, read_day
 from services.tools.bus_replay import replay_to_bus
 from services.tools.recorder import Recorder, RecorderError
-from services.tools.replay import open_day, replay_offline
+from services.tools.replay.day import open_day
+from services.tools.replay.offline import replay_offline
 from services.tools.traffic_day import TrafficDay, generate_day, write_traffic_day
 from tests.services.zenoh_util import client_config, free_port, listen_settings, wait_for
 from twin.line_model import LineModel

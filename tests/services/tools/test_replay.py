@@ -16,15 +16,10 @@ from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.log.day_log import DayLog, read_day
 from services.tools.bus_replay import replay_to_bus
-from services.tools.replay import (
-    ReplayError,
-    Selection,
-    load_overrides,
-    open_day,
-    parse_time,
-    replay_offline,
-    write_offline_outputs,
-)
+from services.tools.replay.day import ReplayError, Selection, open_day, parse_time
+from services.tools.replay.offline import replay_offline
+from services.tools.replay.outputs import write_offline_outputs
+from services.tools.replay.overrides import load_overrides
 from services.tools.traffic_day import generate_day, write_traffic_day
 from tests.services.zenoh_util import client_config, free_port, listen_settings
 from twin.line_model import LineModel

@@ -1,0 +1,210 @@
+"""Offline replay of a recorded (or generated) day into a fresh twin (SPEC §5 "One handler, three drivers").
+
+``replay_offline``: a ``TwinHandler`` restored from the file's start state (an empty twin if
+it has none), on the file's line config (or one given with the same geometry), is fed every
+selected input with ``handle_raw`` — the handler the daemon runs, the way the daemon runs it
+(an input on an unknown kind is counted as rejected, as the daemon does). Nothing else
+touches the state, so the end state of a day is a function of the file: replaying it twice,
+or through a daemon, gives the same bytes. What each applied passage and accepted dispense
+did is added up in one ``twin.results.RunResults``.
+
+**With overrides** (``services.tools.replay.overrides``): the overridden lubricators'
+recorded dispenses are dropped; before every recorded passage they get the dispenses their
+new settings give it (``twin.controllers.fire_lubricators``: the same generator a traffic
+day uses, on the replaying twin's counters), timed as the train passes them. Commands in the
+file that would change an overridden lubricator are skipped.
+"""
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.events import DispenseEvent, LubricatorCommand, PassageEvent
+from schemas.line import LineConfig
+from schemas.lubricator import Lubricator, PulseController
+from services.bus.codec import dispense_event
+from services.core.handler import HandlerSettings, InputError, TwinHandler, parse_event
+from services.log.day_log import DayLog, InputRecord
+from services.tools.replay.day import NS, Selection, file_line, replay_config, start_handler
+from twin.controllers import fire_lubricators
+from twin.events import Passage
+from twin.geometry import RAILS
+from twin.line_model import LineModel
+from twin.model import PassageResult, TwinError
+from twin.results import CurveAreas, RunResults
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+
+OVERRIDE_TAG = "/override"
+"""Appended to the ids of the dispenses an override generates."""
+
+
+@dataclass
+class DayRun:
+    """A finished offline replay: the twin at the end, what was fed, the day's figures."""
+
+    path: Path
+    line: LineModel
+    handler: TwinHandler
+    start_seq: int | None
+    start_mu: dict[tuple[str, str], FloatArray]
+    results: RunResults
+    """What the twin's accepted inputs did: per track, and grease per lubricator."""
+    inputs: Counter[str] = field(default_factory=Counter)
+    """Inputs fed, by kind."""
+    overrides: dict[str, Lubricator] = field(default_factory=dict)
+    replaced_dispenses: int = 0
+    generated_dispenses: int = 0
+    skipped_commands: int = 0
+    first_event_ns: int | None = None
+    last_event_ns: int | None = None
+    elapsed_s: float = 0.0
+
+    @property
+    def fed(self) -> int:
+        """Inputs fed to the handler."""
+        return sum(self.inputs.values())
+
+    @property
+    def span_s(self) -> float:
+        """Event time from the first to the last input fed (s)."""
+        if self.first_event_ns is None or self.last_event_ns is None:
+            return 0.0
+        return (self.last_event_ns - self.first_event_ns) / NS
+
+
+
+def replay_offline(
+    day: DayLog,
+    *,
+    config: LineConfig | None = None,
+    line_name: str | None = None,
+    overrides: dict[str, Lubricator] | None = None,
+    selection: Selection | None = None,
+    handler_settings: HandlerSettings | None = None,
+    line: LineModel | None = None,
+    progress: Callable[[], None] | None = None,
+) -> DayRun:
+    """Run the file's inputs through a twin started from its start state (module docs).
+
+    ``line`` may be given to reuse a ``LineModel`` (and its contact cache) of the same config.
+    """
+    started = time.perf_counter()
+    if line is None:
+        line = LineModel(replay_config(day, config, line_name))
+    handler = start_handler(day, line, handler_settings)
+    model = handler.model
+    run = DayRun(
+        day.path, line, handler, None if day.snapshot is None else day.snapshot.seq,
+        {key: model.mu_field(*key) for key in line.rails},
+        RunResults.empty(line),
+        overrides=dict(overrides or {}),
+    )
+    for lub_id, settings in run.overrides.items():
+        model.settings[lub_id] = settings
+    overridden = set(run.overrides)
+    areas = CurveAreas(line)
+    source = file_line(day)
+    for record in (selection or Selection()).select(day.inputs(), source):
+        event = _parse(record)
+        if overridden and not _keep(event, overridden, run):
+            continue
+        if overridden and isinstance(event, PassageEvent) and event.event_id not in handler.seen_ids:
+            _override_dispenses(handler, event, overridden, run)
+        run.inputs[record.kind] += 1
+        run.first_event_ns = record.event_time_ns if run.first_event_ns is None else run.first_event_ns
+        run.last_event_ns = record.event_time_ns
+        if record.kind not in ("passage", "dispense", "command"):
+            handler.counters.rejected += 1  # as the daemon: an unknown kind of event
+            continue
+        out = handler.handle_raw(record.kind, record.payload, record.topic)  # type: ignore[arg-type]
+        if out.accepted and isinstance(event, DispenseEvent):
+            _count_grease(run, handler, event)
+        if out.accepted and isinstance(event, PassageEvent):
+            _accumulate(run, handler, event, areas)
+        if progress is not None:
+            progress()
+    run.elapsed_s = time.perf_counter() - started
+    log.info("replayed %d inputs of %s offline in %.2f s", run.fed, day.path, run.elapsed_s)
+    return run
+
+
+
+def _parse(record: InputRecord) -> PassageEvent | DispenseEvent | LubricatorCommand | None:
+    if record.kind not in ("passage", "dispense", "command"):
+        return None
+    try:
+        return parse_event(record.kind, record.payload)  # type: ignore[arg-type]
+    except InputError:
+        return None
+
+
+
+def _keep(
+    event: PassageEvent | DispenseEvent | LubricatorCommand | None, overridden: set[str],
+    run: DayRun,
+) -> bool:
+    """Whether an input goes to the twin under overrides (recorded shots are replaced)."""
+    if isinstance(event, DispenseEvent) and event.lubricator in overridden:
+        run.replaced_dispenses += 1
+        return False
+    if isinstance(event, LubricatorCommand) and event.lubricator in overridden:
+        run.skipped_commands += 1
+        return False
+    return True
+
+
+
+def _override_dispenses(
+    handler: TwinHandler, event: PassageEvent, overridden: set[str], run: DayRun
+) -> None:
+    passage = Passage(
+        event.event_id, event.track, event.consist, event.train_id, event.entry_time_ns,
+        event.exit_time_ns, event.direction or "forward", event.mean_speed_m_s,
+    )
+    try:
+        shots = fire_lubricators(handler.model, passage, overridden, OVERRIDE_TAG)
+    except TwinError:
+        return  # the passage itself is refused: no train, no shots
+    for shot in shots:
+        dispense = dispense_event(shot)
+        if handler.handle(dispense).accepted:
+            run.generated_dispenses += 1
+            _count_grease(run, handler, dispense)
+
+
+
+def _count_grease(run: DayRun, handler: TwinHandler, event: DispenseEvent) -> None:
+    mass_g: float
+    if event.mass_g is not None:
+        mass_g = event.mass_g
+    else:
+        controller = handler.model.settings[event.lubricator].controller
+        assert isinstance(controller, PulseController) and event.pulses is not None
+        mass_g = controller.mass_g(event.pulses)
+    run.results.add_dispense(event.lubricator, mass_g)
+
+
+
+def _accumulate(run: DayRun, handler: TwinHandler, event: PassageEvent, areas: CurveAreas) -> None:
+    """Add an applied passage's figures to its track's sums (its own result only)."""
+    result: PassageResult | None = handler.last_results.get(event.track)
+    if result is None or result.passage.event_id != event.event_id:
+        return  # put in its place among later ones: the re-applied newest is the result
+    model = handler.model
+    track = run.results.tracks[event.track]
+    track.add_passage(result, areas.of(model.passage_contact(result.passage), event.track))
+    track.add_lengths(
+        run.line, event.exit_time_ns, {rail: model.mu_field(event.track, rail) for rail in RAILS}
+    )
+

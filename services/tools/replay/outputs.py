@@ -1,0 +1,247 @@
+"""What an offline replay writes: ``state.npz``, ``snapshot.npz``, ``summary.json``, figures.
+
+The summary document holds per-curve figures (``twin.results.curve_end``/``curve_run``), the
+line totals of the day (``run_totals``), the lubricators and the handler's own summaries.
+"""
+
+import datetime as dt
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.core.summaries import line_summary, track_summary
+from services.tools.replay.day import NS
+from services.tools.replay.offline import DayRun
+from twin.geometry import RAILS
+from twin.results import curve_end, curve_lubricators, curve_run, run_totals
+from twin.summary import lubricated_length_m
+
+
+def curve_figures(run: DayRun) -> list[dict[str, Any]]:
+    """Per curve over its outer rail: the state at the end of the day and the day's totals.
+
+    End: min/mean/max published mu (-), lubricated length (m), lubricant on the rail (g).
+    Day: grease of the lubricators standing in the curve (g), consumed (g), friction energy
+    and the saving against dry (J), wear (µg), the mean T-gamma/A wear index (N/mm²) and
+    its regime, and the lubricated length averaged over the track's passages (m).
+    """
+    line, model = run.line, run.handler.model
+    params, dx = line.params.transport, line.dx_m
+    standing = curve_lubricators(line)
+    rows = []
+    for track in line.geometry:
+        for curve in line.curves(track):
+            rail = curve.outer_rail
+            lubs = standing[(track, curve.id)]
+            end = curve_end(curve, model.mu_field(track, rail), model.rail_mg(track, rail), params, dx)
+            day = curve_run(run.results, track, curve, lubs)
+            rows.append({
+                "curve": curve.id, "track": track, "outer_rail": rail,
+                "radius_m": float(curve.radius_m), "start_m": float(curve.start_m),
+                "end_m": float(curve.end_m), "lubricators": lubs,
+                "end": {
+                    "mu_min": end.mu_min, "mu_mean": end.mu_mean, "mu_max": end.mu_max,
+                    "lubricated_length_m": end.lubricated_length_m, "on_rail_g": end.on_rail_g,
+                },
+                "day": {
+                    "passages": day.passages, "grease_g": day.grease_g,
+                    "consumed_g": day.consumed_g, "energy_j": day.energy_j,
+                    "dry_energy_j": day.dry_energy_j, "energy_saving_j": day.energy_saving_j,
+                    "wear_ug": day.wear_ug, "wear_index_n_mm2": day.wear_index_n_mm2,
+                    "wear_regime": day.wear_regime,
+                    "lubricated_length_mean_m": run.results.tracks[track].mean_length_m(curve.id),
+                },
+            })
+    return rows
+
+
+
+def day_totals(run: DayRun) -> dict[str, Any]:
+    """Line totals of the day: grease (g), consumed (g), energy and saving (J), lubricated m."""
+    line, model = run.line, run.handler.model
+    totals = run_totals([run.results])
+    return {
+        "grease_g": totals.grease_g,
+        "shots": totals.shots,
+        "consumed_g": totals.consumed_g,
+        "on_rail_g": model.total_on_rails_mg() / 1000.0,
+        "energy_j": totals.energy_j, "dry_energy_j": totals.dry_energy_j,
+        "energy_saving_j": totals.energy_saving_j,
+        "lubricated_length_m": float(sum(
+            lubricated_length_m(model.mu_field(*key), line.params.transport, line.dx_m)
+            for key in line.rails
+        )),
+    }
+
+
+
+def summary_document(run: DayRun, baseline: DayRun | None = None) -> dict[str, Any]:
+    """``summary.json``: what was replayed, per-curve figures, lubricators, totals, counters.
+
+    With ``baseline`` (the same day without the overrides) its curve figures and totals are
+    given beside (``recorded``).
+    """
+    handler, line = run.handler, run.line
+    zone = line.config.traffic.zone
+    document: dict[str, Any] = {
+        "file": str(run.path),
+        "line": {"id": line.id, "name": line.config.name},
+        "start_state": None if run.start_seq is None else {"seq": run.start_seq},
+        "end_state": {"seq": handler.seq, "watermark_ns": handler.watermark_ns,
+                      "watermark": _iso(handler.watermark_ns, zone)},
+        "inputs": {"fed": run.fed, "by_kind": dict(run.inputs)},
+        "event_time": {
+            "first": None if run.first_event_ns is None else _iso(run.first_event_ns, zone),
+            "last": None if run.last_event_ns is None else _iso(run.last_event_ns, zone),
+            "span_s": run.span_s,
+        },
+        "elapsed_s": run.elapsed_s,
+        "counters": dict(line_summary(handler, {})["counters"]),
+        "override": None if not run.overrides else {
+            "lubricators": {
+                k: v.model_dump(mode="json", include={"controller", "enabled"})
+                for k, v in sorted(run.overrides.items())
+            },
+            "recorded_dispenses_replaced": run.replaced_dispenses,
+            "dispenses_generated": run.generated_dispenses,
+            "commands_skipped": run.skipped_commands,
+        },
+        "totals": day_totals(run),
+        "curves": curve_figures(run),
+        "lubricators": {
+            lub_id: {**health, "grease_g": float(run.results.grease_g.get(lub_id, 0.0)),
+                     "shots": int(run.results.shots.get(lub_id, 0))}
+            for lub_id, health in handler.lubricator_health().items()
+        },
+        "tracks": {track: track_summary(handler, track) for track in line.geometry},
+    }
+    if baseline is not None:
+        document["recorded"] = {"totals": day_totals(baseline), "curves": curve_figures(baseline)}
+    return document
+
+
+
+def write_state_npz(run: DayRun, path: Path) -> Path:
+    """Write ``state.npz``: the end state's fields, and ``meta`` (JSON).
+
+    ``<track>.<rail>.rail_mg`` (mg per segment) and ``<track>.<rail>.mu`` (-), float64 in
+    track chainage order, and ``<track>.chainage_m`` (segment centres, m).
+    """
+    model, line = run.handler.model, run.line
+    arrays: dict[str, npt.NDArray[Any]] = {}
+    for track, geometry in line.geometry.items():
+        arrays[f"{track}.chainage_m"] = geometry.centres_m
+        for rail in RAILS:
+            arrays[f"{track}.{rail}.rail_mg"] = np.array(model.rail_mg(track, rail))
+            arrays[f"{track}.{rail}.mu"] = model.mu_field(track, rail)
+    meta = {"line": line.id, "file": str(run.path), "seq": run.handler.seq,
+            "watermark_ns": run.handler.watermark_ns, "segment_length_m": line.dx_m,
+            "units": {"rail_mg": "mg per segment", "mu": "-", "chainage_m": "m"}}
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(path, allow_pickle=False, **arrays)
+    return path
+
+
+
+def write_offline_outputs(
+    run: DayRun, out_dir: Path, *, baseline: DayRun | None = None, figures: bool = True
+) -> list[Path]:
+    """Write the outputs of an offline replay to ``out_dir``; the files written.
+
+    ``state.npz`` (``write_state_npz``), ``snapshot.npz`` (the exact end state, for
+    ``TwinHandler.restore`` or ``lubtwin traffic --state``), ``summary.json``
+    (``summary_document``) and the figures (``write_day_figures``).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = [write_state_npz(run, out_dir / "state.npz")]
+    snapshot = out_dir / "snapshot.npz"
+    snapshot.write_bytes(run.handler.snapshot())
+    files.append(snapshot)
+    summary = out_dir / "summary.json"
+    summary.write_text(
+        json.dumps(summary_document(run, baseline), indent=1, allow_nan=False), encoding="utf-8"
+    )
+    files.append(summary)
+    if figures:
+        files.extend(write_day_figures(run, out_dir, baseline))
+    return files
+
+
+
+def write_day_figures(run: DayRun, out_dir: Path, baseline: DayRun | None = None) -> list[Path]:
+    """Write the figures of a replayed day (PNG), per track; the files.
+
+    The published mu at the start and end of the day (``mu_<track>.png``), the rail
+    lubricant at the end (``lubricant_<track>.png``) and each curve's lubricated length over
+    the day (``day_<track>.png``; beside an override, the recorded dosing dashed).
+    """
+    from services.tools import figures  # matplotlib only when figures are asked for
+
+    line, model = run.line, run.handler.model
+    params = line.params.transport
+    margin = 0.05 * (params.mu_dry - params.mu_lub)
+    written = []
+    for track, geometry in line.geometry.items():
+        x = geometry.centres_m
+        window = (0.0, geometry.length_m)
+        rows = [run.start_mu[(track, r)] for r in RAILS] + [model.mu_field(track, r) for r in RAILS]
+        labels = [f"{r} rail, start" for r in RAILS] + [f"{r} rail, end" for r in RAILS]
+        written.append(figures.detail(
+            out_dir / f"mu_{track}.png", x, np.stack(rows), labels, window,
+            "published friction mu (-)", f"{line.id} {track}: friction at the start and end of the day",
+            ylim=(params.mu_lub - margin, params.mu_dry + margin),
+        ))
+        written.append(figures.detail(
+            out_dir / f"lubricant_{track}.png", x,
+            np.stack([np.array(model.rail_mg(track, r)) for r in RAILS]),
+            [f"{r} rail" for r in RAILS], window, "lubricant on rail (mg per segment)",
+            f"{line.id} {track}: lubricant on the rails at the end of the day",
+        ))
+        written.append(_timeline_figure(run, track, out_dir / f"day_{track}.png", baseline))
+    return written
+
+
+
+def _timeline_figure(run: DayRun, track: str, path: Path, baseline: DayRun | None) -> Path:
+    import matplotlib.pyplot as plt
+
+    from services.tools import figures
+
+    zone = run.line.config.traffic.zone
+    fig, ax = plt.subplots(figsize=figures.FIGSIZE_IN)
+    curves = [c for c in run.line.curves(track)
+              if any(lengths[c.id] > 0 for _, lengths in run.results.tracks[track].timeline)
+              or (baseline is not None
+                  and any(lengths[c.id] > 0 for _, lengths in baseline.results.tracks[track].timeline))]
+    colours = figures._colours(len(curves))  # noqa: SLF001 - the same palette as the others
+    for curve, colour in zip(curves, colours, strict=True):
+        for source, style, suffix in ((run, "-", ""), (baseline, "--", " (recorded)")):
+            if source is None:
+                continue
+            timeline = source.results.tracks[track].timeline
+            hours = [_local_hours(t, zone) for t, _ in timeline]
+            ax.plot(hours, [lengths[curve.id] for _, lengths in timeline], style, color=colour,
+                    lw=1.0, label=f"{curve.id}{suffix}" if len(curves) <= 12 else None)
+    ax.set_xlabel("local time (h)")
+    ax.set_ylabel("lubricated length of the curve (m)")
+    ax.set_title(f"{run.line.id} {track}: lubricated length of each curve over the day")
+    if curves and len(curves) <= 12:
+        ax.legend(loc="upper left", fontsize="small", ncols=3)
+    ax.grid(True, alpha=0.3)
+    return figures._save(fig, path)  # noqa: SLF001
+
+
+
+def _iso(time_ns: int, zone: dt.tzinfo) -> str:
+    return dt.datetime.fromtimestamp(time_ns / NS, tz=zone).isoformat(timespec="milliseconds")
+
+
+
+def _local_hours(time_ns: int, zone: dt.tzinfo) -> float:
+    local = dt.datetime.fromtimestamp(time_ns / NS, tz=zone)
+    return local.hour + local.minute / 60.0 + local.second / 3600.0
+
