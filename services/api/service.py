@@ -77,14 +77,9 @@ from services.core.handler import HandlerSettings, TwinHandler
 from services.core.summaries import line_summary, track_summary
 from services.daemon.daemon import Daemon, warm_up
 from services.daemon.settings import DaemonSettings
-from services.tools.whatif import (
-    StateCopy,
-    WhatIfEngine,
-    WhatIfError,
-    WhatIfLimits,
-    WhatIfTimeout,
-    WhatIfTooLarge,
-)
+from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
+from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 from twin.model import TwinError

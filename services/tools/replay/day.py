@@ -38,7 +38,6 @@ class ReplayError(ValueError):
     """A replay that cannot run as asked; the message says what was wrong and what to do."""
 
 
-
 def open_day(path: Path) -> DayLog:
     """``read_day`` with errors a user can act on."""
     path = Path(path)
@@ -50,7 +49,6 @@ def open_day(path: Path) -> DayLog:
         raise ReplayError(f"cannot read {path}: {exc}") from None
 
 
-
 def service_day_of(day: DayLog, config: LineConfig) -> dt.date:
     """The file's service day: from its metadata, else from its first input."""
     if "service_day" in day.metadata:
@@ -58,7 +56,6 @@ def service_day_of(day: DayLog, config: LineConfig) -> dt.date:
     first = next(iter(day.inputs()), None)
     time_ns = first.event_time_ns if first is not None else 0
     return dt.datetime.fromtimestamp(time_ns // NS, tz=config.traffic.zone).date()
-
 
 
 def parse_time(text: str, day: dt.date, zone: dt.tzinfo) -> int:
@@ -85,7 +82,6 @@ def parse_time(text: str, day: dt.date, zone: dt.tzinfo) -> int:
     return (moment - dt.datetime(1970, 1, 1, tzinfo=dt.UTC)) // dt.timedelta(microseconds=1) * 1000
 
 
-
 @dataclass(frozen=True)
 class Selection:
     """Which inputs of a file a replay takes: topics and an event-time window [start, end)."""
@@ -110,11 +106,9 @@ class Selection:
             yield record
 
 
-
 def file_line(day: DayLog) -> str:
     """The namespace the file's inputs were logged under (``lubtwin/<line>/...``)."""
     return day.metadata.get("line") or day.config().id
-
 
 
 def replay_config(day: DayLog, config: LineConfig | None, line_name: str | None) -> LineConfig:
@@ -127,7 +121,6 @@ def replay_config(day: DayLog, config: LineConfig | None, line_name: str | None)
         except ValidationError as exc:
             raise ReplayError(f"line name {line_name!r} is not valid: {exc.errors()[0]['msg']}") from None
     return chosen
-
 
 
 def start_handler(

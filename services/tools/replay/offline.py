@@ -44,7 +44,6 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 
-
 OVERRIDE_TAG = "/override"
 """Appended to the ids of the dispenses an override generates."""
 
@@ -81,7 +80,6 @@ class DayRun:
         if self.first_event_ns is None or self.last_event_ns is None:
             return 0.0
         return (self.last_event_ns - self.first_event_ns) / NS
-
 
 
 def replay_offline(
@@ -139,7 +137,6 @@ def replay_offline(
     return run
 
 
-
 def _parse(record: InputRecord) -> PassageEvent | DispenseEvent | LubricatorCommand | None:
     if record.kind not in ("passage", "dispense", "command"):
         return None
@@ -147,7 +144,6 @@ def _parse(record: InputRecord) -> PassageEvent | DispenseEvent | LubricatorComm
         return parse_event(record.kind, record.payload)  # type: ignore[arg-type]
     except InputError:
         return None
-
 
 
 def _keep(
@@ -162,7 +158,6 @@ def _keep(
         run.skipped_commands += 1
         return False
     return True
-
 
 
 def _override_dispenses(
@@ -183,7 +178,6 @@ def _override_dispenses(
             _count_grease(run, handler, dispense)
 
 
-
 def _count_grease(run: DayRun, handler: TwinHandler, event: DispenseEvent) -> None:
     mass_g: float
     if event.mass_g is not None:
@@ -193,7 +187,6 @@ def _count_grease(run: DayRun, handler: TwinHandler, event: DispenseEvent) -> No
         assert isinstance(controller, PulseController) and event.pulses is not None
         mass_g = controller.mass_g(event.pulses)
     run.results.add_dispense(event.lubricator, mass_g)
-
 
 
 def _accumulate(run: DayRun, handler: TwinHandler, event: PassageEvent, areas: CurveAreas) -> None:

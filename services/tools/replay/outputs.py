@@ -58,7 +58,6 @@ def curve_figures(run: DayRun) -> list[dict[str, Any]]:
     return rows
 
 
-
 def day_totals(run: DayRun) -> dict[str, Any]:
     """Line totals of the day: grease (g), consumed (g), energy and saving (J), lubricated m."""
     line, model = run.line, run.handler.model
@@ -75,7 +74,6 @@ def day_totals(run: DayRun) -> dict[str, Any]:
             for key in line.rails
         )),
     }
-
 
 
 def summary_document(run: DayRun, baseline: DayRun | None = None) -> dict[str, Any]:
@@ -123,7 +121,6 @@ def summary_document(run: DayRun, baseline: DayRun | None = None) -> dict[str, A
     return document
 
 
-
 def write_state_npz(run: DayRun, path: Path) -> Path:
     """Write ``state.npz``: the end state's fields, and ``meta`` (JSON).
 
@@ -143,7 +140,6 @@ def write_state_npz(run: DayRun, path: Path) -> Path:
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez_compressed(path, allow_pickle=False, **arrays)
     return path
-
 
 
 def write_offline_outputs(
@@ -169,7 +165,6 @@ def write_offline_outputs(
     if figures:
         files.extend(write_day_figures(run, out_dir, baseline))
     return files
-
 
 
 def write_day_figures(run: DayRun, out_dir: Path, baseline: DayRun | None = None) -> list[Path]:
@@ -205,7 +200,6 @@ def write_day_figures(run: DayRun, out_dir: Path, baseline: DayRun | None = None
     return written
 
 
-
 def _timeline_figure(run: DayRun, track: str, path: Path, baseline: DayRun | None) -> Path:
     import matplotlib.pyplot as plt
 
@@ -235,10 +229,8 @@ def _timeline_figure(run: DayRun, track: str, path: Path, baseline: DayRun | Non
     return figures._save(fig, path)  # noqa: SLF001
 
 
-
 def _iso(time_ns: int, zone: dt.tzinfo) -> str:
     return dt.datetime.fromtimestamp(time_ns / NS, tz=zone).isoformat(timespec="milliseconds")
-
 
 
 def _local_hours(time_ns: int, zone: dt.tzinfo) -> float:

@@ -30,7 +30,6 @@ class OverrideFile(BaseModel):
     )
 
 
-
 def load_overrides(path: Path, line: LineModel) -> dict[str, Lubricator]:
     """The overridden lubricators' new settings; ``ConfigError`` names what is wrong."""
     path = Path(path)

@@ -27,7 +27,7 @@ from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from services.tools.whatif import WhatIfEngine
+from services.tools.whatif.engine import WhatIfEngine
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage

@@ -17,16 +17,10 @@ from schemas.events import MAX_TIME_NS, LubricatorCommand
 from schemas.loading import load_line
 from services.bus.codec import dispense_event, passage_event
 from services.core.handler import TwinHandler
-from services.tools.whatif import (
-    StateCopy,
-    WhatIfEngine,
-    WhatIfError,
-    WhatIfLimits,
-    WhatIfTimeout,
-    WhatIfTooLarge,
-    horizon_start,
-    plan_horizon,
-)
+from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
+from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
+from services.tools.whatif.plan import horizon_start, plan_horizon
+from services.tools.whatif.runs import StateCopy
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel

@@ -1,0 +1,252 @@
+"""The what-if engine: baseline and scenario runs of a horizon on copies of the live state.
+
+Each track runs on its own restored copy (``TwinHandler.restore``), fed the horizon's
+passages each preceded by the dispenses the lubricators' settings give it; the baseline of a
+track is cached per (state, horizon), the scenario re-runs only the tracks an override
+changes. Bounds: ``WhatIfLimits``. The answer: ``services.tools.whatif.answer``.
+"""
+
+import datetime as dt
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from schemas.api import Horizon, WhatIfRequest, WhatIfResponse
+from schemas.lubricator import Lubricator
+from services.bus.codec import dispense_event, passage_event
+from services.core.handler import HandlerSettings, TwinHandler
+from services.tools.whatif.answer import whatif_response
+from services.tools.whatif.errors import WhatIfError, WhatIfTimeout
+from services.tools.whatif.plan import Plan, horizon_start, plan_horizon
+from services.tools.whatif.runs import HorizonRun, StateCopy
+from twin.controllers import controller_dispenses
+from twin.events import Passage
+from twin.geometry import RAILS
+from twin.line_model import LineModel
+from twin.lubricator_change import SettingsChangeError, apply_change
+from twin.model import TwinError
+from twin.results import CurveAreas, RunResults, curve_lubricators
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WhatIfLimits:
+    """How much work one what-if may do."""
+
+    max_passages: int = 5000
+    time_budget_s: float = 20.0
+    cache_entries: int = 32
+
+
+@dataclass
+class _Lru:
+    """A small thread-safe LRU cache."""
+
+    size: int
+    items: OrderedDict[Any, Any] = field(default_factory=OrderedDict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def get(self, key: Any) -> Any:
+        with self.lock:
+            if key not in self.items:
+                return None
+            self.items.move_to_end(key)
+            return self.items[key]
+
+    def put(self, key: Any, value: Any) -> None:
+        with self.lock:
+            self.items[key] = value
+            self.items.move_to_end(key)
+            while len(self.items) > self.size:
+                self.items.popitem(last=False)
+
+
+def _wall_clock() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+class WhatIfEngine:
+    """What-if queries on one line; thread-safe (each run works on its own copies)."""
+
+    def __init__(
+        self,
+        line: LineModel,
+        handler_settings: HandlerSettings | None = None,
+        limits: WhatIfLimits | None = None,
+        *,
+        now: Callable[[], dt.datetime] = _wall_clock,
+    ) -> None:
+        self.line = line
+        self.handler_settings = handler_settings or HandlerSettings()
+        self.limits = limits or WhatIfLimits()
+        self.now = now
+        self._baselines = _Lru(self.limits.cache_entries)
+        self._plans = _Lru(self.limits.cache_entries)
+        self._settings = _Lru(4)
+        self._areas = CurveAreas(line)
+        self._curve_lubricators = curve_lubricators(line)
+
+    # ----- entry point -----------------------------------------------------------------
+    def run(
+        self, state: StateCopy, request: WhatIfRequest, *, deadline: float | None = None
+    ) -> WhatIfResponse:
+        """Baseline and scenario of ``request`` on ``state``; the live twin is not touched.
+
+        ``deadline`` (``time.monotonic()``) defaults to now plus the time budget.
+        """
+        started = time.perf_counter()
+        if deadline is None:
+            deadline = time.monotonic() + self.limits.time_budget_s
+        tracks = self._tracks(request.tracks)
+        plan = self.plan(request.horizon, state.watermark_ns, tracks)
+        current = self.current_settings(state)
+        scenario_settings = self._overridden(current, request)
+        rerun = [
+            t for t in tracks
+            if any(s.track == t and s != current[k] for k, s in scenario_settings.items())
+        ]
+        baseline: dict[str, HorizonRun] = {}
+        cached = True
+        for track in tracks:
+            key = (state.seq, state.watermark_ns, plan.passages, track)
+            run = self._baselines.get(key)
+            if run is None:
+                cached = False
+                run = self.run_track(state, track, plan.on_track(track), {}, deadline)
+                self._baselines.put(key, run)
+            baseline[track] = run
+        scenario = dict(baseline)
+        for track in rerun:
+            changed = {
+                k: s for k, s in scenario_settings.items() if s.track == track and s != current[k]
+            }
+            scenario[track] = self.run_track(state, track, plan.on_track(track), changed, deadline)
+        response = whatif_response(
+            self.line, self._curve_lubricators, state, request, plan, tracks, rerun,
+            baseline, scenario, cached,
+        )
+        response.elapsed_ms = (time.perf_counter() - started) * 1000.0
+        return response
+
+    def plan(self, horizon: Horizon, watermark_ns: int, tracks: Sequence[str]) -> Plan:
+        """The horizon's passages on ``tracks`` from the twin's watermark (cached)."""
+        start_ns, source = horizon_start(self.line, watermark_ns, self.now)
+        key = (horizon.model_dump_json(), start_ns, tuple(tracks))
+        plan: Plan | None = self._plans.get(key)
+        if plan is None:
+            plan = plan_horizon(
+                self.line, horizon, start_ns, source, tracks,
+                max_passages=self.limits.max_passages,
+            )
+            self._plans.put(key, plan)
+        return plan
+
+    def current_settings(self, state: StateCopy) -> dict[str, Lubricator]:
+        """The lubricators' settings in ``state`` (cached per state)."""
+        key = (state.seq, state.watermark_ns)
+        settings: dict[str, Lubricator] | None = self._settings.get(key)
+        if settings is None:
+            settings = dict(self._restore(state).model.settings)
+            self._settings.put(key, settings)
+        return settings
+
+    # ----- the run ---------------------------------------------------------------------
+    def run_track(
+        self,
+        state: StateCopy,
+        track: str,
+        passages: Sequence[Passage],
+        overrides: Mapping[str, Lubricator],
+        deadline: float | None = None,
+    ) -> HorizonRun:
+        """Drive a fresh copy of ``state`` through one track's passages; the figures.
+
+        Each passage is preceded by the dispenses its lubricators' settings (with
+        ``overrides``) give it, as a live twin would receive them.
+        """
+        handler = self._restore(state)
+        model = handler.model
+        model.settings.update(overrides)
+        mu_mid = self.line.params.transport.mu_mid
+        on_track = [lub_id for lub_id, lub in model.settings.items() if lub.track == track]
+        results = RunResults.empty(self.line, [track], on_track)
+        sums = results.tracks[track]
+        for k, passage in enumerate(passages):
+            if deadline is not None and k % 8 == 0 and time.monotonic() > deadline:
+                raise WhatIfTimeout(
+                    f"the what-if ran out of its time budget of {self.limits.time_budget_s:g} s "
+                    f"after {k} of {len(passages)} passages on track {track}; ask for a shorter "
+                    "horizon or retry when the server is less busy",
+                    ("horizon",),
+                )
+            try:
+                dispenses = [(d, dispense_event(d)) for d in controller_dispenses(model, passage)]
+                arrival = passage_event(passage)
+            except ValidationError as exc:  # the planner checks; never trust it blindly
+                raise WhatIfError(f"passage {passage.event_id}: {exc}", ("horizon",)) from None
+            for dispense, event in dispenses:
+                if not handler.handle(event).accepted:
+                    raise WhatIfError(
+                        f"dispense {dispense.event_id} was refused by the twin", ("horizon",)
+                    )
+                results.add_dispense(dispense.lubricator, dispense.mass_g)
+            out = handler.handle(arrival)
+            if not out.accepted:
+                reason = out.errors[0].reason if out.errors else "a duplicate event id"
+                raise WhatIfError(f"passage {passage.event_id} was refused: {reason}", ("horizon",))
+            sums.add_passage(
+                handler.last_results[track], self._areas.of(model.passage_contact(passage), track)
+            )
+            for update in out.fields:  # the published fields after the passage (float32)
+                if update.track == track:
+                    sums.add_published_field(update.rail, update.mu, mu_mid)
+        return HorizonRun(
+            results,
+            end_mu={rail: model.mu_field(track, rail) for rail in RAILS},
+            end_rail_mg={rail: np.array(model.rail_mg(track, rail)) for rail in RAILS},
+            reservoir_kg={lub_id: model.reservoir_g[lub_id] / 1000.0 for lub_id in on_track},
+            settings={lub_id: model.settings[lub_id] for lub_id in on_track},
+        )
+
+    def _restore(self, state: StateCopy) -> TwinHandler:
+        try:
+            return TwinHandler.restore(self.line, state.snapshot, self.handler_settings)
+        except TwinError as exc:
+            raise WhatIfError(f"the twin state does not fit line {self.line.id}: {exc}") from None
+
+    # ----- request checks --------------------------------------------------------------
+    def _tracks(self, tracks: list[str] | None) -> list[str]:
+        if tracks is None:
+            return list(self.line.geometry)
+        for k, track in enumerate(tracks):
+            if track not in self.line.geometry:
+                raise WhatIfError(
+                    f"unknown track {track!r}, expected one of {sorted(self.line.geometry)}",
+                    ("tracks", k),
+                )
+        return list(dict.fromkeys(tracks))
+
+    def _overridden(
+        self, current: dict[str, Lubricator], request: WhatIfRequest
+    ) -> dict[str, Lubricator]:
+        settings = {}
+        for lub_id, change in request.overrides.items():
+            if lub_id not in current:
+                known = sorted(current)
+                raise WhatIfError(
+                    f"unknown lubricator {lub_id!r}, expected one of {known[:30]}"
+                    + (f" ({len(known)} in all)" if len(known) > 30 else ""),
+                    ("overrides", lub_id),
+                )
+            try:
+                settings[lub_id] = apply_change(current[lub_id], change, ("overrides", lub_id))
+            except SettingsChangeError as exc:
+                raise WhatIfError(exc.message, exc.loc) from None
+        return settings

@@ -1,0 +1,41 @@
+"""What a what-if starts from (``StateCopy``) and what one track did over it (``HorizonRun``)."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.lubricator import Lubricator
+from twin.results import RunResults
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StateCopy:
+    """The live state a what-if starts from: its exact snapshot and where it stands."""
+
+    seq: int
+    watermark_ns: int
+    snapshot: bytes
+
+
+@dataclass
+class HorizonRun:
+    """What one track did over a horizon: the run's sums and the state at its end.
+
+    End fields per rail in track chainage order: published mu (-), lubricant (mg);
+    reservoir levels in kg; the lubricators' settings the run used.
+    """
+
+    results: RunResults
+    end_mu: dict[str, FloatArray]
+    end_rail_mg: dict[str, FloatArray]
+    reservoir_kg: dict[str, float]
+    settings: dict[str, Lubricator]
+
+    @property
+    def passages(self) -> int:
+        """Passages run."""
+        return sum(t.passages for t in self.results.tracks.values())
+
