@@ -15,6 +15,7 @@ from typing import Any
 from schemas.loading import ConfigError
 from services.cli import api, daemon, demo, traffic
 from services.tools import simulate
+from services.tools.simulate.plan import SimulationError
 from twin.model import TwinError
 
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
@@ -23,7 +24,7 @@ SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 
-DOMAIN_ERRORS = (ConfigError, TwinError, simulate.SimulationError)
+DOMAIN_ERRORS = (ConfigError, TwinError, SimulationError)
 """Errors that say what was wrong with the input: reported without a traceback."""
 
 EXIT_USAGE = 2

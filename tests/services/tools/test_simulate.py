@@ -203,7 +203,7 @@ def test_bad_subprocess_config_exits_non_zero_without_traceback(tmp_path: Path) 
 
 
 def test_record_rows_handle_a_single_flange_wheel() -> None:
-    from services.tools.simulate import _record_rows
+    from services.tools.simulate.run import _record_rows
 
     assert _record_rows((0, 7)) == (0, 1)
     # one flange-contact wheel: recorded (w, w), and the kernel fills only the last row
