@@ -1,9 +1,9 @@
 """The summary message a daemon publishes on ``lubtwin/<line>/summary`` (SPEC §3, §5).
 
-Curves and zones carry the fields of the ``twin.summary`` figures (``CurveSummary.to_dict``,
-``ZoneSummary.to_dict``; definitions and units there and in the docstrings here). The models
-are the shape of the message, so that its JSON Schema is generated; they do not depend on the
-model. (Field descriptions would change the published schema: the units live in the names.)
+Curves and zones are the figures ``twin.summary`` computes into these models (definitions
+there; units in the docstrings and names here: field descriptions would change the published
+schema). The models are the shape of the message, its JSON Schema generated from them; they
+do not depend on the model.
 """
 
 from typing import Literal

@@ -1,8 +1,9 @@
 """Summaries of the twin state and of a passage: per lubricator zone, per curve, per rail.
 
-Pure functions (no IO) over a ``TwinModel`` and the ``PassageResult`` it returned; every
-result is a frozen dataclass of plain floats, ints, strings and bools, so
-``dataclasses.asdict`` gives JSON-serialisable dicts (``to_dict``).
+Pure functions (no IO) over a ``TwinModel`` and the ``PassageResult`` it returned. Curves
+and zones are the summary message's models (``schemas.summary.CurveSummary``,
+``ZoneSummary``: plain floats, strings and bools, ``model_dump`` gives JSON-serialisable
+dicts); the mass balance is a frozen dataclass (``RailBalance.to_dict``).
 
 Definitions (SPEC §1, §3, §4):
 
@@ -28,13 +29,14 @@ Definitions (SPEC §1, §3, §4):
   leaving the track + consumed``, to floating-point rounding (SPEC §1).
 """
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from schemas.parameters import TransportParameters
+from schemas.summary import CurveSummary, ZoneSummary
 from twin.contact import PassageContact
 from twin.geometry import CurveSpan
 from twin.line_model import Zone
@@ -82,44 +84,12 @@ def _track_order(values: npt.NDArray[Any], reverse: bool) -> npt.NDArray[Any]:
     return values[..., ::-1] if reverse else values
 
 
-def _flat_dict(instance: Any) -> dict[str, Any]:
-    """Fields of a flat dataclass as a dict (``asdict`` deep-copies: slow on a hot path)."""
-    return {f.name: getattr(instance, f.name) for f in fields(instance)}
-
-
 def regime_name(wear_index_n_mm2: float) -> str:
     """Name of the wear regime of thesis eq. 22 (``none``/``mild``/``severe``/``catastrophic``)."""
     return WearRegime(int(wear_regime(wear_index_n_mm2))).name.lower()
 
 
 # ----- zones ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ZoneSummary:
-    """A lubricator's zone on one rail after a passage (SPEC §1, §3, §4).
-
-    Chainages in m; masses in mg, except the reservoir level in kg; energies in J.
-    """
-
-    lubricator: str
-    track: str
-    rail: str
-    start_m: float  # chainage of the zone's first segment's start (m)
-    end_m: float  # chainage of the zone's end (m), exclusive
-    applied_mg: float  # entered this rail from this lubricator in the passage (mg)
-    consumed_mg: float  # consumed by friction in the zone in the passage (mg)
-    on_rail_mg: float  # left on the rail in the zone after the passage (mg)
-    lubricated_length_m: float  # published mu < mu_mid in the zone (m)
-    energy_j: float  # frictional energy of the passage in the zone, all wheels (J)
-    dry_energy_j: float  # the same for a dry passage (J)
-    energy_saving_j: float  # dry_energy_j - energy_j (J)
-    reservoir_kg: float  # the lubricator's reservoir level (kg)
-    low_level: bool  # reservoir below its low-level alert threshold
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
-        return _flat_dict(self)
 
 
 def zone_summary(
@@ -171,42 +141,6 @@ def zone_summaries(
 
 
 # ----- curves --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CurveSummary:
-    """A curve's outer rail after a passage (SPEC §3 "Curves", §4).
-
-    Friction coefficients (-), lengths (m), lubricant (mg), energies (J), wear (µg), wear
-    index (N/mm², the area-weighted mean over the passage's flange contacts, module docs).
-    """
-
-    curve: str
-    track: str
-    outer_rail: str
-    radius_m: float
-    start_m: float
-    end_m: float
-    mu_min: float  # published field over the outer rail (-)
-    mu_mean: float
-    mu_max: float
-    lubricated_length_m: float
-    on_rail_mg: float
-    energy_j: float
-    dry_energy_j: float
-    energy_saving_j: float
-    wear_ug: float
-    dry_wear_ug: float
-    wear_saving_ug: float
-    flange_contact_length_m: float  # metres where at least one wheel is in flange contact
-    wear_index_n_mm2: float
-    wear_regime: str
-    dry_wear_index_n_mm2: float
-    dry_wear_regime: str
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
-        return _flat_dict(self)
 
 
 def contact_area_length_mm2_m(

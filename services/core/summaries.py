@@ -15,8 +15,8 @@ def track_summary(handler: TwinHandler, track: str) -> dict[str, Any]:
     """
     result = handler.last_results.get(track)
     return {
-        "curves": [c.to_dict() for c in curve_summaries(handler.model, track, result)],
-        "zones": [z.to_dict() for z in zone_summaries(handler.model, track, result)],
+        "curves": [c.model_dump() for c in curve_summaries(handler.model, track, result)],
+        "zones": [z.model_dump() for z in zone_summaries(handler.model, track, result)],
         "last_passage": None if result is None else result.passage.event_id,
     }
 

@@ -135,7 +135,7 @@ def test_zone_figures_of_a_passage(line: LineModel) -> None:
     )
     assert zones["L2"].energy_saving_j >= 0.0
     assert zones["L1"].reservoir_kg == pytest.approx(25.0 - 0.00252)
-    json.dumps([z.to_dict() for z in zones.values()], allow_nan=False)
+    json.dumps([z.model_dump() for z in zones.values()], allow_nan=False)
     other = Passage("x", "T2", "emu_4car", "t", 0, 1)
     with pytest.raises(ValueError, match="not on the track T1"):
         zone_summaries(model, "T1", result.__class__(other, result.rails))
@@ -175,7 +175,7 @@ def test_curve_wear_index_of_a_dry_passage(line: LineModel) -> None:
     assert curve.wear_regime == regime_name(expected_iw) != "none"
     assert curve.flange_contact_length_m == float(np.count_nonzero(in_contact.any(axis=0)))
     assert curve.lubricated_length_m == 0.0
-    json.dumps(curve.to_dict(), allow_nan=False)
+    json.dumps(curve.model_dump(), allow_nan=False)
 
 
 def test_lubrication_lowers_curve_energy_and_wear(line: LineModel) -> None:
@@ -224,21 +224,3 @@ def test_rail_balance_closes_and_chains(line: LineModel) -> None:
     with pytest.raises(ValueError, match="same rail"):
         right.then(cumulative["left"])
 
-
-def test_the_summary_message_models_carry_the_figures_field_for_field(line: LineModel) -> None:
-    # schemas.summary mirrors these dataclasses without importing them: the same fields, in
-    # the same order (the message's JSON), and a real summary validates
-    from dataclasses import fields
-
-    from schemas import summary as message
-    from twin import summary as figures
-
-    for model, dataclass_type in ((message.CurveSummary, figures.CurveSummary),
-                                  (message.ZoneSummary, figures.ZoneSummary)):
-        assert list(model.model_fields) == [f.name for f in fields(dataclass_type)]
-    twin = TwinModel(line)
-    result = twin.apply_passage(passage(), [])
-    for curve in curve_summaries(twin, "T1", result):
-        assert message.CurveSummary.model_validate(curve.to_dict()).model_dump() == curve.to_dict()
-    for zone in zone_summaries(twin, "T1", result):
-        assert message.ZoneSummary.model_validate(zone.to_dict()).model_dump() == zone.to_dict()

@@ -260,8 +260,8 @@ def _passage_summary(
         "exit_time": _iso(passage.exit_time_ns, zone),
         "lubricated": bool(dispenses),
         "dispensed_g": float(sum(d.mass_g for d in dispenses)),
-        "zones": [z.to_dict() for z in zone_summaries(model, track, result)],
-        "curves": [c.to_dict() for c in curve_summaries(model, track, result)],
+        "zones": [z.model_dump() for z in zone_summaries(model, track, result)],
+        "curves": [c.model_dump() for c in curve_summaries(model, track, result)],
         "rails": rails,
     }
 
