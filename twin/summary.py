@@ -1,8 +1,9 @@
 """Summaries of the twin state and of a passage: per lubricator zone, per curve, per rail.
 
-Pure functions (no IO) over a ``TwinModel`` and the ``PassageResult`` it returned; every
-result is a frozen dataclass of plain floats, ints, strings and bools, so
-``dataclasses.asdict`` gives JSON-serialisable dicts (``to_dict``).
+Pure functions (no IO) over a ``TwinModel`` and the ``PassageResult`` it returned. Curves
+and zones are the summary message's models (``schemas.summary.CurveSummary``,
+``ZoneSummary``: plain floats, strings and bools, ``model_dump`` gives JSON-serialisable
+dicts); the mass balance is a frozen dataclass (``RailBalance.to_dict``).
 
 Definitions (SPEC §1, §3, §4):
 
@@ -28,13 +29,14 @@ Definitions (SPEC §1, §3, §4):
   leaving the track + consumed``, to floating-point rounding (SPEC §1).
 """
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from schemas.parameters import TransportParameters
+from schemas.summary import CurveSummary, ZoneSummary
 from twin.contact import PassageContact
 from twin.geometry import CurveSpan
 from twin.line_model import Zone
@@ -62,19 +64,24 @@ def lubricated_length_m(
     return float(np.count_nonzero(lubricated_mask(span, params))) * dx_m
 
 
-def _span_sum(values: FloatArray | None, first: int, end: int) -> float:
+def span_sum(values: FloatArray | None, first: int, end: int) -> float:
     """Sum of ``values[first:end]``; 0 when there is no passage (``values is None``)."""
     return 0.0 if values is None else float(values[first:end].sum())
+
+
+def friction_span(
+    mu_field: FloatArray, first: int, end: int, mu_dry: float
+) -> tuple[float, float, float]:
+    """(min, mean, max) of the published friction over ``[first, end)`` (-); ``mu_dry`` if empty."""
+    mu = mu_field[first:end]
+    if not mu.size:
+        return mu_dry, mu_dry, mu_dry
+    return float(mu.min()), float(mu.mean()), float(mu.max())
 
 
 def _track_order(values: npt.NDArray[Any], reverse: bool) -> npt.NDArray[Any]:
     """Columns of a travel-order array (``RailContact``) in track chainage order."""
     return values[..., ::-1] if reverse else values
-
-
-def _flat_dict(instance: Any) -> dict[str, Any]:
-    """Fields of a flat dataclass as a dict (``asdict`` deep-copies: slow on a hot path)."""
-    return {f.name: getattr(instance, f.name) for f in fields(instance)}
 
 
 def regime_name(wear_index_n_mm2: float) -> str:
@@ -83,33 +90,6 @@ def regime_name(wear_index_n_mm2: float) -> str:
 
 
 # ----- zones ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ZoneSummary:
-    """A lubricator's zone on one rail after a passage (SPEC §1, §3, §4).
-
-    Chainages in m; masses in mg, except the reservoir level in kg; energies in J.
-    """
-
-    lubricator: str
-    track: str
-    rail: str
-    start_m: float  # chainage of the zone's first segment's start (m)
-    end_m: float  # chainage of the zone's end (m), exclusive
-    applied_mg: float  # entered this rail from this lubricator in the passage (mg)
-    consumed_mg: float  # consumed by friction in the zone in the passage (mg)
-    on_rail_mg: float  # left on the rail in the zone after the passage (mg)
-    lubricated_length_m: float  # published mu < mu_mid in the zone (m)
-    energy_j: float  # frictional energy of the passage in the zone, all wheels (J)
-    dry_energy_j: float  # the same for a dry passage (J)
-    energy_saving_j: float  # dry_energy_j - energy_j (J)
-    reservoir_kg: float  # the lubricator's reservoir level (kg)
-    low_level: bool  # reservoir below its low-level alert threshold
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
-        return _flat_dict(self)
 
 
 def zone_summary(
@@ -122,8 +102,8 @@ def zone_summary(
     line = model.line
     lo, hi = zone.first_segment, zone.end_segment
     lubricator = line.lubricators[zone.lubricator]
-    energy = _span_sum(None if rail_result is None else rail_result.energy_j, lo, hi)
-    dry = _span_sum(None if rail_result is None else rail_result.dry_energy_j, lo, hi)
+    energy = span_sum(None if rail_result is None else rail_result.energy_j, lo, hi)
+    dry = span_sum(None if rail_result is None else rail_result.dry_energy_j, lo, hi)
     reservoir_kg = model.reservoir_g[zone.lubricator] / 1000.0
     return ZoneSummary(
         lubricator=zone.lubricator,
@@ -134,8 +114,8 @@ def zone_summary(
         applied_mg=0.0 if rail_result is None else float(
             rail_result.dosed_by.get(zone.lubricator, 0.0)
         ),
-        consumed_mg=_span_sum(None if rail_result is None else rail_result.consumed_mg, lo, hi),
-        on_rail_mg=_span_sum(model.rail_mg(zone.track, zone.rail), lo, hi),
+        consumed_mg=span_sum(None if rail_result is None else rail_result.consumed_mg, lo, hi),
+        on_rail_mg=span_sum(model.rail_mg(zone.track, zone.rail), lo, hi),
         lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
         energy_j=energy,
         dry_energy_j=dry,
@@ -161,42 +141,6 @@ def zone_summaries(
 
 
 # ----- curves --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CurveSummary:
-    """A curve's outer rail after a passage (SPEC §3 "Curves", §4).
-
-    Friction coefficients (-), lengths (m), lubricant (mg), energies (J), wear (µg), wear
-    index (N/mm², the area-weighted mean over the passage's flange contacts, module docs).
-    """
-
-    curve: str
-    track: str
-    outer_rail: str
-    radius_m: float
-    start_m: float
-    end_m: float
-    mu_min: float  # published field over the outer rail (-)
-    mu_mean: float
-    mu_max: float
-    lubricated_length_m: float
-    on_rail_mg: float
-    energy_j: float
-    dry_energy_j: float
-    energy_saving_j: float
-    wear_ug: float
-    dry_wear_ug: float
-    wear_saving_ug: float
-    flange_contact_length_m: float  # metres where at least one wheel is in flange contact
-    wear_index_n_mm2: float
-    wear_regime: str
-    dry_wear_index_n_mm2: float
-    dry_wear_regime: str
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
-        return _flat_dict(self)
 
 
 def contact_area_length_mm2_m(
@@ -238,11 +182,11 @@ def curve_summary(
     """
     line = model.line
     lo, hi = curve.first_segment, curve.end_segment
-    mu = mu_field[lo:hi]
+    mu_min, mu_mean, mu_max = friction_span(mu_field, lo, hi, line.params.transport.mu_dry)
     rr = rail_result
 
     def passage_sum(name: str) -> float:
-        return 0.0 if rr is None else _span_sum(getattr(rr, name), lo, hi)
+        return 0.0 if rr is None else span_sum(getattr(rr, name), lo, hi)
 
     energy, dry = passage_sum("energy_j"), passage_sum("dry_energy_j")
     wear, dry_wear = passage_sum("wear_ug"), passage_sum("dry_wear_ug")
@@ -259,11 +203,11 @@ def curve_summary(
         radius_m=float(curve.radius_m),
         start_m=float(curve.start_m),
         end_m=float(curve.end_m),
-        mu_min=float(mu.min()) if mu.size else line.params.transport.mu_dry,
-        mu_mean=float(mu.mean()) if mu.size else line.params.transport.mu_dry,
-        mu_max=float(mu.max()) if mu.size else line.params.transport.mu_dry,
+        mu_min=mu_min,
+        mu_mean=mu_mean,
+        mu_max=mu_max,
         lubricated_length_m=lubricated_length_m(mu_field, line.params.transport, line.dx_m, lo, hi),
-        on_rail_mg=_span_sum(model.rail_mg(track, curve.outer_rail), lo, hi),
+        on_rail_mg=span_sum(model.rail_mg(track, curve.outer_rail), lo, hi),
         energy_j=energy,
         dry_energy_j=dry,
         energy_saving_j=dry - energy,

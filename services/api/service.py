@@ -22,6 +22,7 @@ import numpy as np
 from schemas.api import (
     API_VERSION,
     CurveInfo,
+    CurveSummaryPublic,
     FieldPublic,
     LastEventPublic,
     LinePublic,
@@ -33,6 +34,7 @@ from schemas.api import (
     VersionPublic,
     WhatIfRequest,
     WhatIfResponse,
+    ZoneSummaryPublic,
 )
 from schemas.events import FieldMeta, LubricatorCommand
 from schemas.summary import LubricatorHealthReport
@@ -51,17 +53,11 @@ from services.api.prometheus import ApiMetrics, sample_lines
 from services.api.settings import ApiSettings
 from services.api.sources.base import FloatArray, LiveView, RailField, TwinSource
 from services.bus.auth import key_matches
-from services.tools.whatif import (
-    StateCopy,
-    WhatIfEngine,
-    WhatIfError,
-    WhatIfLimits,
-    WhatIfTimeout,
-    WhatIfTooLarge,
-    apply_change,
-    dose_g,
-)
+from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
+from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
+from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 
 log = logging.getLogger(__name__)
 
@@ -184,20 +180,22 @@ class TwinService:
         self._line(line)
         return self.source.summary(line)
 
-    def curves(self, line: str, track: str | None) -> list[dict[str, Any]]:
+    def curves(self, line: str, track: str | None) -> list[CurveSummaryPublic]:
         """Per-curve summaries over the outer rails, optionally of one track."""
         model = self._line(line)
         if track is not None:
             self._track(model, track)
         summary = self.source.summary(line)
         return [
-            curve
+            CurveSummaryPublic.model_validate(curve)
             for track_id, figures in summary["tracks"].items()
             if track is None or track_id == track
             for curve in figures["curves"]
         ]
 
-    def zones(self, line: str, track: str | None, lubricator: str | None) -> list[dict[str, Any]]:
+    def zones(
+        self, line: str, track: str | None, lubricator: str | None
+    ) -> list[ZoneSummaryPublic]:
         """Per-lubricator zone summaries, optionally of one track or one lubricator."""
         model = self._line(line)
         if track is not None:
@@ -206,7 +204,7 @@ class TwinService:
             raise NotFound(self._unknown_lubricator(model, lubricator))
         summary = self.source.summary(line)
         return [
-            zone
+            ZoneSummaryPublic.model_validate(zone)
             for track_id, figures in summary["tracks"].items()
             if track is None or track_id == track
             for zone in figures["zones"]
@@ -328,7 +326,7 @@ class TwinService:
         view = self.source.view(line)
         try:
             changed = apply_change(view.settings[lubricator], update, ("body",))
-        except WhatIfError as exc:
+        except SettingsChangeError as exc:
             raise InvalidRequest(exc.message, loc=list(exc.loc)) from None
         key = self.source.command_key
         assert key is not None

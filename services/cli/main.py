@@ -15,7 +15,7 @@ from typing import Any
 from schemas.loading import ConfigError
 from services.cli import api, daemon, demo, record, replay, simulate, traffic
 from services.cli.exits import fail
-from services.tools.simulate import SimulationError
+from services.tools.simulate.plan import SimulationError
 from twin.model import TwinError
 
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (

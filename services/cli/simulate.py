@@ -8,16 +8,9 @@ from pathlib import Path
 
 from schemas.loading import load_line, resolve_line_path
 from services.cli.progress import progress_bar
-from services.tools.simulate import (
-    SCENARIOS,
-    Simulation,
-    SimulationError,
-    run_simulation,
-    totals,
-    write_figures,
-    write_result_npz,
-    write_summary_json,
-)
+from services.tools.simulate.outputs import totals, write_figures, write_result_npz, write_summary_json
+from services.tools.simulate.plan import SCENARIOS, SimulationError
+from services.tools.simulate.run import Simulation, run_simulation
 from twin.line_model import LineModel
 
 PROGRESS_MIN_PASSAGES = 20

@@ -145,7 +145,7 @@ def dispensed_mass_g(event: DispenseEvent, lubricator: Lubricator) -> float:
             f"dispense {event.event_id}: pulses given, but lubricator {lubricator.id} has a "
             f"{controller.type} controller; give mass_g"
         )
-    return event.pulses * controller.pulse_volume_cm3 * controller.grease_density_g_cm3
+    return controller.mass_g(event.pulses)
 
 
 def dispense_of(event: DispenseEvent, lubricator: Lubricator) -> Dispense:

@@ -22,7 +22,7 @@ from services.core.handler import TwinHandler
 from services.core.state_codec import StateError, restore_handler
 from services.log.reader import DayLog
 from services.log.records import InputRecord
-from services.tools.replay import (
+from services.tools.replay.day import (
     EVENT_KINDS,
     NS,
     SETTLE_S,

@@ -135,7 +135,7 @@ def test_zone_figures_of_a_passage(line: LineModel) -> None:
     )
     assert zones["L2"].energy_saving_j >= 0.0
     assert zones["L1"].reservoir_kg == pytest.approx(25.0 - 0.00252)
-    json.dumps([z.to_dict() for z in zones.values()], allow_nan=False)
+    json.dumps([z.model_dump() for z in zones.values()], allow_nan=False)
     other = Passage("x", "T2", "emu_4car", "t", 0, 1)
     with pytest.raises(ValueError, match="not on the track T1"):
         zone_summaries(model, "T1", result.__class__(other, result.rails))
@@ -175,7 +175,7 @@ def test_curve_wear_index_of_a_dry_passage(line: LineModel) -> None:
     assert curve.wear_regime == regime_name(expected_iw) != "none"
     assert curve.flange_contact_length_m == float(np.count_nonzero(in_contact.any(axis=0)))
     assert curve.lubricated_length_m == 0.0
-    json.dumps(curve.to_dict(), allow_nan=False)
+    json.dumps(curve.model_dump(), allow_nan=False)
 
 
 def test_lubrication_lowers_curve_energy_and_wear(line: LineModel) -> None:
@@ -223,3 +223,4 @@ def test_rail_balance_closes_and_chains(line: LineModel) -> None:
     assert json.loads(json.dumps(right.to_dict()))["residual_mg"] == right.residual_mg
     with pytest.raises(ValueError, match="same rail"):
         right.then(cumulative["left"])
+

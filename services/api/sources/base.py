@@ -12,7 +12,7 @@ from pydantic import SecretStr
 from schemas.events import LubricatorCommand
 from schemas.lubricator import Lubricator
 from services.core.handler import HandlerSettings, TwinHandler
-from services.tools.whatif import StateCopy
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.floating[Any]]

@@ -19,7 +19,7 @@ from services.core.handler import HandlerSettings
 from services.core.summaries import line_summary
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from services.tools.whatif import StateCopy
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
 

@@ -13,7 +13,7 @@ from services.bus.auth import key_matches
 from services.bus.codec import without_key
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.summaries import line_summary, track_summary
-from services.tools.whatif import StateCopy
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
 T = TypeVar("T")

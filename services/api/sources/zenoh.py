@@ -24,7 +24,7 @@ from services.bus.settings import ZenohSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.state_codec import StateError, restore_handler
 from services.daemon.daemon import warm_up
-from services.tools.whatif import StateCopy
+from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
 READY_FOR_S = 2.0

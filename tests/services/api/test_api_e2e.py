@@ -27,7 +27,7 @@ from services.core.inputs import dispense_event, passage_event
 from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from services.tools.whatif import WhatIfEngine
+from services.tools.whatif.engine import WhatIfEngine
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
