@@ -85,7 +85,7 @@ def bus_replay() -> None:
     import zenoh
 
     from services.bus.settings import ZenohSettings
-    from services.tools.bus_replay import replay_to_bus
+    from services.tools.replay.bus import replay_to_bus
     from services.tools.replay.day import open_day
     from services.tools.replay.offline import replay_offline
 

@@ -24,7 +24,7 @@ from services.cli.exits import fail
 from services.cli.signals import stop_on_signals
 from services.daemon.settings import DaemonSettings
 from services.log.reader import DayLog
-from services.tools.bus_replay import replay_to_bus
+from services.tools.replay.bus import replay_to_bus
 from services.tools.replay.day import ReplayError, open_day
 
 DEMO_DAY = CONFIG_DIR / "days" / "demo-2026-12-14.mcap"

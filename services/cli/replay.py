@@ -1,6 +1,6 @@
 """``lubtwin replay``: a day file onto the bus, or ``--offline`` into a fresh twin.
 
-Onto the bus (``services.tools.bus_replay``): the file's events with their recorded spacing,
+Onto the bus (``services.tools.replay.bus``): the file's events with their recorded spacing,
 or as fast as the twin acks. Offline (``services.tools.replay``): the end state, per-curve
 summary and figures written out. Exits with 1 when it sends nothing because the twin
 already holds every event of the file.
@@ -24,7 +24,7 @@ from services.core.handler import HandlerSettings
 from services.daemon.settings import DaemonSettings
 from services.log.errors import McapLogError
 from services.log.reader import DayLog
-from services.tools.bus_replay import replay_to_bus
+from services.tools.replay.bus import replay_to_bus
 from services.tools.replay.day import (
     ReplayError,
     Selection,

@@ -2,9 +2,10 @@
 
 SPEC §5 "Replays and the live twin", "One handler, three drivers". Opening a day file and
 choosing what of it is replayed: ``day``; override files (what-if on a recorded day):
-``overrides``; the offline run: ``offline``; what it writes: ``outputs``.
+``overrides``; the offline run: ``offline``; what it writes: ``outputs``; onto the bus:
+``bus``.
 
-**Onto the bus** (``services.tools.bus_replay.replay_to_bus``): the selected inputs are published on
+**Onto the bus** (``bus.replay_to_bus``): the selected inputs are published on
 ``lubtwin/<line>/events/<kind>`` (``line`` the file's or ``as_line``, so a replay can run
 beside the live twin against a daemon started ``--as-line NAME --from-mcap FILE``), from one
 session with ``CongestionControl.BLOCK``, with their recorded spacing (``log_time``) divided

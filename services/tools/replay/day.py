@@ -3,7 +3,7 @@
 SPEC §5 "Replays and the live twin". A day file (``services.log``) carries the line
 config and the twin state it started from; its inputs, in the order they were logged, are
 what a replay feeds (offline, ``services.tools.replay.offline``, or onto the bus,
-``services.tools.bus_replay``).
+``services.tools.replay.bus``).
 
 Selection (``Selection``): topics (key expressions, relative to ``lubtwin/<line>/`` or
 whole) and an event-time window ``[start, end)``; times on the command line as

@@ -16,8 +16,8 @@ from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.log.layout import day_files
 from services.log.reader import DayLog, read_day
-from services.tools.bus_replay import replay_to_bus
 from services.tools.recorder import Recorder, RecorderError
+from services.tools.replay.bus import replay_to_bus
 from services.tools.replay.day import open_day
 from services.tools.replay.offline import replay_offline
 from services.tools.traffic_day import TrafficDay, generate_day, write_traffic_day

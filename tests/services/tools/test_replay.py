@@ -15,7 +15,7 @@ from services.cli.main import main
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.log.reader import DayLog, read_day
-from services.tools.bus_replay import replay_to_bus
+from services.tools.replay.bus import replay_to_bus
 from services.tools.replay.day import ReplayError, Selection, open_day, parse_time
 from services.tools.replay.offline import replay_offline
 from services.tools.replay.outputs import write_offline_outputs
