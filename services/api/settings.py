@@ -6,8 +6,10 @@ In-process the API uses the daemon's key; an API process (``lubtwin api``) reads
 environment and must be given the same key as the daemon.
 """
 
-from pydantic import AliasChoices, Field, SecretStr, field_validator
+from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from services.bus.auth import CommandKey
 
 
 class ApiSettings(BaseSettings):
@@ -44,7 +46,7 @@ class ApiSettings(BaseSettings):
     command_timeout_s: float = Field(
         35.0, gt=0.0, le=600.0, description="How long to wait for a command's answer (s).",
     )
-    command_key: SecretStr | None = Field(
+    command_key: CommandKey = Field(
         None,
         validation_alias=AliasChoices("command_key", "LUBTWIN_COMMAND_KEY"),
         description="API key of mutations: the daemon's command key (LUBTWIN_COMMAND_KEY).",
@@ -59,12 +61,3 @@ class ApiSettings(BaseSettings):
         validation_alias=AliasChoices("dispense_wait_s", "LUBTWIN_DISPENSE_WAIT_S"),
         description="The daemon's dispense wait, for what-if copies read over Zenoh (s).",
     )
-    @field_validator("command_key")
-    @classmethod
-    def _key_not_blank(cls, value: SecretStr | None) -> SecretStr | None:
-        if value is not None and not value.get_secret_value().strip():
-            raise ValueError(
-                "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
-            )
-        return value
-

@@ -1,8 +1,9 @@
 """The command key check: one constant-time comparison for the daemon and the API."""
 
 import secrets
+from typing import Annotated
 
-from pydantic import SecretStr
+from pydantic import AfterValidator, SecretStr
 
 
 def key_matches(given: str | None, configured: SecretStr | None) -> bool:
@@ -14,3 +15,15 @@ def key_matches(given: str | None, configured: SecretStr | None) -> bool:
     if given is None or configured is None:
         return False
     return secrets.compare_digest(given.encode(), configured.get_secret_value().encode())
+
+
+def _not_blank(value: SecretStr | None) -> SecretStr | None:
+    if value is not None and not value.get_secret_value().strip():
+        raise ValueError(
+            "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
+        )
+    return value
+
+
+CommandKey = Annotated[SecretStr | None, AfterValidator(_not_blank)]
+"""A configured command key: absent (commands refused) or not blank."""

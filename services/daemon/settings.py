@@ -6,9 +6,10 @@ overridden by command-line options.
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
 
 
@@ -30,7 +31,7 @@ class DaemonSettings(BaseSettings):
     snapshot_every: int = Field(
         1000, ge=1, le=10_000_000, description="Accepted events between snapshots.",
     )
-    command_key: SecretStr | None = Field(
+    command_key: CommandKey = Field(
         None, description="Key that authorises commands; without one, commands are refused.",
     )
     liveliness_timeout_s: float = Field(
@@ -45,15 +46,6 @@ class DaemonSettings(BaseSettings):
     from_mcap: Path | None = Field(
         None, description="Start a line with no state yet from the state a day file begins with.",
     )
-
-    @field_validator("command_key")
-    @classmethod
-    def _key_not_blank(cls, value: SecretStr | None) -> SecretStr | None:
-        if value is not None and not value.get_secret_value().strip():
-            raise ValueError(
-                "LUBTWIN_COMMAND_KEY is set but blank: give a real key, or unset it to refuse commands"
-            )
-        return value
 
     @property
     def mcap_dir(self) -> Path:
