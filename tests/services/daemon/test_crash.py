@@ -69,6 +69,10 @@ class Sender:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         session.declare_subscriber("lubtwin/demo/acks", self._on_ack)
+        self.publishers = {
+            kind: session.declare_publisher(f"lubtwin/demo/events/{kind}", congestion_control=BLOCK)
+            for kind in ("passage", "dispense")
+        }
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         ack = json.loads(sample.payload.to_bytes())
@@ -93,11 +97,19 @@ class Sender:
             self._thread.join()
 
     def _run(self) -> None:
+        # A put before the restarted daemon's subscription has reached this session goes
+        # nowhere; the event would come back only after the next kill, far beyond the reorder
+        # window, and be applied late. A sender waits until someone listens.
+        deadline = time.monotonic() + 30.0
+        while not all(p.matching_status.matching for p in self.publishers.values()):
+            if self._stop.is_set() or time.monotonic() > deadline:
+                return
+            time.sleep(0.005)
         start = self.first_unacked()
         for kind, _, payload in events()[start:]:
             if self._stop.is_set():
                 return
-            self.session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
+            self.publishers[kind].put(payload)
             time.sleep(1.0 / self.rate)
 
 
