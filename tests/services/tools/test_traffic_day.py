@@ -195,3 +195,25 @@ def test_cli_traffic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert main(["traffic", "--config", "demo", "--date", "2026-12-14", "--hours", "six",
                  "--out", str(out)]) == 2
     assert "expected HH:MM-HH:MM" in capsys.readouterr().err
+
+
+def test_a_day_of_per_wheel_lubricators_replays_to_the_generators_own_state() -> None:
+    """Per-wheel shots go to one rail each (the outer rail's wheels): the recorded events must
+    name that rail, or the replay spreads the dose over both rails of the lubricator."""
+    from schemas.lubricator import Lubricator
+    from services.core.handler import TwinHandler
+    from twin.model import TwinModel
+
+    config = load_line("seed000")
+    both = Lubricator(id="C2-both", track="T1", chainage_m=1950.0, rails=("left", "right"))
+    seed_line = LineModel(config.model_copy(update={"lubricators": (both,)}))
+    traffic = generate_day(seed_line, dt.date(2026, 12, 14), hours=(dt.time(6), dt.time(9)))
+    assert any(d.lubricator == "C2-both" and len(d.rails) == 1 for d in traffic.dispenses)
+    expected = TwinModel(seed_line)
+    for passage in traffic.passages:
+        expected.apply_passage(passage, [d for d in traffic.dispenses if d.train_id == passage.train_id])
+    replayed = TwinHandler(TwinModel(seed_line))
+    for record in traffic.inputs:
+        assert replayed.handle_raw(record.kind, record.payload, record.topic).accepted  # type: ignore[arg-type]
+    for key in seed_line.rails:
+        assert np.array_equal(replayed.model.rail_mg(*key), expected.rail_mg(*key)), key
