@@ -13,7 +13,6 @@ import platform
 import threading
 import time
 import uuid
-from typing import Any
 
 import anyio
 import anyio.to_thread
@@ -37,7 +36,7 @@ from schemas.api import (
     ZoneSummaryPublic,
 )
 from schemas.events import FieldMeta, LubricatorCommand
-from schemas.summary import LubricatorHealthReport
+from schemas.summary import LubricatorHealthReport, SummaryMessage
 from services.api.errors import (
     ApiError,
     Conflict,
@@ -175,10 +174,10 @@ class TwinService:
             mu_dry=model.params.transport.mu_dry,
         )
 
-    def state(self, line: str) -> dict[str, Any]:
+    def state(self, line: str) -> SummaryMessage:
         """The line summary: per track curves and zones, lubricator health, counters."""
         self._line(line)
-        return self.source.summary(line)
+        return SummaryMessage.model_validate(self.source.summary(line))
 
     def curves(self, line: str, track: str | None) -> list[CurveSummaryPublic]:
         """Per-curve summaries over the outer rails, optionally of one track."""

@@ -1,6 +1,6 @@
 """The twin's current state: summaries, the last event, fields along a chainage range."""
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
@@ -25,7 +25,7 @@ TrackQuery = Annotated[
 @router.get(
     "", response_model=SummaryMessage, summary="Line state summary", responses=errors(404, 503)
 )
-def get_state(line: str, service: ServiceDep) -> dict[str, Any]:
+def get_state(line: str, service: ServiceDep) -> SummaryMessage:
     """The line summary, as published on ``lubtwin/<line>/summary``.
 
     Per track: every curve over its outer rail and every lubricator zone (mu min/mean/max,
