@@ -54,11 +54,18 @@ def contact_mu(lubricant_mg: float, law: FrictionLaw) -> float:
     ))
 
 
-def friction_mu(lubricant_mg: npt.ArrayLike, params: TransportParameters) -> npt.NDArray[np.float64]:
-    """Friction coefficient (-) of contacts holding ``lubricant_mg`` (mg): ``contact_mu`` each."""
+def friction_mu(
+    lubricant_mg: npt.ArrayLike, params: TransportParameters | FrictionLaw
+) -> npt.NDArray[np.float64]:
+    """Friction coefficient (-) of contacts holding ``lubricant_mg`` (mg): ``contact_mu`` each.
+
+    ``params``: a parameter set, or its ``FrictionLaw`` built once (the model keeps one, so a
+    published field does not derive the saturation again).
+    """
+    law = params if isinstance(params, FrictionLaw) else FrictionLaw.from_params(params)
     v = np.ascontiguousarray(lubricant_mg, dtype=np.float64)
     out = np.empty_like(v)
-    _friction_field(v.reshape(-1), out.reshape(-1), FrictionLaw.from_params(params))
+    _friction_field(v.reshape(-1), out.reshape(-1), law)
     return out
 
 

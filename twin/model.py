@@ -185,7 +185,7 @@ class TwinModel:
 
     def mu_field(self, track: str, rail: str) -> FloatArray:
         """Published friction field: mu of the rail's own lubricant, what a clean flange meets."""
-        return friction_mu(self._rail_mg[(track, rail)], self.line.params.transport)
+        return friction_mu(self._rail_mg[(track, rail)], self._kernel_params.friction)
 
     def total_on_rails_mg(self) -> float:
         """Lubricant on every rail of the line (mg)."""
