@@ -1,0 +1,1 @@
+"""The ``lubtwin`` command: one module per subcommand, shared signals and Zenoh options."""

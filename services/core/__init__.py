@@ -1,0 +1,1 @@
+"""The pure event-time core: one handler, state + event -> state + outputs; no IO, no clock."""
