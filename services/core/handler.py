@@ -6,9 +6,10 @@ generated passages; all three see the same behaviour because there is only this 
 A message is parsed (``services.core.inputs``), admitted (not a duplicate, names what the
 line has), put in its event-time place (``services.core.ordering``) and answered with
 ``Outputs``: the changed tracks' fields under a new sequence number, an ack, or an error.
-Duplicate event ids are ignored and counted. Bad input becomes an error output; the handler
-never raises on input. ``snapshot()`` and ``services.core.state_codec.restore_handler``
-round-trip the full state exactly.
+Duplicate event ids are ignored and counted; an id is remembered for the dedupe horizon
+in event time behind the watermark (``services.core.history.DEDUPE_HORIZON_S``). Bad
+input becomes an error output; the handler never raises on input. ``snapshot()`` and
+``services.core.state_codec.restore_handler`` round-trip the full state exactly.
 """
 
 import logging
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 from schemas.events import Ack, DispenseEvent, LubricatorCommand, PassageEvent
 from services.core.health import LineHealth, expected_grease_g
-from services.core.history import NS, AppliedItem, History
+from services.core.history import DEDUPE_HORIZON_S, NS, AppliedItem, History, SeenIds
 from services.core.inputs import (
     Event,
     InputError,
@@ -42,8 +43,14 @@ class HandlerSettings:
 
     reorder_window_s: float = 120.0
     dispense_wait_s: float = 1800.0
+    dedupe_horizon_s: float = DEDUPE_HORIZON_S
     health_window_trains: int = 12
     health_tolerance: float = 0.25
+
+
+def event_time_ns(event: Event) -> int:
+    """The event time (ns) an event's id is remembered with: a passage's exit, else its time."""
+    return event.exit_time_ns if isinstance(event, PassageEvent) else event.time_ns
 
 
 class TwinHandler:
@@ -53,7 +60,8 @@ class TwinHandler:
         self.model = model
         self.settings = settings or HandlerSettings()
         self.seq = 0
-        self.seen_ids: set[str] = set()
+        self.seen_ids = SeenIds()
+        self.dedupe_horizon_ns = int(self.settings.dedupe_horizon_s * NS)
         self.counters = Counters()
         self.last_event_id: str | None = None
         self.history = History.empty(model.line.geometry)
@@ -113,7 +121,7 @@ class TwinHandler:
             return refused
         event_id, kind = event_identity(event)
         out = Outputs(accepted=True)
-        self.seen_ids.add(event_id)
+        self.seen_ids.add(event_id, event_time_ns(event))
         self.counters.accepted += 1
         self.last_event_id = event_id
         if isinstance(event, PassageEvent):
@@ -126,6 +134,7 @@ class TwinHandler:
             self.counters.orphan_dispenses += 1
             out.changed_tracks.add(self.model.line.lubricators[orphan.lubricator].track)
         self.timeline.prune()
+        self.seen_ids.expire(self.watermark_ns - self.dedupe_horizon_ns)
         self.seq += 1
         for track in sorted(out.changed_tracks):
             out.fields.extend(self.current_fields(track))

@@ -6,8 +6,10 @@ day of event time after it, the trains already past (their late dispenses are no
 waiting); dispenses that wait for their train's passage.
 """
 
+import heapq
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 
 from twin.events import Dispense, Passage
@@ -16,6 +18,69 @@ from twin.model import TrackState
 NS = 1_000_000_000
 PAST_TRAINS_NS = 86_400 * NS
 """How long an applied train is remembered, to recognise its late dispenses (ns)."""
+
+
+DEDUPE_HORIZON_S = 7 * 86_400.0
+"""How long, in event time behind the watermark, an accepted event's id is remembered (s).
+
+A sender re-sends what has no ack: after a lost ack, a network cut or a sender restart,
+within minutes; after a wayside unit stored its events through an outage, within days. A
+week covers a long weekend's outage with margin, and the set then holds about a week of ids
+(some tens of thousands per line), not a year's.
+"""
+
+
+class SeenIds(AbstractSet[str]):
+    """The ids of accepted events, each with its event time; the old ones expire.
+
+    An id is kept while its event time is at or after the cutoff ``expire`` is given
+    (``watermark - horizon``), and forgotten once it is older. Which ids are held depends only
+    on the (id, time) pairs and the cutoff, so a restored set expires exactly as the live one.
+    """
+
+    def __init__(self, items: Iterable[tuple[str, int]] = ()) -> None:
+        self._time_ns: dict[str, int] = {}
+        for event_id, time_ns in items:
+            self._time_ns.setdefault(event_id, int(time_ns))
+        self._heap = [(t, i) for i, t in self._time_ns.items()]
+        heapq.heapify(self._heap)
+
+    @classmethod
+    def _from_iterable(cls, it: Iterable[str]) -> set[str]:  # type: ignore[override]
+        return set(it)  # set operations (&, -) give plain sets of ids
+
+    def __contains__(self, event_id: object) -> bool:
+        return event_id in self._time_ns
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._time_ns)
+
+    def __len__(self) -> int:
+        return len(self._time_ns)
+
+    def add(self, event_id: str, time_ns: int) -> None:
+        """Remember an id with its event time (ns); an id already held keeps its first time."""
+        if event_id not in self._time_ns:
+            self._time_ns[event_id] = time_ns
+            heapq.heappush(self._heap, (time_ns, event_id))
+
+    def time_ns(self, event_id: str) -> int:
+        """The event time (ns) an id was remembered with."""
+        return self._time_ns[event_id]
+
+    def expire(self, cutoff_ns: int) -> int:
+        """Forget every id whose event time is before ``cutoff_ns``; how many went."""
+        gone = 0
+        while self._heap and self._heap[0][0] < cutoff_ns:
+            time_ns, event_id = heapq.heappop(self._heap)
+            if self._time_ns.get(event_id) == time_ns:
+                del self._time_ns[event_id]
+                gone += 1
+        return gone
+
+    def pairs(self) -> list[tuple[str, int]]:
+        """(id, event time ns) of every id held, by id."""
+        return sorted(self._time_ns.items())
 
 
 @dataclass

@@ -2,8 +2,9 @@
 
 One ``.npz`` (no pickles): ``model`` (``TwinSnapshot.to_bytes``), the rail arrays of every
 kept pre-state under ``pre/<track>/<k>/<rail>``, and ``meta``, a JSON header with the rest:
-sequence number, watermark, seen ids, counters, pending dispenses, the roll-back history,
-the trains applied and past, lubricator health. Floats are stored exactly (arrays as they
+sequence number, watermark, seen ids with their event times (the dedupe horizon expires
+them), counters, pending dispenses, the roll-back history, the trains applied and past,
+lubricator health. Floats are stored exactly (arrays as they
 are, scalars as ``float.hex``), so a restored handler continues bit for bit.
 """
 
@@ -17,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.core.handler import HandlerSettings, TwinHandler
-from services.core.history import AppliedItem
+from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
 from twin.events import Dispense, Passage
 from twin.geometry import RAILS
@@ -83,7 +84,7 @@ def encode_handler(handler: TwinHandler) -> bytes:
         "line_id": handler.line_id,
         "seq": handler.seq,
         "watermark_ns": handler.watermark_ns,
-        "seen_ids": sorted(handler.seen_ids),
+        "seen_ids": handler.seen_ids.pairs(),
         "counters": asdict(handler.counters),
         "last_event_id": handler.last_event_id,
         "order": memory.order,
@@ -116,7 +117,11 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
             memory.tracks[track] = [_item(track, row, npz) for row in rows]
     handler.seq = meta["seq"]
     handler.timeline.watermark_ns = meta["watermark_ns"]
-    handler.seen_ids = set(meta["seen_ids"])
+    handler.seen_ids = SeenIds(
+        # a state saved before ids carried their time: each is kept a horizon from now
+        (row, meta["watermark_ns"]) if isinstance(row, str) else (row[0], int(row[1]))
+        for row in meta["seen_ids"]
+    )
     handler.counters = Counters(**meta["counters"])
     handler.last_event_id = meta["last_event_id"]
     memory.order = meta["order"]

@@ -191,6 +191,7 @@ class Daemon:
         handler_settings = HandlerSettings(
             reorder_window_s=self.settings.reorder_window_s,
             dispense_wait_s=self.settings.dispense_wait_s,
+            dedupe_horizon_s=self.settings.dedupe_horizon_s,
         )
         saved = self.journal.latest_snapshot(config.id)
         if self.settings.from_mcap is not None:

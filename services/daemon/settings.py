@@ -11,6 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
+from services.core.history import DEDUPE_HORIZON_S
 
 
 class DaemonSettings(BaseSettings):
@@ -27,6 +28,12 @@ class DaemonSettings(BaseSettings):
     dispense_wait_s: float = Field(
         1800.0, ge=0.0, le=86_400.0,
         description="Event time a dispense waits for its train's passage (s).",
+    )
+    dedupe_horizon_s: float = Field(
+        DEDUPE_HORIZON_S, ge=60.0, le=366 * 86_400.0,
+        description="Event time behind the watermark an accepted event's id is remembered, so a "
+        "re-send is recognised as a duplicate (s). Default 7 days: longer than any plausible "
+        "re-send (a wayside unit storing through a long weekend's outage); older ids expire.",
     )
     snapshot_every: int = Field(
         1000, ge=1, le=10_000_000, description="Accepted events between snapshots.",
