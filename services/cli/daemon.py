@@ -43,6 +43,25 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
     parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
     parser.add_argument(
+        "--dedupe-horizon", type=float, default=None, metavar="S",
+        help="event time an accepted id is remembered against re-sends (default 7 days)",
+    )
+    parser.add_argument(
+        "--snapshots-keep", type=int, default=None, metavar="N",
+        help="snapshots kept per line; the journal is kept back to the oldest (default 3)",
+    )
+    parser.add_argument(
+        "--no-compact", action="store_true", help="keep every journal entry (no compaction)",
+    )
+    parser.add_argument(
+        "--log-keep-days", type=int, default=None, metavar="DAYS",
+        help="keep this many service days of MCAP day logs per line (default: all)",
+    )
+    parser.add_argument(
+        "--log-max-mb", type=float, default=None, metavar="MB",
+        help="keep each line's MCAP day logs under this total size, oldest removed first",
+    )
+    parser.add_argument(
         "--http", default=None, metavar="HOST:PORT",
         help=f"serve the REST API here, in this process (port 0: a free port); default "
         f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
@@ -63,6 +82,15 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["dispense_wait_s"] = args.dispense_wait
     if args.from_mcap is not None:
         changes["from_mcap"] = args.from_mcap
+    options = {
+        "dedupe_horizon": "dedupe_horizon_s", "snapshots_keep": "snapshots_keep",
+        "log_keep_days": "log_keep_days", "log_max_mb": "log_max_mb",
+    }
+    for option, setting in options.items():
+        if getattr(args, option) is not None:
+            changes[setting] = getattr(args, option)
+    if args.no_compact:
+        changes["compact_journal"] = False
     if args.log_dir is not None:
         changes["log_dir"] = args.log_dir
     if args.no_mcap_log:
@@ -121,7 +149,10 @@ START_ERRORS = (DaemonError, JournalError, ApiServerError, ValueError)
 
 def command(args: argparse.Namespace) -> int:
     """Run until SIGINT or SIGTERM; state is saved on the way out."""
-    settings = settings_from_args(args)
+    try:
+        settings = settings_from_args(args)
+    except ValueError as exc:  # a setting out of its bounds: pydantic names it and why
+        return fail("daemon", exc)
     configs = configs_from_args(args)
     with stop_on_signals() as stop:
         try:

@@ -50,6 +50,7 @@ from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
 from services.log.layout import event_time_of
 from services.log.reader import read_day
+from services.log.retention import prune_day_logs
 from services.log.writer import McapDayLog
 from twin.controllers import controller_dispenses
 from twin.events import Passage
@@ -508,8 +509,31 @@ class Daemon:
                 runtime.log.maybe_flush()
 
     def _snapshot(self, runtime: LineRuntime) -> None:
-        self.journal.save_snapshot(runtime.name, runtime.journal_pos, runtime.handler.snapshot())
+        keep = self.settings.snapshots_keep
+        self.journal.save_snapshot(
+            runtime.name, runtime.journal_pos, runtime.handler.snapshot(), keep=keep
+        )
         runtime.since_snapshot = 0
+        self._retain(runtime)
+
+    def _retain(self, runtime: LineRuntime) -> None:
+        """Retention at snapshot time: compact the journal, prune the day logs (settings)."""
+        settings = self.settings
+        try:
+            if settings.compact_journal:
+                self.journal.compact(runtime.name, settings.snapshots_keep, settings.compact_max_rows)
+            if runtime.log is not None and (
+                settings.log_keep_days is not None or settings.log_max_mb is not None
+            ):
+                prune_day_logs(
+                    settings.mcap_dir, runtime.name,
+                    keep_days=settings.log_keep_days,
+                    max_bytes=None if settings.log_max_mb is None else int(settings.log_max_mb * 1e6),
+                    writing=runtime.log.path,
+                )
+        except Exception:  # noqa: BLE001 - retention failing must not stop the twin
+            log.exception("retention of line %s failed; it is tried again at the next snapshot",
+                          runtime.name)
 
 
 def redact_key(payload: bytes) -> bytes:

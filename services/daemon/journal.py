@@ -4,6 +4,11 @@ Every accepted message is appended (one transaction per batch, ``synchronous=FUL
 when ``append`` returns) before it is applied and before its ack. A snapshot records the
 journal position it includes; a restart loads the newest snapshot and re-applies the
 journal after it, which gives exactly the state of an uninterrupted run.
+
+Retention (``compact``, at snapshot time): a line keeps its newest few snapshots and the
+journal back to the oldest of them, so any kept snapshot plus the journal after it still
+gives the newest state; older events and snapshots go, a bounded number per call, and freed
+pages are returned to the file system a bounded number at a time (incremental vacuum).
 """
 
 import sqlite3
@@ -12,6 +17,9 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+
+COMPACT_MAX_ROWS = 100_000
+"""Events (and as many free pages) ``compact`` removes in one call at most: bounded work."""
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS events (
@@ -49,6 +57,17 @@ class JournalEntry:
     payload: bytes
 
 
+@dataclass(frozen=True)
+class Compaction:
+    """What one ``compact`` call removed: the bound, events, snapshots and pages freed."""
+
+    line: str
+    upto_pos: int  # events at or before this position may go (the oldest kept snapshot's)
+    events_deleted: int
+    snapshots_deleted: int
+    pages_freed: int
+
+
 class JournalError(RuntimeError):
     """The state directory cannot be used as asked; the message says why."""
 
@@ -61,6 +80,9 @@ class Journal:
         self.path = path
         self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self._lock = threading.Lock()
+        # a new file returns freed pages with ``PRAGMA incremental_vacuum`` (``compact``); an
+        # older one made without it reuses them (bounded, but the file does not shrink)
+        self._db.execute("PRAGMA auto_vacuum=INCREMENTAL")
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
@@ -162,3 +184,65 @@ class Journal:
                 (line,),
             ).fetchone()
         return None if row is None else (int(row[0]), bytes(row[1]))
+
+    # ----- retention ---------------------------------------------------------------------
+    def compact(
+        self, line: str, keep_snapshots: int, max_rows: int = COMPACT_MAX_ROWS
+    ) -> Compaction:
+        """Keep the line's newest ``keep_snapshots`` snapshots and the journal after the oldest.
+
+        Events at or before the oldest kept snapshot's position and older snapshots are
+        deleted (at most ``max_rows`` events per call; the rest go at the next call), then at
+        most as many free pages as rows deleted are given back (incremental vacuum). Without
+        a snapshot nothing goes: the whole journal is the state.
+        """
+        if keep_snapshots < 1:
+            raise ValueError(f"keep_snapshots must be at least 1, not {keep_snapshots}")
+        with self._lock:
+            kept = self._db.execute(
+                "SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?",
+                (line, keep_snapshots),
+            ).fetchall()
+            if not kept:
+                return Compaction(line, 0, 0, 0, 0)
+            upto = int(kept[-1][0])
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                snapshots = self._db.execute(
+                    "DELETE FROM snapshots WHERE line = ? AND pos < ?", (line, upto)
+                ).rowcount
+                events = self._db.execute(
+                    "DELETE FROM events WHERE pos IN (SELECT pos FROM events "
+                    "WHERE line = ? AND pos <= ? ORDER BY pos LIMIT ?)",
+                    (line, upto, max_rows),
+                ).rowcount
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            free_before = self._pragma_int("freelist_count")
+            if free_before and self._pragma_int("auto_vacuum") == 2:
+                self._db.execute(f"PRAGMA incremental_vacuum({max(1, int(max_rows))})").fetchall()
+            freed = free_before - self._pragma_int("freelist_count")
+        return Compaction(line, upto, events, snapshots, freed)
+
+    def _pragma_int(self, name: str) -> int:
+        row = self._db.execute(f"PRAGMA {name}").fetchone()
+        return int(row[0]) if row else 0
+
+    def snapshots(self, line: str) -> list[tuple[int, int, bytes]]:
+        """(position, taken_ns, data) of the line's kept snapshots, newest first."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT pos, taken_ns, data FROM snapshots WHERE line = ? ORDER BY pos DESC",
+                (line,),
+            ).fetchall()
+        return [(int(r[0]), int(r[1]), bytes(r[2])) for r in rows]
+
+    def first_pos(self, line: str) -> int:
+        """Position of the line's oldest stored message (0 if none)."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT MIN(pos) FROM events WHERE line = ?", (line,)
+            ).fetchone()
+        return int(row[0] or 0)

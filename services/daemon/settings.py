@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
 from services.core.history import DEDUPE_HORIZON_S
+from services.daemon.journal import COMPACT_MAX_ROWS
 
 
 class DaemonSettings(BaseSettings):
@@ -37,6 +38,32 @@ class DaemonSettings(BaseSettings):
     )
     snapshot_every: int = Field(
         1000, ge=1, le=10_000_000, description="Accepted events between snapshots.",
+    )
+    snapshots_keep: int = Field(
+        3, ge=1, le=1000,
+        description="Snapshots kept per line. The journal is kept back to the oldest of them, "
+        "so each is a fallback with the journal after it; 3 survives two bad newest ones.",
+    )
+    compact_journal: bool = Field(
+        True,
+        description="At each snapshot, delete the journal entries and snapshots older than "
+        "the oldest kept snapshot and return freed pages; off keeps every event forever.",
+    )
+    compact_max_rows: int = Field(
+        COMPACT_MAX_ROWS, ge=1, le=100_000_000,
+        description="Journal entries (and free pages) one compaction removes at most, so a "
+        "snapshot never stalls the worker long; what is left goes at the next snapshot.",
+    )
+    log_keep_days: int | None = Field(
+        None, ge=1, le=36_600,
+        description="Keep this many service days of MCAP day logs per line, counted back from "
+        "the newest day file (event time); unset keeps every day.",
+    )
+    log_max_mb: float | None = Field(
+        None, gt=0.0, le=10_000_000.0,
+        description="Keep a line's MCAP day logs under this total size (MB, 10^6 bytes), "
+        "removing the oldest files first, never the one being written; unset: no bound. "
+        "A day of the demo line is about 6 MB.",
     )
     command_key: CommandKey = Field(
         None, description="Key that authorises commands; without one, commands are refused.",
