@@ -193,8 +193,9 @@ class Journal:
 
         Events at or before the oldest kept snapshot's position and older snapshots are
         deleted (at most ``max_rows`` events per call; the rest go at the next call), then at
-        most as many free pages as rows deleted are given back (incremental vacuum). Without
-        a snapshot nothing goes: the whole journal is the state.
+        most as many free pages as rows deleted are given back (incremental vacuum). Until
+        the line holds ``keep_snapshots`` snapshots nothing goes, so a bad newest snapshot
+        always has an older one and the journal after it to fall back on.
         """
         if keep_snapshots < 1:
             raise ValueError(f"keep_snapshots must be at least 1, not {keep_snapshots}")
@@ -203,7 +204,7 @@ class Journal:
                 "SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?",
                 (line, keep_snapshots),
             ).fetchall()
-            if not kept:
+            if len(kept) < keep_snapshots:  # each kept snapshot is a fallback: wait for all
                 return Compaction(line, 0, 0, 0, 0)
             upto = int(kept[-1][0])
             self._db.execute("BEGIN IMMEDIATE")
