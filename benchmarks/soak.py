@@ -93,6 +93,8 @@ class DayFigures:
     journal_bytes: int
     log_bytes: int
     log_files: int
+    snapshot_bytes: int = 0
+    """Size of the daemon's exact state at the start of the day (its ``state/snapshot``)."""
     acks: int = 0
     duplicates: int = 0
     errors: int = 0
@@ -220,14 +222,25 @@ def log_sizes(log_dir: Path) -> tuple[int, int]:
 
 
 def parse_env(pairs: list[str]) -> dict[str, str]:
-    """``KEY=VALUE`` strings as a mapping; a clear error for anything else."""
+    """``KEY=VALUE`` strings as a mapping; ValueError, saying what is wrong, for anything else."""
     env: dict[str, str] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--daemon-env takes KEY=VALUE, got {pair!r}")
+        if not sep or not key or not key.startswith("LUBTWIN_"):
+            raise ValueError(f"--daemon-env takes LUBTWIN_<SETTING>=VALUE, got {pair!r}")
         env[key] = value
     return env
+
+
+def log_dir_of(state_dir: Path, env: dict[str, str], daemon_args: list[str]) -> Path:
+    """Where the daemon will write its MCAP logs: ``--log-dir``, else the env, else state/mcap."""
+    log_dir = Path(env["LUBTWIN_LOG_DIR"]) if "LUBTWIN_LOG_DIR" in env else state_dir / "mcap"
+    for i, arg in enumerate(daemon_args):
+        if arg == "--log-dir" and i + 1 < len(daemon_args):
+            log_dir = Path(daemon_args[i + 1])
+        elif arg.startswith("--log-dir="):
+            log_dir = Path(arg.split("=", 1)[1])
+    return log_dir
 
 
 def start_daemon(port: int, state_dir: Path, env: dict[str, str], extra: list[str],
@@ -367,14 +380,15 @@ def send_day(session: zenoh.Session, publishers: dict[str, zenoh.Publisher], ans
 def header() -> str:
     return (f"{'day':>4} {'date':>10} {'events':>7} {'pass.':>5} {'ev/s':>6} {'gen s':>5} "
             f"{'RSS MiB':>8} {'peak':>6} {'journal MiB':>11} {'MCAP MiB':>9} {'files':>5} "
-            f"{'p50 ms':>7} {'p99 ms':>7}")
+            f"{'state KiB':>9} {'p50 ms':>7} {'p99 ms':>7}")
 
 
 def row(d: DayFigures) -> str:
     return (f"{d.day:>4} {d.date.isoformat():>10} {d.events:>7} {d.passages:>5} "
             f"{d.events_per_s:>6.0f} {d.generate_s:>5.1f} {d.rss_bytes / MIB:>8.1f} "
             f"{d.rss_peak_bytes / MIB:>6.1f} {d.journal_bytes / MIB:>11.2f} "
-            f"{d.log_bytes / MIB:>9.2f} {d.log_files:>5} {d.latency_ms(50):>7.2f} "
+            f"{d.log_bytes / MIB:>9.2f} {d.log_files:>5} {d.snapshot_bytes / 1024:>9.0f} "
+            f"{d.latency_ms(50):>7.2f} "
             f"{d.latency_ms(99):>7.2f}")
 
 
@@ -382,10 +396,7 @@ def run(args: argparse.Namespace, state_dir: Path) -> list[DayFigures]:
     """Start the daemon, send the days, stop it; the figures of every day."""
     line = LineModel(load_line(LINE))
     env = parse_env(args.daemon_env)
-    log_dir = Path(env.get("LUBTWIN_LOG_DIR", state_dir / "mcap"))
-    for i, arg in enumerate(args.daemon_arg):
-        if arg.startswith("--log-dir"):
-            log_dir = Path(arg.split("=", 1)[1] if "=" in arg else args.daemon_arg[i + 1])
+    log_dir = log_dir_of(state_dir, env, args.daemon_arg)
     port = free_loopback_port()
     days: list[DayFigures] = []
     with open(state_dir.parent / f"{state_dir.name}.daemon.log", "w") as stderr:
@@ -396,6 +407,11 @@ def run(args: argparse.Namespace, state_dir: Path) -> list[DayFigures]:
             conf = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
             with zenoh.open(conf.zenoh_config()) as session:
                 days = soak(args, session, proc, line, state_dir, log_dir)
+        except SystemExit:
+            stderr.flush()
+            tail = Path(stderr.name).read_text().splitlines()[-20:]
+            print("the daemon's stderr ends:\n  " + "\n  ".join(tail), file=sys.stderr)
+            raise
         finally:
             proc.terminate()
             try:
@@ -429,7 +445,8 @@ def soak(args: argparse.Namespace, session: zenoh.Session, proc: subprocess.Pope
         for n in range(1, args.days + 1):
             date = args.start + dt.timedelta(days=n - 1)
             t0 = time.perf_counter()
-            state = restore_handler(line, client.require_snapshot().data)
+            snapshot = client.require_snapshot().data
+            state = restore_handler(line, snapshot)
             traffic = generate_day(line, date, seed=args.seed + n, state=state)
             generate_s = time.perf_counter() - t0
             before = (answers.acks, answers.duplicates, answers.errors)
@@ -444,7 +461,7 @@ def soak(args: argparse.Namespace, session: zenoh.Session, proc: subprocess.Pope
                                   answers.errors - before[2])
             figures = DayFigures(n, date, len(traffic.inputs), len(traffic.passages), wall,
                                  generate_s, rss, peak, journal_bytes(state_dir), size, files,
-                                 acks, dup, err, missing, latencies)
+                                 len(snapshot), acks, dup, err, missing, latencies)
             days.append(figures)
             print(row(figures), flush=True)
             if proc.poll() is not None:
@@ -499,6 +516,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--speed is 'asap' or a positive number, got {args.speed!r}")
         if not args.speed > 0:
             parser.error(f"--speed must be positive, got {args.speed}")
+    try:
+        parse_env(args.daemon_env)
+    except ValueError as exc:
+        parser.error(str(exc))
     targets = Targets(args.rss_growth, args.size_growth, args.latency_factor)
     pace = "as fast as the acks allow" if args.speed is None else f"at {args.speed:g}x real time"
     print(f"soak: {args.days} service days of line {LINE} from {args.start}, {pace} "
