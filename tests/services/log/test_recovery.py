@@ -53,6 +53,8 @@ def test_files_cut_anywhere_are_recovered_with_every_durable_message(
     crashed = path.read_bytes()  # what a crash now would leave on disk
     mlog.close()
     finished = path.read_bytes()
+    metadata = read_day(path).metadata
+    assert metadata["line"] == "demo" and metadata["part"] == "1"
     assert crashed == finished[: len(crashed)] and not is_unfinished(path)
     summary_start = struct.unpack_from("<Q", finished, len(finished) - 8 - 20)[0]
     data_end = summary_start - 13  # every chunk is complete before the data-end record
@@ -85,7 +87,9 @@ def test_files_cut_anywhere_are_recovered_with_every_durable_message(
             assert (got_in, got_out) == (script.inputs, script.outputs)
         messages = file_messages(out)
         assert [s for _, s, _ in messages] == list(range(len(messages)))
-        assert read_day(out).snapshot is not None
+        recovered = read_day(out)
+        assert recovered.snapshot is not None
+        assert recovered.metadata == metadata, cut  # the lubtwin metadata record is kept
 
 
 _CHILD = """
