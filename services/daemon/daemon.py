@@ -235,7 +235,9 @@ class Daemon:
             "line %s: state from %s, %d journal entries re-applied",
             config.id, "snapshot" if saved else "empty", replayed,
         )
-        runtime = LineRuntime(config.id, line, handler, journal_pos=pos)
+        # the replayed tail counts towards the next snapshot: a daemon killed more often than
+        # every snapshot_every events still snapshots, and the tail a restart replays stays short
+        runtime = LineRuntime(config.id, line, handler, since_snapshot=replayed, journal_pos=pos)
         if self.settings.mcap_log:
             # recovers unfinished files of an earlier crash; new files start from this state
             runtime.log = McapDayLog(self.settings.mcap_dir, config, handler)

@@ -5,6 +5,11 @@ daemon finds the test at once). The sender streams events in order and, after ev
 restart, re-sends from the first event without an ack (at-least-once delivery; the daemon
 ignores the duplicates). After every kill, every acknowledged event must be in the journal;
 at the end the state must be bit-identical to an uninterrupted run of the same events.
+
+Run with the default snapshot interval (every restart replays the whole journal from empty)
+and with small ones (7, 64 accepted events: restarts load a periodic snapshot and replay the
+journal tail after it), so a snapshot taken one entry ahead, or a tail left unreplayed,
+loses events and fails the final comparison.
 """
 
 import datetime as dt
@@ -21,6 +26,7 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from schemas.loading import load_line
@@ -38,18 +44,17 @@ from twin.model import TwinModel
 from twin.traffic import passages_for_day
 
 ROOT = Path(__file__).resolve().parents[3]
-KILLS = 20
 
 BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
 
 
 @cache
-def events() -> list[tuple[str, str, bytes]]:
-    """(kind, event id, payload) of a demo day's first 250 passages and their dispenses."""
+def events(passages: int = 250) -> list[tuple[str, str, bytes]]:
+    """(kind, event id, payload) of a demo day's first passages and their dispenses."""
     line = LineModel(load_line("demo"))
     model = TwinModel(line)
     out = []
-    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:250]:
+    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:passages]:
         dispenses = controller_dispenses(model, passage)
         model.apply_passage(passage, dispenses)
         for d in dispenses:
@@ -61,9 +66,10 @@ def events() -> list[tuple[str, str, bytes]]:
 class Sender:
     """Streams events in order from the first one without an ack, until told to stop."""
 
-    def __init__(self, session: zenoh.Session, rate_per_s: float) -> None:
+    def __init__(self, session: zenoh.Session, rate_per_s: float, passages: int) -> None:
         self.session = session
         self.rate = rate_per_s
+        self.events = events(passages)
         self.acked: set[str] = set()
         self.lock = threading.Lock()
         self._stop = threading.Event()
@@ -81,10 +87,10 @@ class Sender:
 
     def first_unacked(self) -> int:
         with self.lock:
-            for index, (_, event_id, _) in enumerate(events()):
+            for index, (_, event_id, _) in enumerate(self.events):
                 if event_id not in self.acked:
                     return index
-        return len(events())
+        return len(self.events)
 
     def start(self) -> None:
         self._stop.clear()
@@ -106,14 +112,16 @@ class Sender:
                 return
             time.sleep(0.005)
         start = self.first_unacked()
-        for kind, _, payload in events()[start:]:
+        for kind, _, payload in self.events[start:]:
             if self._stop.is_set():
                 return
             self.publishers[kind].put(payload)
             time.sleep(1.0 / self.rate)
 
 
-def start_daemon(port: int, state_dir: Path) -> subprocess.Popen[str]:
+def start_daemon(
+    port: int, state_dir: Path, env: dict[str, str] | None = None
+) -> subprocess.Popen[str]:
     """Start a daemon; retry while the network still holds the killed one's liveliness token
     (Zenoh drops it when it notices the dead link, normally at once)."""
     for _ in range(20):
@@ -122,7 +130,7 @@ def start_daemon(port: int, state_dir: Path) -> subprocess.Popen[str]:
              "--state-dir", str(state_dir), "--connect", f"tcp/127.0.0.1:{port}",
              "--no-multicast", "--no-http"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
+            env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3", **(env or {})},
         )
         assert proc.stdout is not None and proc.stderr is not None
         line = proc.stdout.readline()
@@ -152,34 +160,72 @@ def journaled_ids(state_dir: Path) -> list[str]:
         db.close()
 
 
-def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_path: Path) -> None:
+def restart_point(state_dir: Path) -> tuple[int | None, int]:
+    """(position of the newest snapshot or None, newest journal position): what a restart
+    loads, and where the tail it replays ends."""
+    path = state_dir / "journal.sqlite3"
+    if not path.exists():
+        return None, 0
+    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        snap = db.execute("SELECT MAX(pos) FROM snapshots WHERE line = 'demo'").fetchone()[0]
+        last = db.execute("SELECT MAX(pos) FROM events WHERE line = 'demo'").fetchone()[0]
+        return snap, int(last or 0)
+    finally:
+        db.close()
+
+
+@pytest.mark.parametrize(
+    ("snapshot_every", "kills", "passages", "alive_s"),
+    [
+        (1000, 20, 250, (0.05, 0.5)),  # no snapshot before the end: whole-journal replays
+        (7, 6, 100, (0.15, 0.6)),  # a snapshot every few batches: short tails
+        (64, 6, 100, (0.15, 0.6)),  # snapshots across restarts: longer tails
+    ],
+    ids=["no-snapshot", "snapshot-every-7", "snapshot-every-64"],
+)
+def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
+    tmp_path: Path, snapshot_every: int, kills: int, passages: int, alive_s: tuple[float, float]
+) -> None:
     rng = random.Random(20261213)
     port = free_port()
     config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
     state_dir = tmp_path / "state"
+    env = {"LUBTWIN_SNAPSHOT_EVERY": str(snapshot_every)}
+    every = events(passages)
+    from_snapshot = 0  # restarts that load a snapshot and replay a journal tail after it
     with zenoh.open(config.zenoh_config()) as session:
-        sender = Sender(session, rate_per_s=150.0)
-        kills = 0
+        sender = Sender(session, rate_per_s=150.0, passages=passages)
+        killed = 0
         unfinished = 0  # killed daemons leave MCAP files without a footer
-        while kills < KILLS and sender.first_unacked() < len(events()):
-            proc = start_daemon(port, state_dir)
+        while killed < kills and sender.first_unacked() < len(every):
+            snap, last = restart_point(state_dir)
+            from_snapshot += snap is not None and last > snap
+            proc = start_daemon(port, state_dir, env)
             sender.start()
-            time.sleep(rng.uniform(0.05, 0.5))
+            time.sleep(rng.uniform(*alive_s))
             end(proc, signal.SIGKILL)
             sender.stop()
-            kills += 1
+            killed += 1
             with sender.lock:
                 acked = set(sender.acked)
             stored = journaled_ids(state_dir)
             assert acked <= set(stored), "an ack was sent for an event not in the journal"
             assert len(stored) == len(set(stored)), "an event was stored twice"
             unfinished += sum(is_unfinished(p) for p in day_files(state_dir / "mcap", "demo"))
-        assert kills == KILLS, "the events ran out before every kill point was reached"
-        proc = start_daemon(port, state_dir)
+        assert killed == kills, "the events ran out before every kill point was reached"
+        snap, last = restart_point(state_dir)
+        from_snapshot += snap is not None and last > snap
+        if snapshot_every < 1000:
+            # all but the first start (empty) and one more (a kill may land at a snapshot)
+            assert from_snapshot >= kills - 1, f"{from_snapshot} restarts from a snapshot"
+        else:
+            assert from_snapshot == 0
+        proc = start_daemon(port, state_dir, env)
         try:
             sender.start()
             wait_for(
-                lambda: sender.first_unacked() == len(events()), timeout=60.0, what="every event acknowledged"
+                lambda: sender.first_unacked() == len(every), timeout=60.0, what="every event acknowledged"
             )
             sender.stop()
             replies = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=10.0) if r.ok]
@@ -190,14 +236,14 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
     line = LineModel(load_line("demo"))
     crashed = restore_handler(line, snapshot)
     reference = TwinHandler(TwinModel(line))
-    for kind, _, payload in events():
+    for kind, _, payload in every:
         assert reference.handle_raw(kind, payload).accepted  # type: ignore[arg-type]
     for key in line.rails:
         assert np.array_equal(crashed.model.rail_mg(*key), reference.model.rail_mg(*key)), key
     assert crashed.model.snapshot().to_bytes() == reference.model.snapshot().to_bytes()
-    assert crashed.counters.passages_applied == 250
+    assert crashed.counters.passages_applied == passages
     assert crashed.seq == reference.seq  # every event applied exactly once
-    assert journaled_ids(state_dir) == [event_id for _, event_id, _ in events()]
+    assert journaled_ids(state_dir) == [event_id for _, event_id, _ in every]
     # every day file a killed daemon left unfinished was recovered by the next start
     assert unfinished > 0
     files = day_files(state_dir / "mcap", "demo")
@@ -209,4 +255,4 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(tmp_pa
         logged |= {json.loads(r.payload).get("event_id") for r in log.inputs()}
     # inputs not flushed before a kill are lost from the log (the journal has them), so the
     # log holds at most every event
-    assert logged <= {event_id for _, event_id, _ in events()} | {None}
+    assert logged <= {event_id for _, event_id, _ in every} | {None}
