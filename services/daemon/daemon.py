@@ -19,7 +19,9 @@ Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``; ``services.bus.k
 
 import json
 import logging
+import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -42,7 +44,14 @@ from services.bus.codec import (
 )
 from services.bus.keys import EVENT_KINDS, QUANTITIES, LineKeys
 from services.core.handler import HandlerSettings, TwinHandler
-from services.core.inputs import Event, InputError, InputKind, error_report, parse_event
+from services.core.inputs import (
+    Event,
+    InputError,
+    InputKind,
+    error_report,
+    event_identity,
+    parse_event,
+)
 from services.core.outputs import Outputs
 from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
@@ -414,8 +423,12 @@ class Daemon:
                         item.reply.set_result({"accepted": False, "reason": "internal error"})
 
     def _process(self, batch: list[_Inbound]) -> None:
-        # 1. validate: each message is refused (outputs and reason) or accepted (its event)
+        # 1. validate: each message is refused (outputs and reason) or accepted (its event);
+        # a second copy of an event accepted earlier in this batch is not stored again: it is
+        # answered as a duplicate where it arrived, once the first copy is applied
         verdicts: list[tuple[_Inbound, LineRuntime, Event | None, Outputs | None, str]] = []
+        in_batch: set[tuple[str, str]] = set()  # (line, event id) accepted in this batch
+        again: list[tuple[_Inbound, LineRuntime, Event]] = []
         for item in batch:
             runtime = self.lines[item.line]
             try:
@@ -426,20 +439,38 @@ class Daemon:
                 refusal = runtime.handler.reject(item.topic, str(exc), item.payload)
                 verdicts.append((item, runtime, None, refusal, str(exc)))
                 continue
+            identity = (item.line, event_identity(parsed)[0])
+            if identity in in_batch:
+                again.append((item, runtime, parsed))
+                verdicts.append((item, runtime, None, None, "duplicate"))
+                continue
             refused = runtime.handler.admit(parsed, topic=item.topic, payload=item.payload)
             if refused is not None:
                 reason = refused.errors[0].reason if refused.errors else "duplicate"
                 verdicts.append((item, runtime, None, refused, reason))
             else:
+                in_batch.add(identity)
                 verdicts.append((item, runtime, parsed, None, ""))
         # 2. store the accepted ones durably (one commit) before applying or acking any
         accepted = [v for v in verdicts if v[2] is not None]
+        if accepted:
+            self._fault("kill-before-commit")
         positions = iter(self.journal.append(
             [(item.line, item.kind, item.topic, item.payload) for item, *_ in accepted]
         ))
+        if accepted:
+            self._fault("kill-after-commit")
         # 3. log, apply and publish in arrival order
         changed: set[tuple[str, str]] = set()
+        copies = iter(again)
         for item, runtime, event, refused, reason in verdicts:
+            if event is None and refused is None:  # a copy of an event earlier in this batch
+                _, runtime, copy = next(copies)
+                refused = runtime.handler.admit(copy, topic=item.topic, payload=item.payload)
+                if refused is None:  # its first copy failed to apply, so it was never seen
+                    why = "a copy of an event that failed earlier in the same batch"
+                    refused = runtime.handler.reject(item.topic, why, item.payload)
+                    reason = why
             if event is None:
                 assert refused is not None
                 self._log_input(runtime, item, None)
@@ -509,6 +540,18 @@ class Daemon:
         for runtime in self.lines.values():
             if runtime.log is not None:
                 runtime.log.maybe_flush()
+
+    def _fault(self, point: str) -> None:
+        """Test hook: SIGKILL this process at ``point`` if ``settings.fault`` names it.
+
+        Off unless ``LUBTWIN_FAULT`` is set; the crash tests use it to kill the worker exactly
+        before or after a batch's journal commit. It waits a moment first, so anything the
+        worker already published (a premature ack) leaves the process and can be seen.
+        """
+        if self.settings.fault == point:
+            log.warning("fault injection: SIGKILL at %s", point)
+            time.sleep(0.3)
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def _snapshot(self, runtime: LineRuntime) -> None:
         keep = self.settings.snapshots_keep

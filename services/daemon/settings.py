@@ -5,6 +5,7 @@ overridden by command-line options.
 """
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -77,6 +78,13 @@ class DaemonSettings(BaseSettings):
         None, description="Where the MCAP day logs go; default <state_dir>/mcap.",
     )
     mcap_log: bool = Field(True, description="Log every input and output to MCAP.")
+    fault: Literal["kill-before-commit", "kill-after-commit"] | None = Field(
+        None,
+        description=(
+            "Test hook, never for service: the worker SIGKILLs its own process at this point "
+            "of the first batch it stores (just before or just after the journal commit)."
+        ),
+    )
     from_mcap: Path | None = Field(
         None, description="Start a line with no state yet from the state a day file begins with.",
     )

@@ -96,3 +96,17 @@ def test_reopening_after_close_keeps_everything(tmp_path: Path) -> None:
             again.bind_line("a", "geom-other", "{}")
     finally:
         again.close()
+
+
+def test_the_connection_runs_wal_with_full_synchronous_commits(tmp_path: Path) -> None:
+    # FULL: a commit is on the disk when append returns, so an ack after it never outlives
+    # its event; NORMAL in WAL mode may lose the newest commits on power loss
+    path = tmp_path / "journal.sqlite3"
+    journal = Journal(path)
+    try:
+        assert journal._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert journal._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        journal.append(rows("a", 1))
+        assert (tmp_path / "journal.sqlite3-wal").exists()
+    finally:
+        journal.close()
