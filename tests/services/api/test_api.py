@@ -21,6 +21,7 @@ from services.api.service import TwinService
 from services.core.handler import TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.core.state_codec import restore_handler
+from tests.services.friction_eq1 import assert_eq1
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -118,6 +119,7 @@ def test_fields_as_json_ranges_and_binary(client: TestClient, source: MemorySour
     assert whole["count"] == 5600 and whole["first_chainage_m"] == 0.0
     np.testing.assert_allclose(whole["mu"], mu, atol=1e-6)
     np.testing.assert_allclose(whole["lubricant_mg"], lub, atol=1e-6)
+    assert_eq1(whole["mu"], whole["lubricant_mg"], demo_line().params.transport)
     part = client.get("/v1/lines/demo/state/fields/T1/right",
                       params={"start_m": 690.5, "end_m": 1010, "quantity": "mu"}).json()
     assert part["first_chainage_m"] == 690.0 and part["count"] == 320

@@ -21,6 +21,7 @@ from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.settings import DaemonSettings
 from tests.services.demo_day import controlled_day, demo_line
+from tests.services.friction_eq1 import assert_eq1
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.events import Dispense, Passage
 from twin.model import TwinModel, TwinSnapshot
@@ -103,6 +104,19 @@ def test_events_in_fields_summaries_and_acks_out(running: tuple[Daemon, zenoh.Se
 
     wait_for(newest_fields_are_the_model_fields, what="the newest fields to be the model's")
     wait_for(lambda: lubricant.count() >= 2 * len(groups), what="lubricant fields")
+    # the published mu is eq. (1) of the published lubricant, with the line's own law
+    transport = load_line("demo").parameters.transport
+    compared = 0
+    published = {(meta.track, meta.rail, meta.seq): values
+                 for _, payload, attachment in list(lubricant.samples)
+                 for meta, values in [decode_field(payload, attachment or b"")]}
+    for _, payload, attachment in list(fields.samples):
+        meta, mu = decode_field(payload, attachment or b"")
+        lub = published.get((meta.track, meta.rail, meta.seq))
+        if lub is not None and (lub > 0.0).any():
+            assert_eq1(mu, lub, transport)
+            compared += 1
+    assert compared >= len(groups)
     wait_for(lambda: summaries.count() >= 1, what="a summary")
     summary = summaries.json()[-1]
     assert summary["line"] == "demo" and {"T1", "T2"} <= summary["tracks"].keys()

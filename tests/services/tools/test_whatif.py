@@ -22,6 +22,7 @@ from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
 from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
 from services.tools.whatif.plan import horizon_start, plan_horizon
 from services.tools.whatif.runs import StateCopy
+from tests.services.friction_eq1 import assert_eq1
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -82,6 +83,7 @@ def test_baseline_is_what_the_twin_does_and_the_live_state_is_untouched() -> Non
         for rail in ("left", "right"):
             np.testing.assert_array_equal(run.end_rail_mg[rail], whole.model.rail_mg(track, rail))
             np.testing.assert_array_equal(run.end_mu[rail], whole.model.mu_field(track, rail))
+            assert_eq1(run.end_mu[rail], run.end_rail_mg[rail], demo_line().params.transport)
     grease = sum(lub.baseline.grease_g for lub in answer.lubricators)
     assert grease == pytest.approx(answer.totals.baseline.grease_g)
     assert answer.totals.baseline.grease_g > 0.0
