@@ -34,6 +34,7 @@ from twin.line_model import LineModel
 from twin.model import TwinModel
 from twin.traffic import passages_for_day
 
+from .ci import skip_unless_ci
 from .services.zenoh_util import Collector, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ def test_compose_runs_lubtwin_commands_the_cli_takes() -> None:
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed: make-certs.sh needs it")
+        skip_unless_ci("openssl is not installed: make-certs.sh needs it (apt-get install openssl)")
     where = tmp_path_factory.mktemp("certs")
     subprocess.run(["bash", str(DOCKER / "zenoh" / "make-certs.sh"), str(where)], check=True,
                    capture_output=True)

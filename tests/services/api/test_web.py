@@ -27,6 +27,7 @@ from services.core.handler import TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
+from tests.ci import skip_unless_ci
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.controllers import controller_dispenses
 from twin.events import Dispense, Passage
@@ -158,7 +159,7 @@ def test_the_page_draws_the_field_follows_passages_and_runs_a_whatif(
 ) -> None:
     missing = browser_missing()
     if missing is not None:
-        pytest.skip(f"browser test not run: {missing}")
+        skip_unless_ci(f"browser test not run: {missing}")
     from playwright.sync_api import sync_playwright
 
     daemon, server, port = twin
