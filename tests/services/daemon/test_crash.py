@@ -37,6 +37,7 @@ from services.core.state_codec import restore_handler
 from services.log.layout import day_files
 from services.log.reader import read_day
 from services.log.recovery import is_unfinished
+from tests.services.demo_day import demo_line
 from tests.services.zenoh_util import free_port, wait_for
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
@@ -160,6 +161,30 @@ def journaled_ids(state_dir: Path) -> list[str]:
         db.close()
 
 
+def durable(state_dir: Path) -> tuple[set[str], list[str]]:
+    """What a restart has: (event ids the oldest kept snapshot includes, ids stored after it).
+
+    Compaction deletes the journal up to the oldest kept snapshot, whose ``seen_ids`` still
+    name those events; an id stored after it must not be among them (stored twice).
+    """
+    path = state_dir / "journal.sqlite3"
+    if not path.exists():
+        return set(), []
+    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        oldest = db.execute(
+            "SELECT pos, data FROM snapshots WHERE line = 'demo' ORDER BY pos LIMIT 1"
+        ).fetchone()
+        after = -1 if oldest is None else int(oldest[0])
+        rows = db.execute(
+            "SELECT payload FROM events WHERE kind != 'command' AND pos > ? ORDER BY pos", (after,)
+        ).fetchall()
+    finally:
+        db.close()
+    base = set() if oldest is None else set(restore_handler(demo_line(), bytes(oldest[1])).seen_ids)
+    return base, [json.loads(bytes(r[0]))["event_id"] for r in rows]
+
+
 def restart_point(state_dir: Path) -> tuple[int | None, int]:
     """(position of the newest snapshot or None, newest journal position): what a restart
     loads, and where the tail it replays ends."""
@@ -209,9 +234,10 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
             killed += 1
             with sender.lock:
                 acked = set(sender.acked)
-            stored = journaled_ids(state_dir)
-            assert acked <= set(stored), "an ack was sent for an event not in the journal"
+            base, stored = durable(state_dir)
+            assert acked <= base | set(stored), "an ack was sent for an event not in the journal"
             assert len(stored) == len(set(stored)), "an event was stored twice"
+            assert not base & set(stored), "an event was stored again after a snapshot held it"
             unfinished += sum(is_unfinished(p) for p in day_files(state_dir / "mcap", "demo"))
         assert killed == kills, "the events ran out before every kill point was reached"
         snap, last = restart_point(state_dir)
@@ -243,7 +269,14 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
     assert crashed.model.snapshot().to_bytes() == reference.model.snapshot().to_bytes()
     assert crashed.counters.passages_applied == passages
     assert crashed.seq == reference.seq  # every event applied exactly once
-    assert journaled_ids(state_dir) == [event_id for _, event_id, _ in every]
+    ids = [event_id for _, event_id, _ in every]
+    base, stored = durable(state_dir)
+    assert not base & set(stored) and base | set(stored) == set(ids)
+    assert stored == ids[len(ids) - len(stored):]  # each stored once, in order
+    if snapshot_every >= 1000:
+        assert journaled_ids(state_dir) == ids  # no snapshot before the end: nothing compacted
+    else:  # restarts met a compacted journal (retention keeps it back to the oldest snapshot)
+        assert len(journaled_ids(state_dir)) < len(ids)
     # every day file a killed daemon left unfinished was recovered by the next start
     assert unfinished > 0
     files = day_files(state_dir / "mcap", "demo")
