@@ -98,8 +98,8 @@ class TwinService:
 
     # ----- service ---------------------------------------------------------------------
     def readiness(self) -> ReadyPublic:
-        """Ready only after the JIT warm-up and the state load."""
-        reason = self.open_error or self.source.readiness()
+        """Ready only after the JIT warm-up and the state load, and while events are stored."""
+        reason = self.open_error or self.source.readiness() or self.source.fault()
         return ReadyPublic(
             ready=reason is None, reason=reason, mode=self.source.mode,
             lines=list(self.source.line_ids),

@@ -42,11 +42,18 @@ from services.bus.codec import (
 )
 from services.bus.keys import EVENT_KINDS, QUANTITIES, LineKeys
 from services.core.handler import HandlerSettings, TwinHandler
-from services.core.inputs import Event, InputError, InputKind, error_report, parse_event
+from services.core.inputs import (
+    Event,
+    InputError,
+    InputKind,
+    error_report,
+    event_identity,
+    parse_event,
+)
 from services.core.outputs import Outputs
 from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
-from services.daemon.journal import Journal
+from services.daemon.journal import Journal, StorageFull
 from services.daemon.settings import DaemonSettings
 from services.log.layout import event_time_of
 from services.log.reader import read_day
@@ -127,6 +134,15 @@ class Daemon:
         self._declared: list[Any] = []
         self.journal = Journal(settings.state_dir / "journal.sqlite3")
         self.ready = threading.Event()
+        # storage faults by operation ("append", "save_snapshot"): set when a write could
+        # not be committed, cleared by the next one that is; /ready reports them
+        self._storage_faults: dict[str, str] = {}
+
+    @property
+    def storage_fault(self) -> str | None:
+        """Why the state directory cannot take writes now, or None (what ``/ready`` reports)."""
+        faults = dict(self._storage_faults)
+        return "; ".join(faults[k] for k in sorted(faults)) or None
 
     # ----- life cycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -192,7 +208,7 @@ class Daemon:
             reorder_window_s=self.settings.reorder_window_s,
             dispense_wait_s=self.settings.dispense_wait_s,
         )
-        saved = self.journal.latest_snapshot(config.id)
+        saved: tuple[int, bytes] | None = self.journal.latest_snapshot(config.id)
         if self.settings.from_mcap is not None:
             if saved is not None or self.journal.last_pos(config.id) > 0:
                 raise DaemonError(
@@ -214,13 +230,7 @@ class Daemon:
         elif saved is None:
             handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
         else:
-            pos, data = saved
-            try:
-                handler = restore_handler(line, data, handler_settings)
-            except StateError as exc:
-                raise DaemonError(
-                    f"the state of line {config.id!r} saved in {self.settings.state_dir}: {exc}"
-                ) from None
+            handler, pos = self._restore_newest_valid(line, handler_settings)
         replayed = 0
         for entry in self.journal.entries_after(config.id, pos):
             try:
@@ -240,6 +250,38 @@ class Daemon:
         for track in line.geometry:
             runtime.track_summaries[track] = track_summary(handler, track)
         return runtime
+
+    def _restore_newest_valid(
+        self, line: LineModel, handler_settings: HandlerSettings
+    ) -> tuple[TwinHandler, int]:
+        """The newest snapshot that passes its checksum and restores, and its position.
+
+        A bad one is logged and passed over for the one before it (the journal after that
+        one brings the state back exactly); if none is usable the daemon refuses to start.
+        """
+        name, bad = line.config.id, []
+        for pos, data, ok in self.journal.snapshots_newest_first(name):
+            if not ok:
+                bad.append(f"at position {pos}: SHA-256 does not match (corrupt)")
+                log.error("line %s: the snapshot at journal position %d is corrupt", name, pos)
+                continue
+            try:
+                handler = restore_handler(line, data, handler_settings)
+            except StateError as exc:
+                bad.append(f"at position {pos}: {exc}")
+                log.error("line %s: the snapshot at journal position %d: %s", name, pos, exc)
+                continue
+            if bad:
+                log.warning(
+                    "line %s: fell back to the snapshot at journal position %d plus the journal "
+                    "after it (passed over: %s)", name, pos, "; ".join(bad),
+                )
+            return handler, pos
+        raise DaemonError(
+            f"the state of line {name!r} saved in {self.settings.state_dir}: no snapshot is "
+            f"usable ({'; '.join(bad)}). Restore the state directory from a backup, or start "
+            "from an empty --state-dir."
+        )
 
     def _declare(self, runtime: LineRuntime) -> None:
         assert self.session is not None
@@ -430,9 +472,19 @@ class Daemon:
                 verdicts.append((item, runtime, parsed, None, ""))
         # 2. store the accepted ones durably (one commit) before applying or acking any
         accepted = [v for v in verdicts if v[2] is not None]
-        positions = iter(self.journal.append(
-            [(item.line, item.kind, item.topic, item.payload) for item, *_ in accepted]
-        ))
+        try:
+            positions = iter(self.journal.append(
+                [(item.line, item.kind, item.topic, item.payload) for item, *_ in accepted]
+            ))
+        except StorageFull as exc:
+            # nothing of the batch is stored: nothing of it is applied or acked; each sender
+            # hears why and sends again (the refused ones are answered as usual below)
+            self._not_stored(accepted, str(exc))
+            verdicts = [v for v in verdicts if v[2] is None]
+            positions = iter(())
+        else:
+            if accepted:
+                self._storage_recovered("append")
         # 3. log, apply and publish in arrival order
         changed: set[tuple[str, str]] = set()
         for item, runtime, event, refused, reason in verdicts:
@@ -471,6 +523,29 @@ class Daemon:
             if runtime.since_snapshot >= self.settings.snapshot_every:
                 self._snapshot(runtime)
 
+    def _not_stored(
+        self, accepted: list[tuple[_Inbound, LineRuntime, Event | None, Outputs | None, str]],
+        why: str,
+    ) -> None:
+        if "append" not in self._storage_faults:
+            log.error("storage fault: %s", why)
+        self._storage_faults["append"] = f"events cannot be stored: {why}"
+        reason = (
+            f"not stored, not applied: {why}. The state directory needs space (or repair); "
+            "send the event again once it has"
+        )
+        for item, runtime, event, _, _ in accepted:
+            assert event is not None
+            event_id, _ = event_identity(event)
+            self._publish_errors(
+                runtime, [error_report(item.line, item.topic, reason, item.payload, event_id)]
+            )
+            self._answer(item, {"accepted": False, "reason": reason})
+
+    def _storage_recovered(self, operation: str) -> None:
+        if self._storage_faults.pop(operation, None) is not None:
+            log.warning("storage fault cleared: %s succeeded again", operation)
+
     def _answer(self, item: _Inbound, answer: dict[str, Any]) -> None:
         if item.reply is not None and not item.reply.done():
             item.reply.set_result(answer)
@@ -507,7 +582,22 @@ class Daemon:
                 runtime.log.maybe_flush()
 
     def _snapshot(self, runtime: LineRuntime) -> None:
-        self.journal.save_snapshot(runtime.name, runtime.journal_pos, runtime.handler.snapshot())
+        try:
+            self.journal.save_snapshot(
+                runtime.name, runtime.journal_pos, runtime.handler.snapshot()
+            )
+        except StorageFull as exc:
+            # the journal still holds every event: no loss, a longer replay; tried again at
+            # the next batch
+            if "save_snapshot" not in self._storage_faults:
+                log.error("storage fault: snapshot of line %s: %s", runtime.name, exc)
+                self._publish_errors(runtime, [error_report(
+                    runtime.name, runtime.keys.state_snapshot,
+                    f"snapshot not saved: {exc}; the journal keeps every event", b"",
+                )])
+            self._storage_faults["save_snapshot"] = f"snapshots cannot be saved: {exc}"
+            return
+        self._storage_recovered("save_snapshot")
         runtime.since_snapshot = 0
 
 

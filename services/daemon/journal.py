@@ -4,14 +4,26 @@ Every accepted message is appended (one transaction per batch, ``synchronous=FUL
 when ``append`` returns) before it is applied and before its ack. A snapshot records the
 journal position it includes; a restart loads the newest snapshot and re-applies the
 journal after it, which gives exactly the state of an uninterrupted run.
+
+Integrity: every journal row carries a CRC32 of its line, kind, topic and payload
+(``events.crc32``) and every snapshot a SHA-256 of its data (``snapshots.sha256``), both
+checked when read. A row that fails is a ``JournalCorrupt`` naming its position (the daemon
+refuses to start: skipping it would change the state); a snapshot that fails is passed over
+for the one before it (``snapshots_newest_first``). Rows and snapshots written before these
+columns existed have NULL there and are read unchecked.
 """
 
+import hashlib
+import logging
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS events (
@@ -53,6 +65,49 @@ class JournalError(RuntimeError):
     """The state directory cannot be used as asked; the message says why."""
 
 
+class JournalCorrupt(JournalError):
+    """A stored row or snapshot does not match its checksum, or SQLite finds the file malformed."""
+
+
+class StorageFull(JournalError):
+    """A write could not be committed (disk full, read-only or I/O error); nothing of it is stored."""
+
+
+# ----- integrity (kept apart from the store's queries) ------------------------------------
+# Columns added to databases made before checksums existed; NULL there means "unchecked".
+CHECKSUM_COLUMNS = (("events", "crc32", "INTEGER"), ("snapshots", "sha256", "TEXT"))
+
+
+def add_checksum_columns(db: sqlite3.Connection) -> None:
+    """Add the checksum columns to an older database (its rows keep NULL: read unchecked)."""
+    for table, column, kind in CHECKSUM_COLUMNS:
+        have = {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
+        if column not in have:
+            db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
+
+
+def row_crc32(line: str, kind: str, topic: str, payload: bytes) -> int:
+    """CRC32 of a journal row's fields (NUL-separated, then the payload)."""
+    head = b"\0".join(part.encode() for part in (line, kind, topic)) + b"\0"
+    return zlib.crc32(payload, zlib.crc32(head))
+
+
+def snapshot_sha256(data: bytes) -> str:
+    """SHA-256 (hex) of a snapshot's bytes."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def _malformed(path: Path, exc: sqlite3.DatabaseError) -> JournalCorrupt:
+    return JournalCorrupt(
+        f"{path}: SQLite cannot read the journal ({exc}); the file is damaged. Restore the "
+        "state directory from a backup, or start from an empty --state-dir."
+    )
+
+
+def _storage_failed(path: Path, exc: BaseException) -> StorageFull:
+    return StorageFull(f"{path}: the write could not be committed ({exc}); nothing of it is stored")
+
+
 class Journal:
     """Append-only store of accepted messages plus snapshots, one SQLite file."""
 
@@ -64,6 +119,10 @@ class Journal:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
+        add_checksum_columns(self._db)
+        # test hook at the storage boundary: called inside every write transaction, before
+        # COMMIT, with the operation's name; what it raises fails the write like SQLite would
+        self.fault_hook: Callable[[str], None] | None = None
 
     def close(self) -> None:
         """Close the database (a WAL checkpoint happens on close)."""
@@ -102,28 +161,58 @@ class Journal:
                 positions = []
                 for line, kind, topic, payload in rows:
                     cursor = self._db.execute(
-                        "INSERT INTO events (line, kind, topic, payload, received_ns) "
-                        "VALUES (?, ?, ?, ?, ?)",
-                        (line, kind, topic, payload, now),
+                        "INSERT INTO events (line, kind, topic, payload, received_ns, crc32) "
+                        "VALUES (?, ?, ?, ?, ?, ?)",
+                        (line, kind, topic, payload, now, row_crc32(line, kind, topic, payload)),
                     )
                     assert cursor.lastrowid is not None
                     positions.append(cursor.lastrowid)
+                self._before_commit("append")
                 self._db.execute("COMMIT")
+            except (sqlite3.OperationalError, OSError) as exc:
+                self._rollback()
+                raise _storage_failed(self.path, exc) from exc
             except BaseException:
-                self._db.execute("ROLLBACK")
+                self._rollback()
                 raise
         return positions
+
+    def _before_commit(self, operation: str) -> None:
+        if self.fault_hook is not None:
+            self.fault_hook(operation)
+
+    def _rollback(self) -> None:
+        if self._db.in_transaction:
+            self._db.execute("ROLLBACK")
 
     def entries_after(self, line: str, pos: int) -> Iterator[JournalEntry]:
         """The line's stored messages after position ``pos``, in order."""
         with self._lock:
-            rows = self._db.execute(
-                "SELECT pos, line, kind, topic, payload FROM events "
-                "WHERE line = ? AND pos > ? ORDER BY pos",
-                (line, pos),
-            ).fetchall()
+            try:
+                rows = self._db.execute(
+                    "SELECT pos, line, kind, topic, payload, crc32 FROM events "
+                    "WHERE line = ? AND pos > ? ORDER BY pos",
+                    (line, pos),
+                ).fetchall()
+            except sqlite3.DatabaseError as exc:
+                raise _malformed(self.path, exc) from None
         for row in rows:
-            yield JournalEntry(row[0], row[1], row[2], row[3], bytes(row[4]))
+            entry = JournalEntry(row[0], row[1], row[2], row[3], bytes(row[4]))
+            self.verify_entry(entry, row[5])
+            yield entry
+
+    def verify_entry(self, entry: JournalEntry, crc: int | None) -> None:
+        """``JournalCorrupt`` naming the position if the row does not match its CRC32."""
+        if crc is None:
+            return  # written before checksums existed
+        found = row_crc32(entry.line, entry.kind, entry.topic, entry.payload)
+        if found != crc:
+            raise JournalCorrupt(
+                f"{self.path}: journal row at position {entry.pos} (line {entry.line!r}, "
+                f"{entry.kind}) is corrupt: CRC32 {found:08x}, stored {crc:08x}. Refusing to "
+                "start: skipping it would change the state. Restore the state directory from "
+                "a backup, or start from an empty --state-dir."
+            )
 
     def last_pos(self, line: str) -> int:
         """Position of the line's newest stored message (0 if none)."""
@@ -140,18 +229,22 @@ class Journal:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 self._db.execute(
-                    "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data) "
-                    "VALUES (?, ?, ?, ?)",
-                    (line, pos, time.time_ns(), data),
+                    "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data, sha256) "
+                    "VALUES (?, ?, ?, ?, ?)",
+                    (line, pos, time.time_ns(), data, snapshot_sha256(data)),
                 )
                 self._db.execute(
                     "DELETE FROM snapshots WHERE line = ? AND pos NOT IN "
                     "(SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?)",
                     (line, line, keep),
                 )
+                self._before_commit("save_snapshot")
                 self._db.execute("COMMIT")
+            except (sqlite3.OperationalError, OSError) as exc:
+                self._rollback()
+                raise _storage_failed(self.path, exc) from exc
             except BaseException:
-                self._db.execute("ROLLBACK")
+                self._rollback()
                 raise
 
     def latest_snapshot(self, line: str) -> tuple[int, bytes] | None:
@@ -162,3 +255,30 @@ class Journal:
                 (line,),
             ).fetchone()
         return None if row is None else (int(row[0]), bytes(row[1]))
+
+    def snapshots_newest_first(self, line: str) -> Iterator[tuple[int, bytes, bool]]:
+        """(position, data, checksum ok) of the line's snapshots, newest first.
+
+        ``ok`` is True for a snapshot written before checksums existed (nothing to check).
+        """
+        with self._lock:
+            try:
+                positions = [int(r[0]) for r in self._db.execute(
+                    "SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC", (line,)
+                )]
+            except sqlite3.DatabaseError as exc:
+                raise _malformed(self.path, exc) from None
+        for pos in positions:
+            with self._lock:
+                try:
+                    row = self._db.execute(
+                        "SELECT data, sha256 FROM snapshots WHERE line = ? AND pos = ?", (line, pos)
+                    ).fetchone()
+                except sqlite3.DatabaseError as exc:
+                    log.warning("%s: snapshot of line %s at %d unreadable: %s", self.path, line, pos, exc)
+                    yield pos, b"", False
+                    continue
+            if row is None:
+                continue
+            data = bytes(row[0])
+            yield pos, data, row[1] is None or snapshot_sha256(data) == row[1]

@@ -90,6 +90,13 @@ class TwinSource(ABC):
     def readiness(self) -> str | None:
         """None when ready (JIT warmed up, state loaded or reachable), else why not."""
 
+    def fault(self) -> str | None:
+        """A fault that keeps the twin from taking events (e.g. its disk is full), or None.
+
+        Reported by ``/ready`` only: reads still answer from the state held.
+        """
+        return None
+
     @abstractmethod
     def line_model(self, line: str) -> LineModel:
         """The line's model (geometry, lubricators, traffic); only once ready."""

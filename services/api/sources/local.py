@@ -89,6 +89,11 @@ class LocalSource(TwinSource):
         return "the daemon is loading its state and warming up the JIT"
 
     @override
+    def fault(self) -> str | None:
+        why = self.daemon.storage_fault
+        return None if why is None else f"the daemon cannot store events: {why}"
+
+    @override
     def line_model(self, line: str) -> LineModel:
         return self.daemon.lines[line].line
 
