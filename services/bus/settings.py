@@ -22,6 +22,14 @@ class ZenohSettings(BaseSettings):
     mode: Literal["peer", "client", "router"] = "peer"
     listen: tuple[str, ...] = Field((), description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447.")
     connect: tuple[str, ...] = Field((), description="Endpoints to connect to.")
+    reconnect_max_s: float = Field(
+        4.0, ge=0.1, le=3600.0,
+        description=(
+            "Longest wait between tries to reach a lost connect endpoint (s); a client whose "
+            "router went away retries from 1 s (or this, if less), doubling up to it. Zenoh's "
+            "own default is 4 s."
+        ),
+    )
     multicast_scouting: bool = Field(
         True, description="Find peers by multicast (turn off in tests and on shared hosts).",
     )
@@ -36,5 +44,10 @@ class ZenohSettings(BaseSettings):
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        max_ms = round(self.reconnect_max_s * 1000)
+        config.insert_json5("connect/retry", json.dumps({
+            "period_init_ms": min(1000, max_ms), "period_max_ms": max_ms,
+            "period_increase_factor": 2,
+        }))
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         return config

@@ -9,7 +9,7 @@ from services.bus.settings import ZenohSettings
 def add_zenoh_arguments(
     parser: argparse.ArgumentParser, *, connect_required: bool = False, connect_help: str | None = None
 ) -> None:
-    """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``.
+    """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``, ``--reconnect-max-s``.
 
     ``connect_required``: the subcommand cannot work without an endpoint to connect to
     (``api`` reads a daemon elsewhere).
@@ -23,6 +23,10 @@ def add_zenoh_arguments(
         required=connect_required, help=connect_help,
     )
     group.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
+    group.add_argument(
+        "--reconnect-max-s", type=float, default=None, metavar="S",
+        help="longest wait between tries to reach a lost router or peer (default 4)",
+    )
 
 
 def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
@@ -37,6 +41,8 @@ def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
         changes["listen"] = tuple(args.listen)
     if args.connect:
         changes["connect"] = tuple(args.connect)
+    if args.reconnect_max_s is not None:
+        changes["reconnect_max_s"] = args.reconnect_max_s
     if args.no_multicast:
         changes["multicast_scouting"] = False
     return ZenohSettings.model_validate({**base.model_dump(), **changes})

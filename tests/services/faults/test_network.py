@@ -52,7 +52,8 @@ def start_daemon(proxy_port: int, state_dir: Path) -> subprocess.Popen[str]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli.main", "daemon", "--config", "demo",
          "--state-dir", str(state_dir), "--mode", "client",
-         "--connect", f"tcp/127.0.0.1:{proxy_port}", "--no-multicast", "--no-http"],
+         "--connect", f"tcp/127.0.0.1:{proxy_port}", "--no-multicast", "--no-http",
+         "--reconnect-max-s", "0.5"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         env={**os.environ, "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
     )
@@ -92,6 +93,11 @@ class Sender:
                         break
 
 
+def test_the_reconnect_setting_reaches_the_zenoh_config() -> None:
+    retry = json.loads(ZenohSettings(reconnect_max_s=0.5).zenoh_config().get_json("connect/retry"))
+    assert retry == {"period_init_ms": 500, "period_max_ms": 500, "period_increase_factor": 2.0}
+
+
 def test_router_restart_and_a_cut_link_lose_nothing_and_double_nothing(tmp_path: Path) -> None:
     router_port, proxy_port = free_port(), free_port()
     state_dir = tmp_path / "state"
@@ -99,7 +105,8 @@ def test_router_restart_and_a_cut_link_lose_nothing_and_double_nothing(tmp_path:
     proxy = TcpProxy(proxy_port, router_port)
     daemon = start_daemon(proxy_port, state_dir)
     client = ZenohSettings(
-        mode="client", connect=(f"tcp/127.0.0.1:{router_port}",), multicast_scouting=False
+        mode="client", connect=(f"tcp/127.0.0.1:{router_port}",), multicast_scouting=False,
+        reconnect_max_s=0.5,
     )
     session = zenoh.open(client.zenoh_config())
     try:
