@@ -24,7 +24,9 @@ def health() -> HealthPublic:
 def ready(service: ServiceDep) -> JSONResponse:
     """Ready: 200 once the JIT is warmed up and the state loaded, else 503 with the reason.
 
-    Over Zenoh (``lubtwin api``), ready also means the daemon serving the line answers.
+    Over Zenoh (``lubtwin api``), ready also means the daemon serving the line answers. Beside
+    the daemon (``lubtwin daemon --http``), a storage fault (its journal or snapshot writes
+    fail, e.g. the disk is full) is a 503 too, with the reason; reads keep answering.
     """
     readiness = service.readiness()
     return JSONResponse(readiness.model_dump(), status_code=200 if readiness.ready else 503)
