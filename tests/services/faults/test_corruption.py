@@ -99,21 +99,35 @@ def test_a_corrupt_newest_snapshot_falls_back_to_the_previous_one_and_the_journa
     positions = snapshot_positions(state)
     assert len(positions) >= 2
     newest = positions[-1]
+    # rebuilt without free pages, so each snapshot's bytes lie in the file once (freed pages
+    # keep stale copies, and retention's incremental vacuum moves pages)
+    db = sqlite3.connect(state / "journal.sqlite3")
+    db.execute("VACUUM")
+    db.close()
     data = snapshot_bytes(state, newest)
     # a run of bytes of the newest snapshot's blob found nowhere else in the file (the
     # snapshots before it share most of their bytes)
     raw = (state / "journal.sqlite3").read_bytes()
+    others = [snapshot_bytes(state, pos) for pos in positions[:-1]]
     window = next(
         w for start in range(len(data) // 2, len(data) - 64, 64)
-        if raw.count(w := data[start:start + 64]) == 1
+        if raw.count(w := data[start:start + 64]) == 1 and not any(w in o for o in others)
     )
     flip_byte_in_file(state / "journal.sqlite3", window, 20)
+    journal = Journal(state / "journal.sqlite3")
+    try:  # the damage is where it was meant to be: the newest snapshot, only
+        assert [ok for _, _, ok in journal.snapshots_newest_first("demo")] == [
+            False, *[True] * (len(positions) - 1)
+        ]
+    finally:
+        journal.close()
     with caplog.at_level(logging.WARNING, logger="services.daemon.daemon"):
         got, seq = restored_state(state)
     want = reference(EVENTS)
     assert got == want.model.snapshot().to_bytes() and seq == want.seq
     assert f"fell back to the snapshot at journal position {positions[-2]}" in caplog.text
-    assert journaled_ids(state) == [event_id for _, event_id, _ in EVENTS]
+    stored = journaled_ids(state)  # retention keeps the journal back to the oldest snapshot
+    assert stored and stored == [event_id for _, event_id, _ in EVENTS][-len(stored):]
 
 
 def test_no_usable_snapshot_refuses_to_start_naming_each(tmp_path: Path) -> None:

@@ -93,7 +93,7 @@ def test_disk_full_no_ack_an_error_and_503_then_resent_events_are_taken(
     assert all("database or disk is full" in r["reason"] and "not stored" in r["reason"]
                for r in reports)
     assert acked() == {i for _, i, _ in first}, "an event that was not stored was acked"
-    assert journaled_ids(daemon.settings.state_dir) == [i for _, i, _ in first]
+    assert not set(journaled_ids(daemon.settings.state_dir)) & {i for _, i, _ in during}
     ready = client.get("/ready")
     assert ready.status_code == 503
     assert "disk is full" in ready.json()["reason"]
@@ -106,7 +106,9 @@ def test_disk_full_no_ack_an_error_and_503_then_resent_events_are_taken(
     assert not any(a["duplicate"] for a in acks.json())
     daemon.stop()
     # nothing acked lost, nothing stored twice, the state of an uninterrupted run
-    assert journaled_ids(daemon.settings.state_dir) == [i for _, i, _ in EVENTS]
+    # (retention keeps the journal back to the oldest kept snapshot: a suffix, each once)
+    stored = journaled_ids(daemon.settings.state_dir)
+    assert stored and stored == [i for _, i, _ in EVENTS][-len(stored):]
     restarted = Daemon(daemon.settings.model_copy(update={"zenoh": listen_settings(free_port())}),
                        [load_line("demo")])
     restarted.start()
