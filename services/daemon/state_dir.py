@@ -23,6 +23,7 @@ from typing import Any
 from schemas.line import LineConfig
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.state_codec import StateError, restore_handler
+from services.daemon.journal import row_crc32, snapshot_sha256
 from services.log.retention import line_day_logs
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -116,7 +117,8 @@ def _utc(ns: int) -> str:
 def verify_state(state_dir: Path, settings: HandlerSettings | None = None) -> list[str]:
     """What is wrong with a state directory (an empty list: nothing).
 
-    Per line: every kept snapshot restores; no journal position after the oldest kept
+    Per line: every kept snapshot and journal entry after the oldest one matches its stored
+    checksum; every kept snapshot restores; no journal position after the oldest kept
     snapshot is missing (one at or before another line's oldest snapshot may have been
     compacted with that line); the newest snapshot plus the journal after it replays; and
     every older kept snapshot plus the journal after it gives the same state, byte for byte.
@@ -154,14 +156,27 @@ def _verify_line(
             f"{_ranges(missing)}"
         )
     snapshots = db.execute(
-        "SELECT pos, data FROM snapshots WHERE line = ? ORDER BY pos DESC", (line,)
+        "SELECT pos, data, sha256 FROM snapshots WHERE line = ? ORDER BY pos DESC", (line,)
     ).fetchall()
     entries = db.execute(
-        "SELECT pos, kind, topic, payload FROM events WHERE line = ? AND pos > ? ORDER BY pos",
+        "SELECT pos, kind, topic, payload, crc32 FROM events WHERE line = ? AND pos > ? "
+        "ORDER BY pos",
         (line, oldest),
     ).fetchall()
-    starts: list[tuple[int, bytes | None]] = [(int(p), bytes(d)) for p, d in snapshots]
-    if not starts:  # the whole journal is the state: the missing check covered it from 1
+    # the checksums the journal stores (NULL in a journal older than them: not checked)
+    bad_rows = [
+        int(pos) for pos, kind, topic, payload, crc in entries
+        if crc is not None and row_crc32(line, kind, topic, bytes(payload)) != crc
+    ]
+    if bad_rows:
+        problems.append(f"line {line}: journal entries failing their checksum: {_ranges(bad_rows)}")
+    starts: list[tuple[int, bytes | None]] = []
+    for pos, data, sha in snapshots:
+        if sha is not None and snapshot_sha256(bytes(data)) != sha:
+            problems.append(f"line {line}: the snapshot at pos {pos} fails its checksum")
+            continue
+        starts.append((int(pos), bytes(data)))
+    if not snapshots:  # the whole journal is the state: the missing check covered it from 1
         starts = [(0, None)]
     states: list[tuple[int, bytes]] = []
     for pos, data in starts:
@@ -173,7 +188,7 @@ def _verify_line(
         except StateError as exc:
             problems.append(f"line {line}: the snapshot at pos {pos} does not restore: {exc}")
             continue
-        for entry_pos, kind, topic, payload in entries:
+        for entry_pos, kind, topic, payload, _ in entries:
             if entry_pos <= pos:
                 continue
             try:

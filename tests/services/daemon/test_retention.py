@@ -2,6 +2,7 @@
 and a daemon that restarts after compaction, or from an export taken while it writes, holds
 the uninterrupted state bit for bit."""
 
+import hashlib
 import os
 import sqlite3
 from collections.abc import Iterator
@@ -234,12 +235,37 @@ def test_verify_names_a_journal_gap_and_a_snapshot_that_does_not_restore(tmp_pat
         newest, oldest = (p for (p,) in db.execute(
             "SELECT pos FROM snapshots WHERE line = 'demo' ORDER BY pos DESC"))
         db.execute("DELETE FROM events WHERE pos = ?", (oldest + 2,))
-        db.execute("UPDATE snapshots SET data = ? WHERE pos = ?", (b"garbage", newest))
+        # garbage under a matching checksum: stored so, it must still fail to restore
+        db.execute("UPDATE snapshots SET data = ?, sha256 = ? WHERE pos = ?",
+                   (b"garbage", hashlib.sha256(b"garbage").hexdigest(), newest))
     problems = verify_state(state_dir)
     assert any(f"missing after the oldest snapshot (pos {oldest}): {oldest + 2}" in p
                for p in problems), problems
     assert any(f"snapshot at pos {newest} does not restore" in p for p in problems), problems
     assert main(["state", "verify", str(state_dir)]) == 1
+
+
+def test_verify_checks_the_stored_checksums_of_snapshots_and_journal_entries(tmp_path: Path) -> None:
+    state_dir = tmp_path / "state"
+    daemon = Daemon(settings(state_dir, mcap_log=False), [load_line("demo")])
+    daemon.start()
+    try:
+        feed(daemon, events(10))
+    finally:
+        daemon.stop()
+    assert verify_state(state_dir) == []
+    with sqlite3.connect(state_dir / "journal.sqlite3") as db:
+        oldest = min(p for (p,) in db.execute("SELECT pos FROM snapshots WHERE line = 'demo'"))
+        data, = db.execute("SELECT data FROM snapshots WHERE pos = ?", (oldest,)).fetchone()
+        flipped = bytearray(data)
+        flipped[len(flipped) // 2] ^= 0x01  # one bit, the checksum left as it was
+        db.execute("UPDATE snapshots SET data = ? WHERE pos = ?", (bytes(flipped), oldest))
+        payload, = db.execute("SELECT payload FROM events WHERE pos = ?", (oldest + 1,)).fetchone()
+        db.execute("UPDATE events SET payload = ? WHERE pos = ?",
+                   (bytes(payload).replace(b"0", b"1", 1), oldest + 1))
+    problems = verify_state(state_dir)
+    assert any(f"snapshot at pos {oldest} fails its checksum" in p for p in problems), problems
+    assert any(f"journal entries failing their checksum: {oldest + 1}" in p for p in problems), problems
 
 
 def test_import_refuses_a_non_empty_directory_and_a_damaged_export(tmp_path: Path) -> None:
