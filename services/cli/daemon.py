@@ -14,6 +14,7 @@ from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import JournalError
 from services.daemon.settings import DaemonSettings
+from services.daemon.state_lock import StateDirLocked
 
 
 def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -143,7 +144,7 @@ def start_with_api(
     return daemon, server
 
 
-START_ERRORS = (DaemonError, JournalError, ApiServerError, ValueError)
+START_ERRORS = (DaemonError, JournalError, StateDirLocked, ApiServerError, ValueError)
 """Why a daemon may not start: reported as one message, exit code 2."""
 
 

@@ -57,6 +57,7 @@ from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
 from services.daemon.journal import Journal, StorageFull
 from services.daemon.settings import DaemonSettings
+from services.daemon.state_lock import StateLock
 from services.log.layout import event_time_of
 from services.log.reader import read_day
 from services.log.retention import prune_day_logs
@@ -135,7 +136,13 @@ class Daemon:
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._declared: list[Any] = []
-        self.journal = Journal(settings.state_dir / "journal.sqlite3")
+        # one owner per state directory, before the journal or any MCAP file is touched
+        self._state_lock: StateLock | None = StateLock.acquire(settings.state_dir)
+        try:
+            self.journal = Journal(settings.state_dir / "journal.sqlite3")
+        except BaseException:
+            self._release_state_dir()
+            raise
         self.ready = threading.Event()
         # storage faults by operation ("append", "save_snapshot"): set when a write could
         # not be committed, cleared by the next one that is; /ready reports them
@@ -164,6 +171,7 @@ class Daemon:
         except BaseException:
             self._close_session()
             self.journal.close()
+            self._release_state_dir()
             raise
         self.ready.set()
         log.info("lubtwin daemon ready: lines %s", sorted(self.lines))
@@ -180,7 +188,13 @@ class Daemon:
                     runtime.log.close()
         self._close_session()
         self.journal.close()
+        self._release_state_dir()
         log.info("lubtwin daemon stopped; state saved in %s", self.settings.state_dir)
+
+    def _release_state_dir(self) -> None:
+        if self._state_lock is not None:
+            self._state_lock.release()
+            self._state_lock = None
 
     def _close_session(self) -> None:
         for entity in reversed(self._declared):

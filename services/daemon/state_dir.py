@@ -24,6 +24,7 @@ from schemas.line import LineConfig
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.state_codec import StateError, restore_handler
 from services.daemon.journal import row_crc32, snapshot_sha256
+from services.daemon.state_lock import LOCK_NAME, StateDirLocked, StateLock
 from services.log.retention import line_day_logs
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -275,9 +276,24 @@ def export_state(state_dir: Path, out: Path, log_dir: Path | None = None) -> dic
 
 
 def import_state(archive: Path, state_dir: Path) -> dict[str, Any]:
-    """Restore an export into ``state_dir``, which must be empty or absent; the manifest."""
+    """Restore an export into ``state_dir``, which must be empty or absent; the manifest.
+
+    The import holds the directory's lock: one a daemon holds is refused (a lock file left
+    by a stopped daemon does not count as content).
+    """
     state_dir = Path(state_dir)
-    if state_dir.exists() and (not state_dir.is_dir() or any(state_dir.iterdir())):
+    if state_dir.exists() and not state_dir.is_dir():
+        raise StateDirError(f"{state_dir} is not a directory")
+    try:
+        lock = StateLock.acquire(state_dir, owner="lubtwin state import")
+    except StateDirLocked as exc:
+        raise StateDirError(f"cannot import: {exc}") from None
+    with lock:
+        return _import_locked(Path(archive), state_dir)
+
+
+def _import_locked(archive: Path, state_dir: Path) -> dict[str, Any]:
+    if any(p.name != LOCK_NAME for p in state_dir.iterdir()):
         raise StateDirError(
             f"{state_dir} is not empty: import restores into an empty or new directory only "
             "(move the old state away first)"
