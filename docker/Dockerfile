@@ -5,12 +5,13 @@
 #   docker run --rm -p 8000:8000 lubtwin daemon --config demo --http 0.0.0.0:8000
 FROM python:3.11-slim AS build
 WORKDIR /src
-COPY pyproject.toml README.md ./
+# constraints.txt: the exact versions lubtwin is tested with (scripts/lock.sh)
+COPY pyproject.toml README.md constraints.txt ./
 COPY twin ./twin
 COPY services ./services
 COPY schemas ./schemas
 RUN python -m pip install --no-cache-dir --upgrade pip \
- && python -m pip wheel --no-cache-dir --wheel-dir /wheels .
+ && python -m pip wheel --no-cache-dir -c constraints.txt --wheel-dir /wheels .
 
 FROM python:3.11-slim
 # libgomp1: a thread-safe numba threading layer (omp); the fallback workqueue layer aborts
@@ -20,7 +21,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
  && useradd --create-home --uid 10001 lubtwin \
  && install -d -o lubtwin -g lubtwin /var/lib/lubtwin
 COPY --from=build /wheels /wheels
-RUN python -m pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
+COPY --from=build /src/constraints.txt /tmp/constraints.txt
+RUN python -m pip install --no-cache-dir --no-index --find-links /wheels -c /tmp/constraints.txt \
+      /wheels/*.whl && rm -rf /wheels /tmp/constraints.txt
 WORKDIR /app
 # line configs and the bundled demo day (configs/days/) for `lubtwin replay`
 COPY configs ./configs

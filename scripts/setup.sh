@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
-# Create .venv (if missing) and install lubtwin with its dev extras into it.
-# Shared by scripts/demo.sh and scripts/test.sh; needs only python3 (>= 3.11) and PyPI.
+# Create .venv (if missing) and install lubtwin with its dev extras into it, at the versions
+# pinned in constraints.txt (scripts/lock.sh re-locks). Shared by scripts/demo.sh and
+# scripts/test.sh; needs only python3 (>= 3.11) and PyPI.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
+# the stamp holds a digest of what the install is made from: a changed pyproject.toml or
+# constraints.txt (edited, pulled, checked out: mtimes would not tell) re-installs
 stamp=.venv/.lubtwin-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+digest=$(.venv/bin/python -c 'import hashlib, sys
+h = hashlib.sha256()
+for name in sys.argv[1:]:
+    h.update(open(name, "rb").read())
+print(h.hexdigest())' pyproject.toml constraints.txt)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
-  .venv/bin/python -m pip install --quiet -e '.[dev]'
-  touch "$stamp"
+  .venv/bin/python -m pip install --quiet -c constraints.txt -e '.[dev]'
+  echo "$digest" > "$stamp"
 fi

@@ -2,18 +2,22 @@
 
 - every Zenoh config parses with Zenoh's own parser (unknown keys are errors);
 - the compose files name the lubtwin commands with options the CLI takes, mount files that
-  exist, and pin the zenohd image to the eclipse-zenoh version lubtwin runs on;
+  exist, and pin the zenohd image to the eclipse-zenoh version locked in ``constraints.txt``;
+- ``constraints.txt`` pins every dependency exactly, and the set-up script and the Docker
+  build install with it;
 - the secure router config does what it says, run in this process (the same Zenoh core as
   zenohd): certificates from ``make-certs.sh``, a daemon, an API source, a feeder and a viewer
   each with its role's certificate; the roles get what they need, and no more.
 """
 
 import datetime as dt
-import importlib.metadata
 import json
+import re
 import shutil
 import subprocess
+import sys
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +52,70 @@ def compose(name: str) -> dict[str, Any]:
     return loaded
 
 
+def locked() -> dict[str, str]:
+    """``constraints.txt`` as {normalised name: version}; every line must be an exact pin."""
+    pins: dict[str, str] = {}
+    for raw in (ROOT / "constraints.txt").read_text().splitlines():
+        line = raw.split("#", 1)[0].strip()
+        if line:
+            match = re.fullmatch(r"([A-Za-z0-9][A-Za-z0-9._-]*)==([A-Za-z0-9.+!-]+)", line)
+            assert match, f"constraints.txt: {raw!r} is not an exact pin (name==version)"
+            pins[normalised(match[1])] = match[2]
+    return pins
+
+
+def normalised(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def test_constraints_pin_every_dependency_and_every_install_uses_them() -> None:
+    pins = locked()
+    assert "eclipse-zenoh" in pins
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = [*project["dependencies"], *project["optional-dependencies"]["dev"]]
+    for requirement in wanted:
+        name = normalised(re.split(r"[<>=!~\[; ]", requirement, maxsplit=1)[0])
+        assert name in pins, f"{name} is a dependency but not in constraints.txt (bash scripts/lock.sh)"
+    setup = (ROOT / "scripts" / "setup.sh").read_text()
+    assert "pip install --quiet -c constraints.txt -e '.[dev]'" in setup
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    assert "pip wheel --no-cache-dir -c constraints.txt" in dockerfile
+    assert "-c /tmp/constraints.txt" in dockerfile
+    assert "scripts/setup.sh" in (ROOT / "scripts" / "test.sh").read_text()
+    assert "scripts/test.sh" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_setup_reinstalls_when_the_constraints_or_the_project_change(tmp_path: Path) -> None:
+    """scripts/setup.sh, run for real on a copy, with a .venv whose python logs pip calls."""
+    (tmp_path / "scripts").mkdir()
+    shutil.copy(ROOT / "scripts" / "setup.sh", tmp_path / "scripts" / "setup.sh")
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    shutil.copy(ROOT / "constraints.txt", tmp_path / "constraints.txt")
+    fake = tmp_path / ".venv" / "bin" / "python"
+    fake.parent.mkdir(parents=True)
+    log = tmp_path / "pip.log"
+    fake.write_text(
+        "#!/usr/bin/env bash\n"
+        f'if [ "$1" = "-m" ]; then echo "$*" >> {log}; exit 0; fi\n'
+        f'exec {sys.executable} "$@"\n'
+    )
+    fake.chmod(0o755)
+
+    def installs() -> list[str]:
+        log.unlink(missing_ok=True)
+        subprocess.run(["bash", "scripts/setup.sh"], cwd=tmp_path, check=True, timeout=60)
+        return [c for c in (log.read_text().splitlines() if log.exists() else []) if "-e" in c]
+
+    assert installs() == ["-m pip install --quiet -c constraints.txt -e .[dev]"]
+    assert installs() == []  # nothing changed: no install
+    with (tmp_path / "constraints.txt").open("a") as f:
+        f.write("# relocked\n")
+    assert len(installs()) == 1  # the constraints changed (whatever the mtimes say)
+    assert installs() == []
+    (tmp_path / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text() + "\n")
+    assert len(installs()) == 1
+
+
 def test_zenoh_configs_are_valid_for_zenoh() -> None:
     configs = sorted((DOCKER / "zenoh").glob("*.json5"))
     assert {p.name for p in configs} >= {"router.json5", "router-secure.json5", "client.json5",
@@ -62,7 +130,7 @@ def test_compose_runs_lubtwin_commands_the_cli_takes() -> None:
     assert set(secure["services"]) <= set(base["services"])
     router = base["services"]["zenoh-router"]["image"]
     pinned = router.rsplit(":-", 1)[1].rstrip("}")
-    assert router.startswith("eclipse/zenoh:") and pinned == importlib.metadata.version("eclipse-zenoh")
+    assert router.startswith("eclipse/zenoh:") and pinned == locked()["eclipse-zenoh"]
     parser = build_parser()
     for name, service in [*base["services"].items(), *secure["services"].items()]:
         if "command" in service and name != "zenoh-router":
