@@ -28,7 +28,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "--config", action="append", required=True, metavar="LINE",
         help="line config (path or name in configs/lines/); repeat for several lines",
     )
-    parser.add_argument("--state-dir", type=Path, default=None, help="journal and snapshots")
+    parser.add_argument(
+        "--state-dir", type=Path, default=None, metavar="DIR",
+        help="journal, snapshots and (unless --log-dir) MCAP logs (default ./state)",
+    )
     add_zenoh_arguments(parser)
     parser.add_argument(
         "--as-line", default=None, metavar="NAME",
@@ -38,10 +41,19 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "--from-mcap", type=Path, default=None, metavar="FILE",
         help="start (with an empty --state-dir) from the twin state a day file begins with",
     )
-    parser.add_argument("--log-dir", type=Path, default=None, help="MCAP logs (default state/mcap)")
+    parser.add_argument(
+        "--log-dir", type=Path, default=None, metavar="DIR",
+        help="MCAP day logs (default <state-dir>/mcap, i.e. the mcap folder in --state-dir)",
+    )
     parser.add_argument("--no-mcap-log", action="store_true", help="do not log to MCAP")
-    parser.add_argument("--reorder-window", type=float, default=None, metavar="S")
-    parser.add_argument("--dispense-wait", type=float, default=None, metavar="S")
+    parser.add_argument(
+        "--reorder-window", type=float, default=None, metavar="S",
+        help="event time within which a late event is put in its place (default 120 s)",
+    )
+    parser.add_argument(
+        "--dispense-wait", type=float, default=None, metavar="S",
+        help="event time a dispense waits for its train's passage (default 1800 s)",
+    )
     parser.add_argument(
         "--dedupe-horizon", type=float, default=None, metavar="S",
         help="event time an accepted id is remembered against re-sends (default 7 days)",

@@ -46,7 +46,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     parser.add_argument("--asap", action="store_true", help="replay as fast as the twin keeps up")
     parser.add_argument("--day", type=Path, default=DEMO_DAY, help="traffic day file to replay")
-    parser.add_argument("--state-dir", type=Path, default=Path("out/demo-state"))
+    parser.add_argument(
+        "--state-dir", type=Path, default=Path("out/demo-state"), metavar="DIR",
+        help="the demo twin's state, emptied at start unless --keep (default out/demo-state)",
+    )
     parser.add_argument("--keep", action="store_true", help="keep the demo state of the last run")
     parser.add_argument(
         "--exit-after-replay", action="store_true", help="stop once the day is replayed",

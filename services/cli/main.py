@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from schemas.loading import ConfigError
+from services.api.service import package_version
 from services.cli import api, daemon, demo, record, replay, simulate, state, traffic
 from services.cli.exits import fail
 from services.tools.simulate.plan import SimulationError
@@ -35,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"lubtwin {package_version('lubtwin')}",
+        help="print the package version (as the API's /version reports it) and exit",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add_parser in SUBCOMMANDS:

@@ -30,7 +30,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     inspect = actions.add_parser("inspect", help="lines, journal range and size, snapshots, day logs")
-    inspect.add_argument("state_dir", type=Path, metavar="DIR")
+    inspect.add_argument("state_dir", type=Path, metavar="DIR", help="the daemon's --state-dir")
     inspect.add_argument("--log-dir", type=Path, default=None, help="MCAP logs (default DIR/mcap)")
     inspect.add_argument("--json", action="store_true", help="print JSON")
     inspect.set_defaults(run=_inspect)
@@ -40,19 +40,33 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         description="Exit 1 and name each problem if the state is not usable. Replays with the "
         "daemon's event-time settings (LUBTWIN_REORDER_WINDOW_S, ... or the options).",
     )
-    verify.add_argument("state_dir", type=Path, metavar="DIR")
-    verify.add_argument("--reorder-window", type=float, default=None, metavar="S")
-    verify.add_argument("--dispense-wait", type=float, default=None, metavar="S")
-    verify.add_argument("--dedupe-horizon", type=float, default=None, metavar="S")
+    verify.add_argument("state_dir", type=Path, metavar="DIR", help="the daemon's --state-dir")
+    verify.add_argument(
+        "--reorder-window", type=float, default=None, metavar="S",
+        help="the daemon's reorder window, if not the default 120 s",
+    )
+    verify.add_argument(
+        "--dispense-wait", type=float, default=None, metavar="S",
+        help="the daemon's dispense wait, if not the default 1800 s",
+    )
+    verify.add_argument(
+        "--dedupe-horizon", type=float, default=None, metavar="S",
+        help="the daemon's dedupe horizon, if not the default 7 days",
+    )
     verify.set_defaults(run=_verify)
     export = actions.add_parser("export", help="a consistent backup (.tar.gz), daemon running or not")
-    export.add_argument("state_dir", type=Path, metavar="DIR")
-    export.add_argument("--out", type=Path, required=True, metavar="FILE")
+    export.add_argument("state_dir", type=Path, metavar="DIR", help="the daemon's --state-dir")
+    export.add_argument(
+        "--out", type=Path, required=True, metavar="FILE", help="the backup to write (.tar.gz)",
+    )
     export.add_argument("--log-dir", type=Path, default=None, help="MCAP logs (default DIR/mcap)")
     export.set_defaults(run=_export)
     restore = actions.add_parser("import", help="restore an export into an empty --state-dir")
-    restore.add_argument("archive", type=Path, metavar="FILE")
-    restore.add_argument("--state-dir", type=Path, required=True, metavar="DIR")
+    restore.add_argument("archive", type=Path, metavar="FILE", help="a `state export` backup")
+    restore.add_argument(
+        "--state-dir", type=Path, required=True, metavar="DIR",
+        help="the empty (or new) state directory to restore into",
+    )
     restore.set_defaults(run=_import)
 
 

@@ -7,7 +7,8 @@ from services.bus.settings import ZenohSettings
 
 
 def add_zenoh_arguments(
-    parser: argparse.ArgumentParser, *, connect_required: bool = False, connect_help: str | None = None
+    parser: argparse.ArgumentParser, *, connect_required: bool = False, connect_help: str | None = None,
+    listen_help: str | None = None,
 ) -> None:
     """``--zenoh-config``, ``--mode``, ``--listen``, ``--connect``, ``--no-multicast``, ``--reconnect-max-s``.
 
@@ -15,12 +16,22 @@ def add_zenoh_arguments(
     (``api`` reads a daemon elsewhere).
     """
     group = parser.add_argument_group("Zenoh")
-    group.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
-    group.add_argument("--mode", choices=("peer", "client", "router"), default=None)
-    group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     group.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT",
-        required=connect_required, help=connect_help,
+        "--zenoh-config", type=Path, default=None, metavar="FILE",
+        help="Zenoh JSON5 config file to start from; the options below override it",
+    )
+    group.add_argument(
+        "--mode", choices=("peer", "client", "router"), default=None,
+        help="Zenoh mode (default peer; client needs --connect to a router)",
+    )
+    group.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT",
+        help=listen_help or "endpoint to listen on, e.g. tcp/127.0.0.1:7447; repeatable",
+    )
+    group.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", required=connect_required,
+        help=connect_help or "endpoint of a router or peer to connect to, e.g. "
+        "tcp/127.0.0.1:7447; repeatable",
     )
     group.add_argument("--no-multicast", action="store_true", help="turn off multicast scouting")
     group.add_argument(

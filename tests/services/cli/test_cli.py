@@ -1,8 +1,10 @@
 """The command line's shared pieces: subcommands, Zenoh options, signals."""
 
+import argparse
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +54,55 @@ def test_signals_set_the_stop_event_and_the_earlier_callbacks_come_back() -> Non
         assert stop.is_set()
         assert signal.getsignal(signal.SIGINT) is not before[1]
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """Every subcommand's parser, by its name, nested ones as ``state verify``."""
+    found: dict[str, argparse.ArgumentParser] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found[name] = sub
+                found.update({f"{name} {k}": v for k, v in _subparsers(sub).items()})
+    return found
+
+
+def test_every_option_of_every_subcommand_has_help() -> None:
+    parser = build_parser()
+    parsers = {"lubtwin": parser, **_subparsers(parser)}
+    assert {"daemon", "demo", "replay", "record", "api"} <= set(parsers)
+    missing = [
+        f"{name}: {'/'.join(action.option_strings)}"
+        for name, sub in parsers.items() for action in sub._actions
+        if action.option_strings and action.help in (None, "", argparse.SUPPRESS)
+        and not isinstance(action, argparse._HelpAction)
+    ]
+    assert not missing, "options without help:\n" + "\n".join(missing)
+    # positional arguments say what they are too
+    bare = [
+        f"{name}: {action.dest}" for name, sub in parsers.items() for action in sub._actions
+        if not action.option_strings and not isinstance(action, argparse._SubParsersAction)
+        and not action.help
+    ]
+    assert not bare, "arguments without help:\n" + "\n".join(bare)
+
+
+def test_log_dir_help_states_the_settings_default(tmp_path: Path) -> None:
+    from services.cli.daemon import settings_from_args
+
+    daemon = _subparsers(build_parser())["daemon"]
+    (log_dir,) = [a for a in daemon._actions if "--log-dir" in a.option_strings]
+    args = build_parser().parse_args(["daemon", "--config", "demo", "--state-dir", str(tmp_path)])
+    assert settings_from_args(args).mcap_dir == tmp_path / "mcap"
+    assert log_dir.help is not None and "<state-dir>/mcap" in log_dir.help
+
+
+def test_version_prints_the_package_version(capsys: pytest.CaptureFixture[str]) -> None:
+    from services.api.service import package_version
+
+    with pytest.raises(SystemExit) as stopped:
+        build_parser().parse_args(["--version"])
+    assert stopped.value.code == 0
+    version = package_version("lubtwin")
+    assert version != "unknown"
+    assert capsys.readouterr().out.strip() == f"lubtwin {version}"
