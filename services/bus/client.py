@@ -13,7 +13,7 @@ import numpy.typing as npt
 import zenoh
 
 from schemas.events import FieldMeta
-from services.bus.codec import decode_field, decode_json, snapshot_seq
+from services.bus.codec import ENCODING_JSON, decode_field, decode_json, snapshot_seq
 from services.bus.keys import QUANTITIES, LineKeys, Quantity
 
 
@@ -125,7 +125,9 @@ class TwinClient:
         try:
             if payload is None:
                 return list(self.session.get(key, timeout=self._t(timeout_s)))
-            return list(self.session.get(key, payload=payload, timeout=self._t(timeout_s)))
+            return list(self.session.get(
+                key, payload=payload, encoding=ENCODING_JSON, timeout=self._t(timeout_s)
+            ))
         except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
             raise QueryFailed(f"the Zenoh query on {key} failed: {exc}") from None
 

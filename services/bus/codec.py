@@ -6,6 +6,10 @@
 - acks, error reports: ``Ack`` and ``ErrorReport`` JSON;
 - summaries and query answers: compact JSON (``json_bytes``);
 - the state snapshot: ``TwinHandler.snapshot()`` bytes with ``{"seq": n}`` attached.
+
+Every sample and reply says which with its Zenoh encoding (``ENCODING_*``):
+``application/json`` for JSON, ``application/octet-stream;f32le`` for a field (the
+``FieldMeta`` attachment gives its layout), ``application/octet-stream;npz`` for the snapshot.
 """
 
 import json
@@ -13,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import zenoh
 
 from schemas.events import (
     Ack,
@@ -24,6 +29,17 @@ from schemas.events import (
 )
 from services.bus.keys import Quantity
 from services.core.outputs import FieldUpdate
+
+# ----- encodings ---------------------------------------------------------------------------
+ENCODING_JSON = zenoh.Encoding.APPLICATION_JSON
+"""Events, commands, acks, error reports, summaries, query answers."""
+ENCODING_FIELD = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("f32le")
+"""A rail's field: float32 little-endian values, one per segment, ``FieldMeta`` attached."""
+ENCODING_SNAPSHOT = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("npz")
+"""The twin state: a numpy ``.npz`` archive (``TwinHandler.snapshot()``), ``{"seq"}`` attached."""
+ENCODING_TEXT = zenoh.Encoding.TEXT_PLAIN
+"""A query's error reply that is a plain message."""
+
 
 
 # ----- fields ----------------------------------------------------------------------------

@@ -36,6 +36,10 @@ from schemas.line import LineConfig
 from services.bus.auth import key_matches
 from services.bus.client import TwinClient
 from services.bus.codec import (
+    ENCODING_FIELD,
+    ENCODING_JSON,
+    ENCODING_SNAPSHOT,
+    ENCODING_TEXT,
     encode_field,
     encode_message,
     json_bytes,
@@ -293,12 +297,16 @@ class Daemon:
         assert self.session is not None
         session, keys = self.session, runtime.keys
         block = zenoh.CongestionControl.BLOCK
-        published = [keys.summary, keys.errors, keys.acks]
+        published = [(k, ENCODING_JSON) for k in (keys.summary, keys.errors, keys.acks)]
         for track in runtime.line.geometry:
             for rail in ("left", "right"):
-                published += [keys.field("mu", track, rail), keys.field("lubricant_mg", track, rail)]
-        for key in published:
-            publisher = session.declare_publisher(key, congestion_control=block, express=True)
+                published += [
+                    (keys.field(quantity, track, rail), ENCODING_FIELD) for quantity in QUANTITIES
+                ]
+        for key, encoding in published:  # the publisher's encoding goes with each of its puts
+            publisher = session.declare_publisher(
+                key, encoding=encoding, congestion_control=block, express=True
+            )
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
         # One subscriber for both event kinds: its callbacks run on one thread, in the order
@@ -338,9 +346,11 @@ class Daemon:
             reply_key = runtime.keys.command_lubricator
             try:
                 answer = self._command(runtime, query)
-                query.reply(reply_key, json_bytes(answer))
+                query.reply(reply_key, json_bytes(answer), encoding=ENCODING_JSON)
             except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
-                query.reply_err(json_bytes({"accepted": False, "reason": str(exc)}))
+                query.reply_err(
+                    json_bytes({"accepted": False, "reason": str(exc)}), encoding=ENCODING_JSON
+                )
             finally:
                 query.drop()  # type: ignore[no-untyped-call]
 
@@ -399,11 +409,11 @@ class Daemon:
             try:
                 asked = zenoh.KeyExpr(str(query.key_expr))
                 with self._lock:
-                    for key, payload, attachment in self._state_replies(runtime, asked):
-                        query.reply(key, payload, attachment=attachment)
+                    for key, payload, attachment, encoding in self._state_replies(runtime, asked):
+                        query.reply(key, payload, encoding=encoding, attachment=attachment)
             except Exception as exc:  # noqa: BLE001
                 log.exception("state query failed")
-                query.reply_err(str(exc).encode())
+                query.reply_err(str(exc).encode(), encoding=ENCODING_TEXT)
             finally:
                 query.drop()  # type: ignore[no-untyped-call]
 
@@ -411,16 +421,20 @@ class Daemon:
 
     def _state_replies(
         self, runtime: LineRuntime, asked: zenoh.KeyExpr
-    ) -> list[tuple[str, bytes, bytes | None]]:
+    ) -> list[tuple[str, bytes, bytes | None, zenoh.Encoding]]:
         name, handler, keys = runtime.name, runtime.handler, runtime.keys
-        replies: list[tuple[str, bytes, bytes | None]] = []
+        replies: list[tuple[str, bytes, bytes | None, zenoh.Encoding]] = []
         snapshot_key = keys.state_snapshot
         if str(asked) == snapshot_key:
-            return [(snapshot_key, handler.snapshot(), snapshot_attachment(handler.seq))]
+            return [(
+                snapshot_key, handler.snapshot(), snapshot_attachment(handler.seq),
+                ENCODING_SNAPSHOT,
+            )]
         summary_key = keys.state_summary
         if asked.intersects(zenoh.KeyExpr(summary_key)):
             replies.append(
-                (summary_key, json_bytes(line_summary(handler, runtime.track_summaries)), None)
+                (summary_key, json_bytes(line_summary(handler, runtime.track_summaries)), None,
+                 ENCODING_JSON)
             )
         for track in runtime.line.geometry:
             for update in handler.current_fields(track):
@@ -430,7 +444,7 @@ class Daemon:
                         payload, attachment = encode_field(
                             update, name, quantity, runtime.line.dx_m
                         )
-                        replies.append((key, payload, attachment))
+                        replies.append((key, payload, attachment, ENCODING_FIELD))
         return replies
 
     # ----- the worker --------------------------------------------------------------------

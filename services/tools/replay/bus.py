@@ -16,7 +16,7 @@ import zenoh
 from pydantic import ValidationError
 
 from services.bus.client import BusClientError, TwinClient
-from services.bus.codec import decode_ack, decode_error_report, json_bytes
+from services.bus.codec import ENCODING_JSON, decode_ack, decode_error_report, json_bytes
 from services.bus.keys import LineKeys, rename
 from services.core.handler import TwinHandler
 from services.core.state_codec import StateError, restore_handler
@@ -273,7 +273,7 @@ def replay_to_bus(
             publisher = publishers.get(key)
             if publisher is None:
                 publisher = session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.BLOCK
+                    key, encoding=ENCODING_JSON, congestion_control=zenoh.CongestionControl.BLOCK
                 )
                 publishers[key] = publisher
                 declared.append(publisher)

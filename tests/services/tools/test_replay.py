@@ -143,10 +143,17 @@ def test_bus_replay_keeps_the_recorded_spacing_scaled_by_speed(
     records = list(selection.select(day.inputs(), "demo"))
     span_s = (records[-1].receive_time_ns - records[0].receive_time_ns) / 1e9
     assert span_s > 300
+    encodings: set[str] = set()
     with zenoh.open(client_config(port)) as session:
+        # a third party sees the events as JSON (README, topic table)
+        watcher = session.declare_subscriber(
+            "lubtwin/demo-replay/events/**", lambda s: encodings.add(str(s.encoding))
+        )
         report = replay_to_bus(day, session, as_line="demo-replay", speed=span_s / 0.8,
                                selection=selection)
+        watcher.undeclare()
     assert report.acks == len(records)
+    assert encodings == {"application/json"}
     assert 0.75 <= report.wall_s < 3.0
     offline = replay_offline(day, line_name="demo-replay", selection=selection)
     assert daemon.read("demo-replay", lambda h: h.snapshot()) == offline.handler.snapshot()
