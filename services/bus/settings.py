@@ -5,6 +5,8 @@ options (``services.cli.zenoh_options``).
 """
 
 import json
+import re
+import socket
 from pathlib import Path
 from typing import Literal
 
@@ -51,3 +53,55 @@ class ZenohSettings(BaseSettings):
         }))
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         return config
+
+    def file_listen(self) -> tuple[str, ...]:
+        """The listen endpoints the config file sets for this mode; () if it sets none."""
+        if self.config_file is None:
+            return ()
+        given = json.loads(zenoh.Config.from_file(str(self.config_file)).get_json("listen/endpoints"))
+        if given == json.loads(zenoh.Config().get_json("listen/endpoints")):
+            return ()  # Zenoh's own default: the file does not say
+        if isinstance(given, dict):
+            given = given.get(self.mode, [])
+        return tuple(str(e) for e in given)
+
+    def listening(self) -> "ZenohSettings":
+        """These settings with endpoints a reader can be told: what a daemon listens on.
+
+        Unless told where (``listen``, or the config file), a peer or router listens on a free
+        loopback port (``tcp/127.0.0.1:<port>``), never on every interface; a ``:0`` port of a
+        TCP endpoint given here is replaced by a port free now on that address (Zenoh cannot
+        report the port it would pick). A client listens on nothing unless told.
+        """
+        if self.listen:
+            return self.model_copy(update={"listen": tuple(_with_free_port(e) for e in self.listen)})
+        if self.mode == "client" or self.file_listen():
+            return self
+        return self.model_copy(update={"listen": (f"tcp/127.0.0.1:{_free_port('127.0.0.1')}",)})
+
+    def listen_endpoints(self) -> tuple[str, ...]:
+        """Where a session with these settings listens (the options, else the file's)."""
+        return self.listen or self.file_listen()
+
+
+_ZERO_PORT = re.compile(r"^tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[0-9.]+):0(?P<rest>[#?].*)?$")
+
+
+def _free_port(host: str) -> int:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def _with_free_port(endpoint: str) -> str:
+    """``tcp/<ip>:0`` with a port free now on ``<ip>``; any other endpoint as it is."""
+    match = _ZERO_PORT.match(endpoint)
+    if match is None:
+        return endpoint
+    host = match["host"]
+    try:
+        port = _free_port(host.strip("[]"))
+    except OSError:
+        return endpoint  # Zenoh reports the address it cannot use
+    return f"tcp/{host}:{port}{match['rest'] or ''}"

@@ -8,6 +8,7 @@ from schemas.line import LineConfig
 from schemas.loading import load_line
 from services.api import ApiServer, ApiServerError, LocalSource, create_app, parse_http
 from services.api.server import DEFAULT_HTTP
+from services.bus.settings import ZenohSettings
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
@@ -32,7 +33,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "--state-dir", type=Path, default=None, metavar="DIR",
         help="journal, snapshots and (unless --log-dir) MCAP logs (default ./state)",
     )
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, listen_help=(
+        "endpoint to listen on; repeatable. Default: a free port on 127.0.0.1 (loopback "
+        "only), unless --zenoh-config sets one; a tcp/<ip>:0 port is picked free. The "
+        "endpoints are printed when the daemon is ready"
+    ))
     parser.add_argument(
         "--as-line", default=None, metavar="NAME",
         help="serve the (single) line config under another name, e.g. beside the live twin",
@@ -85,7 +90,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
 def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
     """Environment settings overridden by the command line."""
     base = DaemonSettings()
-    changes: dict[str, object] = {"zenoh": zenoh_settings(args)}
+    # loopback unless told otherwise, and ports a reader can be told (ZenohSettings.listening)
+    changes: dict[str, object] = {"zenoh": zenoh_settings(args).listening()}
     if args.state_dir is not None:
         changes["state_dir"] = args.state_dir
     if args.reorder_window is not None:
@@ -155,6 +161,15 @@ def start_with_api(
     return daemon, server
 
 
+def zenoh_endpoints(zenoh: ZenohSettings) -> str:
+    """What the ready daemon says of its Zenoh session: mode, listen and connect endpoints."""
+    listen = zenoh.listen_endpoints()
+    where = f"listening on {', '.join(listen)}" if listen else "listening on nothing"
+    if zenoh.connect:
+        where += f", connecting to {', '.join(zenoh.connect)}"
+    return f"Zenoh {zenoh.mode} {where}"
+
+
 START_ERRORS = (DaemonError, JournalError, ApiServerError, ValueError)
 """Why a daemon may not start: reported as one message, exit code 2."""
 
@@ -172,6 +187,7 @@ def command(args: argparse.Namespace) -> int:
         except START_ERRORS as exc:
             return fail("daemon", exc)
         print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+        print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}", flush=True)
         if server is not None:
             print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
         try:
