@@ -14,6 +14,8 @@ import zenoh
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from schemas.loading import ConfigError
+
 
 class ZenohSettings(BaseSettings):
     """How to join the Zenoh network."""
@@ -38,9 +40,7 @@ class ZenohSettings(BaseSettings):
 
     def zenoh_config(self) -> zenoh.Config:
         """The ``zenoh.Config`` these settings describe."""
-        config = (
-            zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        )
+        config = self._file_config() if self.config_file else zenoh.Config()
         config.insert_json5("mode", json.dumps(self.mode))
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
@@ -54,11 +54,17 @@ class ZenohSettings(BaseSettings):
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         return config
 
+    def _file_config(self) -> zenoh.Config:
+        try:
+            return zenoh.Config.from_file(str(self.config_file))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type
+            raise ConfigError(f"Zenoh config {self.config_file}: {exc}") from None
+
     def file_listen(self) -> tuple[str, ...]:
         """The listen endpoints the config file sets for this mode; () if it sets none."""
         if self.config_file is None:
             return ()
-        given = json.loads(zenoh.Config.from_file(str(self.config_file)).get_json("listen/endpoints"))
+        given = json.loads(self._file_config().get_json("listen/endpoints"))
         if given == json.loads(zenoh.Config().get_json("listen/endpoints")):
             return ()  # Zenoh's own default: the file does not say
         if isinstance(given, dict):

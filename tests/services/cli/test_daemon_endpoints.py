@@ -122,3 +122,16 @@ def test_a_config_file_that_sets_listen_endpoints_is_obeyed(tmp_path: Path) -> N
 def test_what_the_daemon_says_of_its_session(settings: ZenohSettings, said: str) -> None:
     assert settings.listening().listen == settings.listen
     assert zenoh_endpoints(settings.listening()) == said
+
+
+def test_a_missing_zenoh_config_file_is_one_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    from services.cli.main import main
+
+    missing = tmp_path / "nowhere.json5"
+    code = main(["daemon", "--config", "demo", "--zenoh-config", str(missing), "--no-http",
+                 "--state-dir", str(tmp_path / "state")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith(f"lubtwin daemon: error: Zenoh config {missing}:")
+    assert "Traceback" not in err
