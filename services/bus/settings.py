@@ -5,12 +5,16 @@ options (``services.cli.zenoh_options``).
 """
 
 import json
+import re
+import socket
 from pathlib import Path
 from typing import Literal
 
 import zenoh
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from schemas.loading import ConfigError
 
 
 class ZenohSettings(BaseSettings):
@@ -36,9 +40,7 @@ class ZenohSettings(BaseSettings):
 
     def zenoh_config(self) -> zenoh.Config:
         """The ``zenoh.Config`` these settings describe."""
-        config = (
-            zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        )
+        config = self._file_config() if self.config_file else zenoh.Config()
         config.insert_json5("mode", json.dumps(self.mode))
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
@@ -51,3 +53,61 @@ class ZenohSettings(BaseSettings):
         }))
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         return config
+
+    def _file_config(self) -> zenoh.Config:
+        try:
+            return zenoh.Config.from_file(str(self.config_file))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error type
+            raise ConfigError(f"Zenoh config {self.config_file}: {exc}") from None
+
+    def file_listen(self) -> tuple[str, ...]:
+        """The listen endpoints the config file sets for this mode; () if it sets none."""
+        if self.config_file is None:
+            return ()
+        given = json.loads(self._file_config().get_json("listen/endpoints"))
+        if given == json.loads(zenoh.Config().get_json("listen/endpoints")):
+            return ()  # Zenoh's own default: the file does not say
+        if isinstance(given, dict):
+            given = given.get(self.mode, [])
+        return tuple(str(e) for e in given)
+
+    def listening(self) -> "ZenohSettings":
+        """These settings with endpoints a reader can be told: what a daemon listens on.
+
+        Unless told where (``listen``, or the config file), a peer or router listens on a free
+        loopback port (``tcp/127.0.0.1:<port>``), never on every interface; a ``:0`` port of a
+        TCP endpoint given here is replaced by a port free now on that address (Zenoh cannot
+        report the port it would pick). A client listens on nothing unless told.
+        """
+        if self.listen:
+            return self.model_copy(update={"listen": tuple(_with_free_port(e) for e in self.listen)})
+        if self.mode == "client" or self.file_listen():
+            return self
+        return self.model_copy(update={"listen": (f"tcp/127.0.0.1:{_free_port('127.0.0.1')}",)})
+
+    def listen_endpoints(self) -> tuple[str, ...]:
+        """Where a session with these settings listens (the options, else the file's)."""
+        return self.listen or self.file_listen()
+
+
+_ZERO_PORT = re.compile(r"^tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[0-9.]+):0(?P<rest>[#?].*)?$")
+
+
+def _free_port(host: str) -> int:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def _with_free_port(endpoint: str) -> str:
+    """``tcp/<ip>:0`` with a port free now on ``<ip>``; any other endpoint as it is."""
+    match = _ZERO_PORT.match(endpoint)
+    if match is None:
+        return endpoint
+    host = match["host"]
+    try:
+        port = _free_port(host.strip("[]"))
+    except OSError:
+        return endpoint  # Zenoh reports the address it cannot use
+    return f"tcp/{host}:{port}{match['rest'] or ''}"
