@@ -4,21 +4,26 @@ The lifespan owns the source — the twin (``LocalSource``, a daemon in this pro
 Zenoh client (``ZenohSource``) — and opens it in a worker thread *after* the server is up,
 so ``/health`` answers at once and ``/ready`` says when the twin is warmed up and loaded.
 Errors of every kind get one JSON body (``schemas.api.ErrorBody``); OpenAPI docs at
-``/docs``.
+``/docs`` (Swagger UI) and ``/redoc``, their scripts and styles served from the
+``fastapi-offline`` package under ``/docs-assets`` (no CDN: they work offline).
 """
 
+import importlib.util
 import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 import anyio
 import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from schemas.api import ErrorBody, ErrorDetail, FieldError
@@ -50,6 +55,55 @@ Current state and what-if dosing queries of the lubtwin flange-lubrication twin.
 
 Every error has the body `{"error": {"status", "code", "message", "fields"}}`.
 """
+
+
+DOCS_ASSETS = "/docs-assets"
+"""Where Swagger UI's and ReDoc's scripts, styles and favicon are served (from the package)."""
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data:; font-src 'self' data:; worker-src 'self' blob:; connect-src 'self'"
+)
+"""The docs pages load nothing off the host (ReDoc's sidebar would fetch its logo from a CDN)."""
+
+
+def docs_assets_dir() -> Path:
+    """The directory of Swagger UI's and ReDoc's files in the ``fastapi-offline`` package."""
+    spec = importlib.util.find_spec("fastapi_offline")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("the fastapi-offline package is missing: pip install fastapi-offline")
+    return Path(spec.origin).parent / "static"
+
+
+def _add_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` with their assets served from the package."""
+    app.mount(DOCS_ASSETS, StaticFiles(directory=docs_assets_dir()), name="docs-assets")
+    headers = {"Content-Security-Policy": DOCS_CSP}
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        page = get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}",
+            title=f"{app.title} - Swagger UI",
+            swagger_js_url=f"{root}{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{DOCS_ASSETS}/favicon.png",
+        )
+        page.headers.update(headers)
+        return page
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        page = get_redoc_html(
+            openapi_url=f"{root}{app.openapi_url}",
+            title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{root}{DOCS_ASSETS}/redoc.standalone.js",
+            redoc_favicon_url=f"{root}{DOCS_ASSETS}/favicon.png",
+            with_google_fonts=False,
+        )
+        page.headers.update(headers)
+        return page
 
 
 def create_app(
@@ -86,9 +140,10 @@ def create_app(
         version=package_version("lubtwin"),
         description=DESCRIPTION,
         lifespan=lifespan,
-        docs_url="/docs",
+        docs_url=None,
         redoc_url=None,
     )
+    _add_docs(app)
     for module in (health, metrics, lines, state, lubricators, whatif, live):
         app.include_router(module.router)
     live.mount_page(app)

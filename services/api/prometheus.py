@@ -14,6 +14,11 @@ LATENCY_BUCKETS_S = (
     0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
 )
 """Upper bounds of the latency buckets (s)."""
+LAG_BUCKETS_S = (
+    0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 900.0, 3600.0, 21600.0,
+    86400.0,
+)
+"""Upper bounds of the ingest-lag buckets (s): from a live feed to a replayed day."""
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
@@ -116,6 +121,37 @@ class ApiMetrics:
         self.whatif_requests = Counter(
             "lubtwin_whatif_requests_total", "What-if queries by outcome.", ("line", "outcome"),
         )
+
+
+class EventMetrics:
+    """The daemon's handling of each message, as its timing hook reports it (in-process only).
+
+    Fed by ``Daemon.timing_observers`` (``observe`` takes a ``services.daemon.EventTiming``);
+    a twin reached over Zenoh has no such hook here, so these series are absent then.
+    """
+
+    def __init__(self) -> None:
+        self.handling = Histogram(
+            "lubtwin_event_handling_seconds",
+            "Arrival at the daemon to the message's outputs published (s).",
+            ("line", "kind", "outcome"),
+        )
+        self.lag = Histogram(
+            "lubtwin_event_ingest_lag_seconds",
+            "Arrival at the daemon minus the event's own time (s; applied events).",
+            ("line", "kind"),
+            buckets=LAG_BUCKETS_S,
+        )
+
+    def observe(self, line: str, kind: str, outcome: str, handling_s: float, lag_s: float | None) -> None:
+        """Count one handled message."""
+        self.handling.observe(handling_s, line, kind, outcome)
+        if lag_s is not None:
+            self.lag.observe(lag_s, line, kind)
+
+    def render(self) -> list[str]:
+        """Exposition lines."""
+        return self.handling.render() + self.lag.render()
 
 
 def _escape(value: str) -> str:

@@ -13,6 +13,8 @@ import platform
 import threading
 import time
 import uuid
+from collections.abc import Callable
+from typing import Any
 
 import anyio
 import anyio.to_thread
@@ -435,6 +437,46 @@ class TwinService:
             self.metrics.whatif_requests.inc(line, outcome)
 
     # ----- metrics ---------------------------------------------------------------------
+    def _summary_gauges(self, line_ids: list[str]) -> list[str]:
+        """Per-lubricator and per-curve gauges, read from each line's summary."""
+        lubs: list[tuple[dict[str, str], dict[str, Any]]] = []
+        curves: list[tuple[dict[str, str], dict[str, Any]]] = []
+        for line in line_ids:
+            try:
+                summary = self.source.summary(line)
+            except ApiError:
+                log.warning("metrics: the summary of line %s could not be read", line)
+                continue
+            for lub_id, health in sorted(summary.get("lubricators", {}).items()):
+                lubs.append(({"line": line, "lubricator": lub_id}, health))
+            for track, report in sorted(summary.get("tracks", {}).items()):
+                for curve in report.get("curves", []):
+                    curves.append(({"line": line, "track": track, "curve": str(curve["curve"])}, curve))
+        lines: list[str] = []
+        lub_gauges: tuple[tuple[str, str, Callable[[dict[str, Any]], float]], ...] = (
+            ("lubtwin_lubricator_reservoir_kg", "Reservoir level (kg; reported, else modelled).",
+             lambda h: float(h["reservoir_kg"])),
+            ("lubtwin_lubricator_healthy", "1 when the shots match the settings (status ok) and "
+             "the reservoir is above its low level, else 0.",
+             lambda h: 1.0 if h["status"] == "ok" and not h["low_level"] else 0.0),
+            ("lubtwin_lubricator_low_level", "1 when the reservoir is below its low level.",
+             lambda h: 1.0 if h["low_level"] else 0.0),
+            ("lubtwin_lubricator_expected_grams", "Grease its settings give the recent trains (g).",
+             lambda h: float(h["expected_g"])),
+            ("lubtwin_lubricator_reported_grams", "Grease it reported for those trains (g).",
+             lambda h: float(h["reported_g"])),
+            ("lubtwin_lubricator_trains_compared", "Recent trains compared.",
+             lambda h: float(h["trains"])),
+        )
+        for name, text, value in lub_gauges:
+            lines += sample_lines(name, text, "gauge", [(labels, value(h)) for labels, h in lubs])
+        for key, text in (("mu_min", "lowest"), ("mu_mean", "mean")):
+            lines += sample_lines(
+                f"lubtwin_curve_{key}", f"Published friction coefficient over the curve's outer "
+                f"rail, {text} (-).", "gauge", [(labels, float(c[key])) for labels, c in curves],
+            )
+        return lines
+
     def metrics_text(self) -> str:
         """Prometheus text exposition: twin counters per line and latency histograms."""
         ready = self.open_error is None and self.source.readiness() is None
@@ -472,6 +514,8 @@ class TwinService:
             "lubtwin_event_time_seconds", "Watermark: latest event time seen (s since epoch).",
             "gauge", [({"line": line}, v.watermark_ns / 1e9) for line, v in views.items()],
         )
+        lines += self._summary_gauges(list(views))
+        lines += self.source.event_metrics()
         lines += self.metrics.http.render()
         lines += self.metrics.whatif.render()
         lines += self.metrics.whatif_requests.render()

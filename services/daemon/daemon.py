@@ -82,6 +82,23 @@ class _Inbound:
     payload: bytes
     reply: Future[dict[str, Any]] | None = None
     reason: str | None = None  # set for a message refused before parsing
+    arrived_ns: int = field(default_factory=time.time_ns)  # wall clock at arrival (ns UTC)
+    arrived_s: float = field(default_factory=time.perf_counter)  # for durations
+
+
+@dataclass(frozen=True)
+class EventTiming:
+    """How long the daemon took with one message, for metrics (``Daemon.timing_observers``).
+
+    ``handling_s``: arrival at the daemon to its outputs (fields, acks, errors) published.
+    ``lag_s``: arrival minus the event's own time (its exit for a passage); None if refused.
+    """
+
+    line: str
+    kind: str
+    outcome: Literal["applied", "refused"]
+    handling_s: float
+    lag_s: float | None
 
 
 @dataclass
@@ -140,6 +157,8 @@ class Daemon:
         # storage faults by operation ("append", "save_snapshot"): set when a write could
         # not be committed, cleared by the next one that is; /ready reports them
         self._storage_faults: dict[str, str] = {}
+        # called by the worker for every message handled (the API's /metrics registers here)
+        self.timing_observers: list[Callable[[EventTiming], None]] = []
 
     @property
     def storage_fault(self) -> str | None:
@@ -519,6 +538,7 @@ class Daemon:
                 assert refused is not None
                 self._log_input(runtime, item, None)
                 self._publish(runtime, refused)
+                self._timed(item, "refused", None)
                 self._answer(item, {"accepted": False, "reason": reason})
                 continue
             pos = next(positions)
@@ -535,6 +555,7 @@ class Daemon:
             runtime.journal_pos = pos
             runtime.since_snapshot += 1
             self._publish(runtime, outputs)
+            self._timed(item, "applied", event_time_of(event))
             changed.update((runtime.name, track) for track in outputs.changed_tracks)
             self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
         # one summary per batch and line: under a burst it describes the newest state
@@ -572,6 +593,21 @@ class Daemon:
     def _storage_recovered(self, operation: str) -> None:
         if self._storage_faults.pop(operation, None) is not None:
             log.warning("storage fault cleared: %s succeeded again", operation)
+
+    def _timed(
+        self, item: _Inbound, outcome: Literal["applied", "refused"], event_time_ns: int | None
+    ) -> None:
+        if not self.timing_observers:
+            return
+        lag = None if event_time_ns is None else (item.arrived_ns - event_time_ns) / 1e9
+        timing = EventTiming(
+            item.line, item.kind, outcome, time.perf_counter() - item.arrived_s, lag
+        )
+        for observer in self.timing_observers:
+            try:
+                observer(timing)
+            except Exception:  # noqa: BLE001 - metrics must not stop the twin
+                log.exception("a timing observer failed")
 
     def _answer(self, item: _Inbound, answer: dict[str, Any]) -> None:
         if item.reply is not None and not item.reply.done():

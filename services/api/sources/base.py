@@ -86,6 +86,10 @@ class TwinSource(ABC):
         """The open Zenoh session the twin's outputs can be subscribed on (None: no bus)."""
         return None
 
+    def event_metrics(self) -> list[str]:
+        """Exposition lines of the daemon's per-event timings, where this source sees them."""
+        return []
+
     @abstractmethod
     def readiness(self) -> str | None:
         """None when ready (JIT warmed up, state loaded or reachable), else why not."""

@@ -14,10 +14,11 @@ from typing_extensions import override
 from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
 from services.api.errors import Unavailable
+from services.api.prometheus import EventMetrics
 from services.api.sources.base import LiveView, RailField, TwinSource, copy_state, live_view, rail_field
 from services.core.handler import HandlerSettings
 from services.core.summaries import line_summary
-from services.daemon.daemon import Daemon
+from services.daemon.daemon import Daemon, EventTiming
 from services.daemon.settings import DaemonSettings
 from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
@@ -58,6 +59,11 @@ class LocalSource(TwinSource):
         self._snapshots = _SnapshotCache()
         self._open_lock = threading.Lock()
         self._started = False
+        self._events = EventMetrics()
+        daemon.timing_observers.append(self._observe)
+
+    def _observe(self, timing: EventTiming) -> None:
+        self._events.observe(timing.line, timing.kind, timing.outcome, timing.handling_s, timing.lag_s)
 
     @classmethod
     def create(cls, settings: DaemonSettings, configs: list[LineConfig]) -> "LocalSource":
@@ -81,6 +87,10 @@ class LocalSource(TwinSource):
     @override
     def bus(self) -> zenoh.Session | None:
         return self.daemon.session
+
+    @override
+    def event_metrics(self) -> list[str]:
+        return self._events.render()
 
     @override
     def readiness(self) -> str | None:

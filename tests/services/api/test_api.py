@@ -2,10 +2,12 @@
 
 import datetime as dt
 import json
+import re
 import threading
 from collections.abc import Iterator
 from functools import cache
 from typing import Any
+from urllib.parse import urljoin, urlsplit
 
 import httpx2
 import numpy as np
@@ -294,3 +296,17 @@ def test_whatifs_beyond_the_queue_get_429_through_a_real_server(source: MemorySo
         assert json.loads(answers[0].text)["horizon"]["passages"] == 2
     finally:
         server.stop()
+
+
+def test_the_docs_pages_load_their_assets_from_this_host(client: TestClient) -> None:
+    for page in ("/docs", "/redoc"):
+        response = client.get(page)
+        assert response.status_code == 200 and response.headers["content-type"].startswith("text/html")
+        assert "default-src 'self'" in response.headers["content-security-policy"]
+        urls = re.findall(r'(?:src|href|url|spec-url)\s*[=:]\s*["\']([^"\']+)["\']', response.text)
+        assert len(urls) >= 3, urls  # the script, the favicon and the OpenAPI document at least
+        for url in urls:
+            absolute = urljoin(f"http://testserver{page}", url)
+            assert urlsplit(absolute).netloc == "testserver", f"{page} loads {url} off the host"
+            assert client.get(absolute).status_code == 200, f"{page}: {url} is not served"
+        assert "cdn" not in response.text.lower() and "fonts.googleapis" not in response.text

@@ -249,3 +249,54 @@ def test_the_page_draws_the_field_follows_passages_and_runs_a_whatif(
             browser.close()
             if started.is_alive():
                 started.join()
+
+
+# ----- the API docs offline ---------------------------------------------------------------------
+
+
+def test_the_api_docs_render_with_nothing_fetched_off_the_host(tmp_path: Path, demo_line: LineModel) -> None:
+    missing = browser_missing()
+    if missing is not None:
+        skip_unless_ci(f"browser test not run: {missing}")
+    from playwright.sync_api import Route, sync_playwright
+
+    app = create_app(MemorySource({"demo": TwinHandler(TwinModel(demo_line))}))
+    server = ApiServer(app, "127.0.0.1", free_port()).start()
+    off_host: list[str] = []
+
+    def loopback_only(route: Route) -> None:  # as if offline: anything off the host fails
+        host = route.request.url.split("/")[2].split(":")[0] if "://" in route.request.url else ""
+        if route.request.url.startswith(("data:", "blob:")) or host == "127.0.0.1":
+            route.continue_()
+        else:
+            off_host.append(route.request.url)
+            route.abort("internetdisconnected")
+
+    try:
+        operations = sum(len(ops) for ops in app.openapi()["paths"].values())
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch_persistent_context(
+                str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True,
+                args=CHROMIUM_FLAGS,
+            )
+            try:
+                browser.route("**/*", loopback_only)
+                page = browser.new_page()
+                problems: list[str] = []
+                page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+                page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+                page.goto(server.url + "/docs")
+                page.wait_for_selector(".opblock", timeout=20_000)
+                assert page.locator(".opblock").count() == operations
+                assert "/v1/lines/{line}/whatif" in page.inner_text("#swagger-ui")
+                page.goto(server.url + "/redoc")
+                page.wait_for_selector("[data-section-id^='operation/']", timeout=20_000)
+                assert page.locator("[data-section-id^='operation/']").count() == operations
+                assert "lubtwin API" in page.inner_text("h1")
+            finally:
+                browser.close()
+        assert off_host == []
+        # CSP refusals of ReDoc's CDN logo are the only console errors allowed
+        assert [p for p in problems if "Content Security Policy" not in p] == []
+    finally:
+        server.stop()
