@@ -55,12 +55,15 @@ def twin(tmp_path: Path) -> Iterator[tuple[Daemon, ApiServer, int]]:
                     [load_line("demo")])
     server = ApiServer(create_app(LocalSource(daemon), open_source=False), "127.0.0.1", free_port())
     server.start()
-    daemon.start()
     try:
+        daemon.start()
         yield daemon, server, port
     finally:
         server.stop()
-        daemon.stop()
+        if daemon.session is not None:
+            daemon.stop()
+        else:
+            daemon.journal.close()
 
 
 def test_metrics_measure_events_lubricators_and_curves(
