@@ -47,7 +47,7 @@ from services.bus.codec import (
     without_key,
 )
 from services.bus.keys import EVENT_KINDS, QUANTITIES, LineKeys
-from services.core.handler import HandlerSettings, TwinHandler
+from services.core.handler import TwinHandler
 from services.core.inputs import (
     Event,
     InputError,
@@ -57,19 +57,18 @@ from services.core.inputs import (
     parse_event,
 )
 from services.core.outputs import Outputs
-from services.core.state_codec import StateError, restore_handler
 from services.core.summaries import line_summary, track_summary
 from services.daemon.journal import Journal, StorageFull
+from services.daemon.retention import retain
 from services.daemon.settings import DaemonSettings
+from services.daemon.startup import StartError, load_line_state
 from services.daemon.state_lock import StateLock
 from services.log.layout import event_time_of
-from services.log.reader import read_day
-from services.log.retention import prune_day_logs
 from services.log.writer import McapDayLog
 from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.line_model import LineModel
-from twin.model import TwinModel, geometry_hash
+from twin.model import TwinModel
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -243,88 +242,20 @@ class Daemon:
 
     def _load_line(self, config: LineConfig) -> LineRuntime:
         line = LineModel(config)
-        self.journal.bind_line(config.id, geometry_hash(line), config.model_dump_json())
-        handler_settings = HandlerSettings(
-            reorder_window_s=self.settings.reorder_window_s,
-            dispense_wait_s=self.settings.dispense_wait_s,
-            dedupe_horizon_s=self.settings.dedupe_horizon_s,
-        )
-        saved: tuple[int, bytes] | None = self.journal.latest_snapshot(config.id)
-        if self.settings.from_mcap is not None:
-            if saved is not None or self.journal.last_pos(config.id) > 0:
-                raise DaemonError(
-                    f"--from-mcap: {self.settings.state_dir} already holds a state of line "
-                    f"{config.id!r}; use an empty --state-dir to start from a day file"
-                )
-            day = read_day(self.settings.from_mcap)
-            if day.snapshot is None:
-                raise DaemonError(f"--from-mcap: {self.settings.from_mcap} holds no start state")
-            try:
-                handler = restore_handler(line, day.snapshot.data, handler_settings)
-            except StateError as exc:
-                raise DaemonError(
-                    f"--from-mcap: the state {self.settings.from_mcap} starts from: {exc}"
-                ) from None
-            self.journal.save_snapshot(config.id, 0, handler.snapshot())
-            saved = (0, b"")
-            pos = 0
-        elif saved is None:
-            handler, pos = TwinHandler(TwinModel(line), handler_settings), 0
-        else:
-            handler, pos = self._restore_newest_valid(line, handler_settings)
-        replayed = 0
-        for entry in self.journal.entries_after(config.id, pos):
-            try:
-                handler.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
-            except Exception:  # noqa: BLE001 - as live: the event failed then too
-                log.exception("re-applying journal entry %d failed", entry.pos)
-            pos = entry.pos
-            replayed += 1
-        log.info(
-            "line %s: state from %s, %d journal entries re-applied",
-            config.id, "snapshot" if saved else "empty", replayed,
-        )
+        try:
+            loaded = load_line_state(self.journal, self.settings, line)
+        except StartError as exc:
+            raise DaemonError(str(exc)) from None
         # the replayed tail counts towards the next snapshot: a daemon killed more often than
         # every snapshot_every events still snapshots, and the tail a restart replays stays short
-        runtime = LineRuntime(config.id, line, handler, since_snapshot=replayed, journal_pos=pos)
+        runtime = LineRuntime(config.id, line, loaded.handler, since_snapshot=loaded.replayed,
+                              journal_pos=loaded.journal_pos)
         if self.settings.mcap_log:
             # recovers unfinished files of an earlier crash; new files start from this state
-            runtime.log = McapDayLog(self.settings.mcap_dir, config, handler)
+            runtime.log = McapDayLog(self.settings.mcap_dir, config, loaded.handler)
         for track in line.geometry:
-            runtime.track_summaries[track] = track_summary(handler, track)
+            runtime.track_summaries[track] = track_summary(loaded.handler, track)
         return runtime
-
-    def _restore_newest_valid(
-        self, line: LineModel, handler_settings: HandlerSettings
-    ) -> tuple[TwinHandler, int]:
-        """The newest snapshot that passes its checksum and restores, and its position.
-
-        A bad one is logged and passed over for the one before it (the journal after that
-        one brings the state back exactly); if none is usable the daemon refuses to start.
-        """
-        name, bad = line.config.id, []
-        for pos, data, ok in self.journal.snapshots_newest_first(name):
-            if not ok:
-                bad.append(f"at position {pos}: SHA-256 does not match (corrupt)")
-                log.error("line %s: the snapshot at journal position %d is corrupt", name, pos)
-                continue
-            try:
-                handler = restore_handler(line, data, handler_settings)
-            except StateError as exc:
-                bad.append(f"at position {pos}: {exc}")
-                log.error("line %s: the snapshot at journal position %d: %s", name, pos, exc)
-                continue
-            if bad:
-                log.warning(
-                    "line %s: fell back to the snapshot at journal position %d plus the journal "
-                    "after it (passed over: %s)", name, pos, "; ".join(bad),
-                )
-            return handler, pos
-        raise DaemonError(
-            f"the state of line {name!r} saved in {self.settings.state_dir}: no snapshot is "
-            f"usable ({'; '.join(bad)}). Restore the state directory from a backup, or start "
-            "from an empty --state-dir."
-        )
 
     def _declare(self, runtime: LineRuntime) -> None:
         assert self.session is not None
@@ -707,19 +638,9 @@ class Daemon:
 
     def _retain(self, runtime: LineRuntime) -> None:
         """Retention at snapshot time: compact the journal, prune the day logs (settings)."""
-        settings = self.settings
         try:
-            if settings.compact_journal:
-                self.journal.compact(runtime.name, settings.snapshots_keep, settings.compact_max_rows)
-            if runtime.log is not None and (
-                settings.log_keep_days is not None or settings.log_max_mb is not None
-            ):
-                prune_day_logs(
-                    settings.mcap_dir, runtime.name,
-                    keep_days=settings.log_keep_days,
-                    max_bytes=None if settings.log_max_mb is None else int(settings.log_max_mb * 1e6),
-                    writing=runtime.log.path,
-                )
+            retain(self.journal, self.settings, runtime.name,
+                   None if runtime.log is None else runtime.log.path)
         except Exception:  # noqa: BLE001 - retention failing must not stop the twin
             log.exception("retention of line %s failed; it is tried again at the next snapshot",
                           runtime.name)

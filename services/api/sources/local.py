@@ -20,6 +20,7 @@ from services.core.handler import HandlerSettings
 from services.core.summaries import line_summary
 from services.daemon.daemon import Daemon, EventTiming
 from services.daemon.settings import DaemonSettings
+from services.daemon.startup import handler_settings
 from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
@@ -115,10 +116,7 @@ class LocalSource(TwinSource):
     @property
     @override
     def handler_settings(self) -> HandlerSettings:
-        settings = self.daemon.settings
-        return HandlerSettings(
-            reorder_window_s=settings.reorder_window_s, dispense_wait_s=settings.dispense_wait_s
-        )
+        return handler_settings(self.daemon.settings)
 
     @override
     def summary(self, line: str) -> dict[str, Any]:
