@@ -13,15 +13,13 @@ from contextlib import AbstractContextManager
 from pathlib import Path
 
 import zenoh
-from pydantic import ValidationError
 
 from schemas.loading import load_line
 from services.bus.keys import LineKeys
+from services.cli.event_time import event_time_settings
 from services.cli.exits import EXIT_NOTHING_SENT, fail
 from services.cli.progress import Step, progress_bar
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_settings
-from services.core.handler import HandlerSettings
-from services.daemon.settings import DaemonSettings
 from services.log.errors import McapLogError
 from services.log.reader import DayLog
 from services.tools.replay.bus import replay_to_bus
@@ -133,7 +131,10 @@ def _replay_offline(args: argparse.Namespace, day: DayLog, selection: Selection)
     config = replay_config(day, None if args.config is None else load_line(args.config), args.as_line)
     line = LineModel(config)
     overrides = None if args.override is None else load_overrides(args.override, line)
-    settings = _handler_settings(args)
+    try:
+        settings = event_time_settings(args)
+    except ValueError as exc:
+        raise ReplayError(str(exc)) from None
     with _progress(day, selection) as step:
         run = replay_offline(day, line=line, overrides=overrides, selection=selection,
                              handler_settings=settings, progress=step)
@@ -143,26 +144,6 @@ def _replay_offline(args: argparse.Namespace, day: DayLog, selection: Selection)
     files = write_offline_outputs(run, args.out, baseline=baseline, figures=not args.no_figures)
     print(_offline_report(run, baseline, args.out, files))
     return 0
-
-
-def _handler_settings(args: argparse.Namespace) -> HandlerSettings:
-    defaults = DaemonSettings.model_fields
-    changes = {
-        "reorder_window_s": args.reorder_window, "dispense_wait_s": args.dispense_wait,
-    }
-    values = {}
-    for name, value in changes.items():
-        field = defaults[name]
-        if value is None:
-            values[name] = field.default
-            continue
-        try:  # the bounds the daemon's settings have
-            DaemonSettings.model_validate({name: value})
-        except ValidationError as exc:
-            option = "--" + name.removesuffix("_s").replace("_", "-")
-            raise ReplayError(f"{option} {value}: {exc.errors()[0]['msg']}") from None
-        values[name] = value
-    return HandlerSettings(**values)
 
 
 def _offline_report(run: DayRun, baseline: DayRun | None, out_dir: Path, files: list[Path]) -> str:

@@ -8,9 +8,8 @@ import argparse
 import json
 from pathlib import Path
 
+from services.cli.event_time import event_time_settings
 from services.cli.exits import fail
-from services.core.handler import HandlerSettings
-from services.daemon.settings import DaemonSettings
 from services.daemon.state_dir import (
     StateDirError,
     export_state,
@@ -95,13 +94,7 @@ def _inspect(args: argparse.Namespace) -> int:
 
 def _verify(args: argparse.Namespace) -> int:
     try:
-        base = DaemonSettings()
-        settings = HandlerSettings(
-            reorder_window_s=args.reorder_window or base.reorder_window_s,
-            dispense_wait_s=args.dispense_wait or base.dispense_wait_s,
-            dedupe_horizon_s=args.dedupe_horizon or base.dedupe_horizon_s,
-        )
-        problems = verify_state(args.state_dir, settings)
+        problems = verify_state(args.state_dir, event_time_settings(args))
     except (StateDirError, OSError, ValueError) as exc:
         return fail("state verify", exc)
     for problem in problems:
