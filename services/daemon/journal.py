@@ -25,6 +25,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -177,31 +178,36 @@ class Journal:
         if not rows:
             return []
         now = time.time_ns()
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                positions = []
-                for line, kind, topic, payload in rows:
-                    cursor = self._db.execute(
-                        "INSERT INTO events (line, kind, topic, payload, received_ns, crc32) "
-                        "VALUES (?, ?, ?, ?, ?, ?)",
-                        (line, kind, topic, payload, now, row_crc32(line, kind, topic, payload)),
-                    )
-                    assert cursor.lastrowid is not None
-                    positions.append(cursor.lastrowid)
-                self._before_commit("append")
-                self._db.execute("COMMIT")
-            except (sqlite3.OperationalError, OSError) as exc:
-                self._rollback()
-                raise _storage_failed(self.path, exc) from exc
-            except BaseException:
-                self._rollback()
-                raise
+        positions = []
+        with self._lock, self._write("append"):
+            for line, kind, topic, payload in rows:
+                cursor = self._db.execute(
+                    "INSERT INTO events (line, kind, topic, payload, received_ns, crc32) "
+                    "VALUES (?, ?, ?, ?, ?, ?)",
+                    (line, kind, topic, payload, now, row_crc32(line, kind, topic, payload)),
+                )
+                assert cursor.lastrowid is not None
+                positions.append(cursor.lastrowid)
         return positions
 
-    def _before_commit(self, operation: str) -> None:
-        if self.fault_hook is not None:
-            self.fault_hook(operation)
+    @contextmanager
+    def _write(self, operation: str) -> Iterator[None]:
+        """One write transaction, the caller holding the lock: committed when the block ends.
+
+        Rolled back on any error; what the disk refuses becomes ``StorageFull``.
+        """
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+            if self.fault_hook is not None:
+                self.fault_hook(operation)
+            self._db.execute("COMMIT")
+        except (sqlite3.OperationalError, OSError) as exc:
+            self._rollback()
+            raise _storage_failed(self.path, exc) from exc
+        except BaseException:
+            self._rollback()
+            raise
 
     def _rollback(self) -> None:
         if self._db.in_transaction:
@@ -247,27 +253,17 @@ class Journal:
     # ----- snapshots ---------------------------------------------------------------------
     def save_snapshot(self, line: str, pos: int, data: bytes, keep: int = 3) -> None:
         """Store a snapshot that includes every message up to ``pos``; keep the newest few."""
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                self._db.execute(
-                    "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data, sha256) "
-                    "VALUES (?, ?, ?, ?, ?)",
-                    (line, pos, time.time_ns(), data, snapshot_sha256(data)),
-                )
-                self._db.execute(
-                    "DELETE FROM snapshots WHERE line = ? AND pos NOT IN "
-                    "(SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?)",
-                    (line, line, keep),
-                )
-                self._before_commit("save_snapshot")
-                self._db.execute("COMMIT")
-            except (sqlite3.OperationalError, OSError) as exc:
-                self._rollback()
-                raise _storage_failed(self.path, exc) from exc
-            except BaseException:
-                self._rollback()
-                raise
+        with self._lock, self._write("save_snapshot"):
+            self._db.execute(
+                "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data, sha256) "
+                "VALUES (?, ?, ?, ?, ?)",
+                (line, pos, time.time_ns(), data, snapshot_sha256(data)),
+            )
+            self._db.execute(
+                "DELETE FROM snapshots WHERE line = ? AND pos NOT IN "
+                "(SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?)",
+                (line, line, keep),
+            )
 
     def latest_snapshot(self, line: str) -> tuple[int, bytes] | None:
         """(position, data) of the line's newest snapshot, or None."""
@@ -327,8 +323,7 @@ class Journal:
             if len(kept) < keep_snapshots:  # each kept snapshot is a fallback: wait for all
                 return Compaction(line, 0, 0, 0, 0)
             upto = int(kept[-1][0])
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
+            with self._write("compact"):
                 snapshots = self._db.execute(
                     "DELETE FROM snapshots WHERE line = ? AND pos < ?", (line, upto)
                 ).rowcount
@@ -337,10 +332,6 @@ class Journal:
                     "WHERE line = ? AND pos <= ? ORDER BY pos LIMIT ?)",
                     (line, upto, max_rows),
                 ).rowcount
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
             free_before = self._pragma_int("freelist_count")
             if free_before and self._pragma_int("auto_vacuum") == 2:
                 self._db.execute(f"PRAGMA incremental_vacuum({max(1, int(max_rows))})").fetchall()
