@@ -4,6 +4,7 @@ import datetime as dt
 from functools import cache
 
 from schemas.loading import load_line
+from services.core.inputs import dispense_event, passage_event
 from twin.controllers import apply_with_controllers
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
@@ -24,3 +25,15 @@ def controlled_day(n: int) -> tuple[list[tuple[Passage, list[Dispense]]], TwinMo
     model = TwinModel(demo_line())
     groups = apply_with_controllers(model, passages_for_day(demo_line(), DEMO_DAY)[:n])
     return groups, model
+
+
+@cache
+def event_stream(n: int) -> list[tuple[str, str, bytes]]:
+    """(kind, event id, payload) of the first n passages and their dispenses, as sent in order."""
+    groups, _ = controlled_day(n)
+    out = []
+    for passage, dispenses in groups:
+        for d in dispenses:
+            out.append(("dispense", d.event_id, dispense_event(d).model_dump_json().encode()))
+        out.append(("passage", passage.event_id, passage_event(passage).model_dump_json().encode()))
+    return out

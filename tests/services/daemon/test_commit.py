@@ -21,7 +21,8 @@ from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.log.layout import day_files
 from services.log.reader import read_day
-from tests.services.daemon.test_crash import BLOCK, end, events, journaled_ids, start_daemon
+from tests.services.daemon.test_crash import BLOCK, end, journaled_ids, start_daemon
+from tests.services.demo_day import event_stream
 from tests.services.zenoh_util import Collector, free_port, listen_settings, wait_for
 
 N_EVENTS = 30
@@ -47,7 +48,7 @@ def acks_of(collector: Collector) -> list[Ack]:
 def test_a_kill_at_the_commit_acks_nothing_and_the_resent_batch_is_stored_once(
     tmp_path: Path, point: str
 ) -> None:
-    sent = events()[:N_EVENTS]
+    sent = event_stream(250)[:N_EVENTS]
     ids = [event_id for _, event_id, _ in sent]
     port = free_port()
     config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
@@ -83,7 +84,7 @@ def test_a_kill_at_the_commit_acks_nothing_and_the_resent_batch_is_stored_once(
 def test_a_duplicate_inside_one_batch_is_stored_once_and_answered_as_a_duplicate(
     tmp_path: Path,
 ) -> None:
-    sent = events()[:6]
+    sent = event_stream(250)[:6]
     twice = sent[2]
     settings = DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(free_port()))
     daemon = Daemon(settings, [load_line("demo")])

@@ -12,7 +12,6 @@ journal tail after it), so a snapshot taken one entry ahead, or a tail left unre
 loses events and fails the final comparison.
 """
 
-import datetime as dt
 import json
 import os
 import random
@@ -22,7 +21,6 @@ import subprocess
 import sys
 import threading
 import time
-from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -32,36 +30,18 @@ import zenoh
 from schemas.loading import load_line
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
-from services.core.inputs import dispense_event, passage_event
 from services.core.state_codec import restore_handler
 from services.log.layout import day_files
 from services.log.reader import read_day
 from services.log.recovery import is_unfinished
-from tests.services.demo_day import demo_line
+from tests.services.demo_day import demo_line, event_stream
 from tests.services.zenoh_util import free_port, wait_for
-from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel
-from twin.traffic import passages_for_day
 
 ROOT = Path(__file__).resolve().parents[3]
 
 BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under load
-
-
-@cache
-def events(passages: int = 250) -> list[tuple[str, str, bytes]]:
-    """(kind, event id, payload) of a demo day's first passages and their dispenses."""
-    line = LineModel(load_line("demo"))
-    model = TwinModel(line)
-    out = []
-    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:passages]:
-        dispenses = controller_dispenses(model, passage)
-        model.apply_passage(passage, dispenses)
-        for d in dispenses:
-            out.append(("dispense", d.event_id, dispense_event(d).model_dump_json().encode()))
-        out.append(("passage", passage.event_id, passage_event(passage).model_dump_json().encode()))
-    return out
 
 
 class Sender:
@@ -70,7 +50,7 @@ class Sender:
     def __init__(self, session: zenoh.Session, rate_per_s: float, passages: int) -> None:
         self.session = session
         self.rate = rate_per_s
-        self.events = events(passages)
+        self.events = event_stream(passages)
         self.acked: set[str] = set()
         self.lock = threading.Lock()
         self._stop = threading.Event()
@@ -217,7 +197,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
     config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
     state_dir = tmp_path / "state"
     env = {"LUBTWIN_SNAPSHOT_EVERY": str(snapshot_every)}
-    every = events(passages)
+    every = event_stream(passages)
     from_snapshot = 0  # restarts that load a snapshot and replay a journal tail after it
     with zenoh.open(config.zenoh_config()) as session:
         sender = Sender(session, rate_per_s=150.0, passages=passages)

@@ -25,7 +25,8 @@ from services.daemon.state_dir import StateDirError, import_state
 from services.daemon.state_lock import LOCK_NAME, StateDirLocked, StateLock, read_holder
 from services.log.layout import day_files
 from services.log.recovery import is_unfinished
-from tests.services.daemon.test_crash import BLOCK, ROOT, end, events, start_daemon
+from tests.services.daemon.test_crash import BLOCK, ROOT, end, start_daemon
+from tests.services.demo_day import event_stream
 from tests.services.zenoh_util import free_port, listen_settings, wait_for
 
 
@@ -40,7 +41,7 @@ class Feeder:
     """Sends the demo day's events in order and counts the daemon's acks."""
 
     def __init__(self, session: zenoh.Session) -> None:
-        self.events = events(60)
+        self.events = event_stream(60)
         self.next = 0
         self.acked: set[str] = set()
         self.lock = threading.Lock()

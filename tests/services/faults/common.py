@@ -1,33 +1,13 @@
-"""Events of a demo day, the state of an uninterrupted run of them, and the journal's ids."""
+"""The state of an uninterrupted run of a stream of events, and the journal's ids."""
 
-import datetime as dt
 import json
 import sqlite3
-from functools import cache
 from pathlib import Path
 
 from schemas.loading import load_line
 from services.core.handler import TwinHandler
-from services.core.inputs import dispense_event, passage_event
-from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
 from twin.model import TwinModel
-from twin.traffic import passages_for_day
-
-
-@cache
-def events(n_passages: int) -> list[tuple[str, str, bytes]]:
-    """(kind, event id, payload) of a demo day's first passages and their dispenses, in order."""
-    line = LineModel(load_line("demo"))
-    model = TwinModel(line)
-    out = []
-    for passage in passages_for_day(line, dt.date(2026, 12, 14))[:n_passages]:
-        dispenses = controller_dispenses(model, passage)
-        model.apply_passage(passage, dispenses)
-        for d in dispenses:
-            out.append(("dispense", d.event_id, dispense_event(d).model_dump_json().encode()))
-        out.append(("passage", passage.event_id, passage_event(passage).model_dump_json().encode()))
-    return out
 
 
 def reference(items: list[tuple[str, str, bytes]]) -> TwinHandler:

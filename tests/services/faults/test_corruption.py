@@ -17,10 +17,11 @@ from schemas.loading import load_line
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import Journal, JournalCorrupt
 from services.daemon.settings import DaemonSettings
-from tests.services.faults.common import events, journaled_ids, reference
+from tests.services.demo_day import event_stream
+from tests.services.faults.common import journaled_ids, reference
 from tests.services.zenoh_util import free_port, listen_settings, wait_for
 
-EVENTS = events(40)
+EVENTS = event_stream(40)
 
 
 def settings(state_dir: Path) -> DaemonSettings:

@@ -21,11 +21,12 @@ from services.api.app import create_app
 from services.api.sources.local import LocalSource
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
-from tests.services.faults.common import events, journaled_ids, reference
+from tests.services.demo_day import event_stream
+from tests.services.faults.common import journaled_ids, reference
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 
 BLOCK = zenoh.CongestionControl.BLOCK
-EVENTS = events(30)
+EVENTS = event_stream(30)
 
 
 class Disk:

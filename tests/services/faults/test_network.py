@@ -21,13 +21,14 @@ import zenoh
 from schemas.loading import load_line
 from services.bus.settings import ZenohSettings
 from services.core.state_codec import restore_handler
-from tests.services.faults.common import events, journaled_ids, reference
+from tests.services.demo_day import event_stream
+from tests.services.faults.common import journaled_ids, reference
 from tests.services.faults.proxy import TcpProxy
 from tests.services.zenoh_util import free_port, wait_for
 from twin.line_model import LineModel
 
 ROOT = Path(__file__).resolve().parents[3]
-EVENTS = events(60)
+EVENTS = event_stream(60)
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
