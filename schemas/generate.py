@@ -24,6 +24,7 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
+from schemas.measurements import CurveResiduals, MeasurementEvent, Residual
 from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
@@ -34,6 +35,9 @@ MODELS: dict[str, type[BaseModel]] = {
     "passage_event": PassageEvent,
     "dispense_event": DispenseEvent,
     "weather_event": WeatherEvent,
+    "measurement_event": MeasurementEvent,
+    "residual": Residual,
+    "curve_residuals": CurveResiduals,
     "lubricator_command": LubricatorCommand,
     "signed_command": SignedCommand,
     "desired_settings": DesiredSettings,
