@@ -35,7 +35,7 @@ prediction are expected to be biased that way.
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -117,6 +117,14 @@ class EnergyReadingLike(Protocol):
     @property
     def train_id(self) -> str:
         """The train (and so its passage) the reading belongs to."""
+
+
+if TYPE_CHECKING:
+    from schemas.measurements import EnergyReading
+
+    def _bus_reading_fits(reading: EnergyReading) -> "EnergyReadingLike":
+        """The measurement topic's reading has every field used here (checked by mypy)."""
+        return reading
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from schemas.loading import load_line
+from schemas.measurements import EnergyReading, MeasurementEvent
 from schemas.parameters import DragParameters
 from tests.twin._helpers import small_line
 from tests.twin.test_tread_thesis import thesis_rest_kw
@@ -268,6 +269,25 @@ def test_a_faster_train_gets_the_contact_of_its_speed() -> None:
     out = attribute_energy(line, dry_fields(line), r, consist="metro_3car")
     assert out.contact_w == pytest.approx(energy_j * speed / 320.0, rel=1e-9)
     assert out.contact_w > 1.2 * 58.9e3  # the flange force grows with v²
+
+
+def test_a_bus_energy_reading_is_attributed_like_the_plain_one() -> None:
+    """H40's ``EnergyReading`` (the measurement topic's payload) has the fields it needs."""
+    payload = {
+        "kind": "energy", "event_id": "e-1", "time_ns": 1_000, "track": "T1",
+        "train_id": "train-7", "from_m": 250.0, "to_m": 600.0, "mass_kg": 1e5,
+        "mean_speed_m_s": 10.0, "acceleration_m_s2": 0.2, "gradient": 0.01,
+        "frontal_area_m2": 10.0, "catenary_voltage_v": 1500.0, "current_a": 400.0,
+    }
+    bus = MeasurementEvent.model_validate(payload).root
+    assert isinstance(bus, EnergyReading)
+    line = hand_line()
+    out = attribute_energy(line, greased(line), bus, consist="train")
+    plain = attribute_energy(line, greased(line), reading(), consist="train")
+    assert (out.p_rest_w, out.sigma_w, out.contact_w, out.shares, out.passage_train_id) == (
+        plain.p_rest_w, plain.sigma_w, plain.contact_w, plain.shares, plain.passage_train_id
+    )
+    assert out.p_rest_w == pytest.approx(P_REST_W, rel=1e-12)
 
 
 @pytest.mark.parametrize(
