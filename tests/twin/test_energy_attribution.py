@@ -211,7 +211,8 @@ def test_section_edges_inside_segments_count_by_overlap() -> None:
 
 @pytest.mark.parametrize("dx", [0.5, 2.0])
 def test_estimated_contact_power_does_not_depend_on_dx(dx: float) -> None:
-    """Estimator contact (dry) over 233.3-611.7 m at dx = 0.5 / 2 m against dx = 1 m: within 1 %."""
+    """Estimator contact (dry) over 233.3-611.7 m at dx = 0.5 / 2 m against dx = 1 m: within
+    0.1 % (measured 0.02 / 0.03 %; the curve ends fall on segment edges differently)."""
     def power(dx_m: float) -> tuple[float, dict[str, float]]:
         config = small_line(curves=[C1, C2], length_m=float(N))
         config = config.model_copy(update={"segment_length_m": dx_m})
@@ -222,8 +223,8 @@ def test_estimated_contact_power_does_not_depend_on_dx(dx: float) -> None:
     ref_w, ref_shares = power(1.0)
     got_w, got_shares = power(dx)
     assert ref_w > 0.0
-    assert got_w == pytest.approx(ref_w, rel=1e-2)
-    assert got_shares["C1"] == pytest.approx(ref_shares["C1"], abs=5e-3)
+    assert got_w == pytest.approx(ref_w, rel=1e-3)
+    assert got_shares["C1"] == pytest.approx(ref_shares["C1"], abs=1e-3)
 
 
 def test_demo_curve_4_dry_and_hlk_against_the_thesis() -> None:
