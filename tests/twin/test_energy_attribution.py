@@ -209,6 +209,29 @@ def test_section_edges_inside_segments_count_by_overlap() -> None:
     assert out.shares["C1"] == pytest.approx(c1 / (c1 + c2 + 300.0), rel=1e-12)
 
 
+@pytest.mark.parametrize("cut_m", [425.0, 517.3, 800.5])
+def test_contact_energy_adds_over_adjacent_sections(cut_m: float) -> None:
+    """Demo T1 (estimator contact, dry), each section read at the profile's own mean speed over
+    it: energy over 400-cut and cut-1300 m is that over 400-1300 m, in total and per curve (a
+    section cut inside a segment or a curve)."""
+    line = LineModel(load_line("demo"))
+    fields = TwinModel(line)
+    speed = line.contact("T1", "forward", "metro_3car").speed.speed_m_s
+
+    def energy(lo: float, hi: float) -> dict[str, float]:
+        geometry = line.geometry["T1"]
+        time_s = float(np.sum(section_weights(geometry, lo, hi) * geometry.dx_m / speed))
+        r = reading(from_m=lo, to_m=hi, mean_speed_m_s=(hi - lo) / time_s, mass_kg=142_900.0)
+        out = attribute_energy(line, fields, r, consist="metro_3car")
+        total = out.contact_w * out.duration_s
+        return {key: share * total for key, share in out.shares.items()} | {"all": total}
+
+    whole, first, second = energy(400.0, 1300.0), energy(400.0, cut_m), energy(cut_m, 1300.0)
+    for key, joules in whole.items():
+        assert first.get(key, 0.0) + second.get(key, 0.0) == pytest.approx(joules, rel=1e-9)
+    assert whole["C4"] > whole["C3"] > whole["C5"] > 0.0  # the 300 m curve takes the most
+
+
 @pytest.mark.parametrize("dx", [0.5, 2.0])
 def test_estimated_contact_power_does_not_depend_on_dx(dx: float) -> None:
     """Estimator contact (dry) over 233.3-611.7 m at dx = 0.5 / 2 m against dx = 1 m: within
