@@ -349,6 +349,11 @@ def attribute_energy(
             f"energy reading: unknown track {reading.track!r}, expected one of "
             f"{sorted(line.geometry)}"
         )
+    known = sorted(c.id for c in line.config.consists)
+    if consist not in known:
+        raise ValueError(f"energy reading: unknown consist {consist!r}, expected one of {known}")
+    if direction not in ("forward", "reverse"):
+        raise ValueError(f"energy reading: direction {direction!r} must be 'forward' or 'reverse'")
     geometry = line.geometry[reading.track]
     decomposition, sigma = rest_power(reading, drag, sigma_share_of_total=sigma_share_of_total)
     weights = section_weights(geometry, reading.from_m, reading.to_m)

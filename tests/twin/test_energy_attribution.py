@@ -333,3 +333,11 @@ def test_bad_readings_say_what_is_wrong(update: dict[str, object], message: str)
     line = hand_line()
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
         attribute_energy(line, greased(line), reading(**update), consist="train")  # type: ignore[arg-type]
+
+
+def test_an_unknown_consist_or_direction_is_named() -> None:
+    line = hand_line()
+    with pytest.raises(ValueError, match=r"unknown consist 'tram', expected one of \['train'\]"):
+        attribute_energy(line, greased(line), reading(), consist="tram")
+    with pytest.raises(ValueError, match="direction 'up' must be 'forward' or 'reverse'"):
+        attribute_energy(line, greased(line), reading(), consist="train", direction="up")  # type: ignore[arg-type]
