@@ -18,6 +18,7 @@ from schemas.loading import load_line
 from services.bus.keys import LineKeys
 from services.cli.event_time import event_time_settings
 from services.cli.exits import EXIT_NOTHING_SENT, fail
+from services.cli.network import replay_network
 from services.cli.progress import Step, progress_bar
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
 from services.log.errors import McapLogError
@@ -54,7 +55,9 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "the end state, per-curve summary and figures to --out; --override FILE answers what "
         "the day would have looked like with other lubricator settings.",
     )
-    parser.add_argument("file", type=Path, metavar="FILE", help="day file (.mcap)")
+    parser.add_argument("file", type=Path, metavar="FILE",
+                        help="day file (.mcap); with --offline also a directory of day files, "
+                        "one per line (a network day), replayed on --jobs processes")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=None, metavar="X",
                       help="recorded spacing divided by X (default 1: original timing)")
@@ -76,6 +79,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.add_argument("--override", type=Path, default=None, metavar="FILE",
                         help="--offline: YAML of lubricator settings replacing the recorded dosing")
     parser.add_argument("--no-figures", action="store_true", help="--offline: write no figures")
+    parser.add_argument("--jobs", type=int, default=None, metavar="N",
+                        help="--offline of a directory: worker processes (default: every core)")
     parser.add_argument(
         "--accept-old-model", action="store_true",
         help="--offline: run a start state written by an older model version on under this "
@@ -133,6 +138,10 @@ def _selection(args: argparse.Namespace, day_file: DayLog) -> Selection:
 
 def command(args: argparse.Namespace) -> int:
     """``lubtwin replay``."""
+    if args.offline and args.file.is_dir():
+        return replay_network(args)  # a network day: services.cli.network
+    if args.jobs is not None:
+        return fail("replay", "--jobs applies to --offline replays of a directory of day files")
     try:
         day = open_day(args.file)
         selection = _selection(args, day)
