@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from schemas.loading import ConfigError
 from services.cli.exits import fail
 from services.log.errors import McapLogError
 from services.tools.network.day import generate_network_day
@@ -102,7 +103,7 @@ def _day(args: argparse.Namespace) -> int:
 
 def replay_network(args: argparse.Namespace) -> int:
     """``lubtwin replay DIR --offline [--jobs N] --out OUT``: every line's day on every core."""
-    for option in ("config", "override", "as_line", "start", "end", "reorder_window",
+    for option in ("config", "as_line", "start", "end", "reorder_window",
                    "dispense_wait"):
         if getattr(args, option, None) not in (None, [], False):
             return fail("replay", f"--{option.replace('_', '-')} applies to one day file, not "
@@ -117,8 +118,9 @@ def replay_network(args: argparse.Namespace) -> int:
             print(f"  {line.line}: {line.passages} passages in {line.wall_s:.1f} s "
                   f"(worker {line.worker})", file=sys.stderr, flush=True)
 
-        result = replay_many(args.file, jobs=args.jobs, out=args.out, progress=done)
-    except (ReplayError, McapLogError, OSError) as exc:
+        result = replay_many(args.file, jobs=args.jobs, out=args.out, overrides=args.override,
+                             progress=done)
+    except (ReplayError, ConfigError, McapLogError, OSError) as exc:
         return fail("replay", exc)
     report = network_report(result)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -131,6 +133,13 @@ def replay_network(args: argparse.Namespace) -> int:
           f"({int(totals['rejected'])} rejected), {totals['track_km']:.1f} km of track; grease "
           f"{totals['grease_g'] / 1000:.1f} kg, consumed {totals['consumed_g'] / 1000:.1f} kg, "
           f"friction energy saved {totals['energy_saving_j'] / 1e9:.2f} GJ")
+    if result.baseline_totals is not None:
+        recorded = result.baseline_totals
+        changed = sum(line.overridden for line in result.lines)
+        print(f"  override {args.override} changed {changed} lubricator(s); recorded dosing: "
+              f"grease {recorded['grease_g'] / 1000:.1f} kg, consumed "
+              f"{recorded['consumed_g'] / 1000:.1f} kg, friction energy saved "
+              f"{recorded['energy_saving_j'] / 1e9:.2f} GJ")
     print(f"  end states and totals in {args.out}/{NETWORK_REPORT}; each line's in "
           f"{args.out}/<line>/")
     return 0
@@ -155,6 +164,9 @@ def network_report(result: NetworkReplay) -> dict[str, Any]:
             for line in result.lines
         },
         "totals": result.totals,
+        "baseline_totals": result.baseline_totals,
+        "overridden": {line.line: line.overridden for line in result.lines}
+        if result.baseline_totals is not None else None,
         "timing": {
             "jobs": result.jobs, "wall_s": result.wall_s, "cpu_s": result.cpu_s,
             "peak_rss_kib": {str(pid): kib for pid, kib in result.peak_rss_kib().items()},

@@ -77,6 +77,10 @@ class LineReplay:
     peak_rss_kib: int
     """The worker's peak resident set size after this line (KiB)."""
     outputs: tuple[str, ...] = ()
+    baseline_totals: dict[str, Any] | None = None
+    """With overrides: the day's totals under the recorded dosing (the what-if's baseline)."""
+    overridden: int = 0
+    """With overrides: how many of the line's lubricators the override file changes."""
 
 
 @dataclass
@@ -87,6 +91,8 @@ class NetworkReplay:
     jobs: int
     wall_s: float
     totals: dict[str, float] = field(default_factory=dict)
+    baseline_totals: dict[str, float] | None = None
+    """With overrides: ``network_totals`` of the recorded dosing."""
 
     @property
     def passages(self) -> int:
@@ -174,18 +180,28 @@ def warm_worker() -> None:
                     exc_info=True)
 
 
-def replay_line(path: Path, out: Path | None = None) -> LineReplay:
-    """Replay one day file offline (in this process) and sum it up; writes ``out`` if given."""
+def replay_line(path: Path, out: Path | None = None, overrides: Path | None = None) -> LineReplay:
+    """Replay one day file offline (in this process) and sum it up; writes ``out`` if given.
+
+    ``overrides``: an override file (``services.tools.replay.overrides``; patterns such as
+    ``T1-*`` name lubricators of every line): the day is run with them (the what-if on a
+    recorded day) and once as recorded (the baseline, its totals in ``baseline_totals``).
+    """
     from services.tools.replay.offline import replay_offline
     from services.tools.replay.outputs import day_totals, write_offline_outputs
+    from services.tools.replay.overrides import load_overrides
+    from twin.line_model import LineModel
 
     started, cpu = time.perf_counter(), time.process_time()
     day = open_day(path)
-    run = replay_offline(day)
+    line_model = LineModel(day.config())
+    changed = None if overrides is None else load_overrides(overrides, line_model)
+    run = replay_offline(day, line=line_model, overrides=changed)
+    baseline = None if changed is None else replay_offline(day, line=line_model)
     snapshot = run.handler.snapshot()
     written: list[Path] = []
     if out is not None:
-        written = write_offline_outputs(run, out / run.line.id, figures=False)
+        written = write_offline_outputs(run, out / run.line.id, baseline=baseline, figures=False)
     counters = run.handler.counters
     line = run.line
     return LineReplay(
@@ -199,6 +215,8 @@ def replay_line(path: Path, out: Path | None = None) -> LineReplay:
         worker=os.getpid(),
         peak_rss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
         outputs=tuple(str(p) for p in written),
+        baseline_totals=None if baseline is None else day_totals(baseline),
+        overridden=len(changed or {}),
     )
 
 
@@ -237,19 +255,26 @@ def run_in_pool(
 
 def replay_many(
     source: Path | Sequence[Path], *, jobs: int | None = None, out: Path | None = None,
-    progress: Callable[[LineReplay], None] | None = None,
+    overrides: Path | None = None, progress: Callable[[LineReplay], None] | None = None,
 ) -> NetworkReplay:
-    """Replay every day file (module docs); lines in id order, totals summed in that order."""
+    """Replay every day file (module docs); lines in id order, totals summed in that order.
+
+    ``overrides``: the what-if of the network day under an override file (``replay_line``).
+    """
     paths = day_files(source)
     chosen = check_jobs(jobs)
     lines = _line_ids(paths)
     started = time.perf_counter()
     order = sorted(range(len(paths)), key=lambda k: (-paths[k].stat().st_size, lines[k]))
     ran: list[LineReplay] = run_in_pool(
-        replay_line, [(paths[k], out) for k in order], chosen, progress,
+        replay_line, [(paths[k], out, overrides) for k in order], chosen, progress,
     )
     results = sorted(ran, key=lambda r: r.line)
-    return NetworkReplay(results, chosen, time.perf_counter() - started, network_totals(results))
+    baseline = None
+    if overrides is not None:
+        baseline = network_totals(results, baseline=True)
+    return NetworkReplay(results, chosen, time.perf_counter() - started, network_totals(results),
+                         baseline)
 
 
 def _line_ids(paths: list[Path]) -> list[str]:
@@ -277,12 +302,17 @@ TOTAL_KEYS = (
 """The day totals added up over a network (``day_totals`` keys)."""
 
 
-def network_totals(lines: Sequence[LineReplay]) -> dict[str, float]:
-    """The lines' totals and counts added up in the order given (line order: same bits always)."""
+def network_totals(lines: Sequence[LineReplay], *, baseline: bool = False) -> dict[str, float]:
+    """The lines' totals and counts added up in the order given (line order: same bits always).
+
+    ``baseline``: the recorded dosing's totals of a what-if (``LineReplay.baseline_totals``).
+    """
     totals: dict[str, float] = {key: 0.0 for key in TOTAL_KEYS}
     for line in lines:
+        source = line.baseline_totals if baseline else line.totals
+        assert source is not None, "a baseline is asked of a replay without overrides"
         for key in TOTAL_KEYS:
-            totals[key] += float(line.totals[key])
+            totals[key] += float(source[key])
     totals["passages"] = float(sum(line.passages for line in lines))
     totals["inputs"] = float(sum(sum(line.inputs.values()) for line in lines))
     totals["rejected"] = float(sum(line.rejected for line in lines))

@@ -20,7 +20,9 @@ from services.tools.network.manifest import NetworkError
 from services.tools.replay.day import ReplayError, open_day
 from services.tools.replay.offline import replay_offline
 from services.tools.replay.outputs import day_totals
-from services.tools.replay.parallel import TOTAL_KEYS, replay_many
+from services.tools.replay.overrides import load_overrides
+from services.tools.replay.parallel import TOTAL_KEYS, replay_many, state_digest
+from twin.line_model import LineModel
 
 DAY = dt.date(2026, 12, 14)
 HOURS = (dt.time(6, 30), dt.time(7, 30))
@@ -151,3 +153,24 @@ def test_bad_directories_and_options_are_refused(
         generate_network_day(network_day, DAY, seed=2, jobs=1, hours=HOURS)
     with pytest.raises(NetworkError, match="no lines"):
         generate_network_day(network_day, dt.date(2026, 12, 15), lines=("nope",))
+
+
+def test_a_what_if_of_the_network_day_on_two_processes(network_day: Path, tmp_path: Path) -> None:
+    """An override file over every line (patterns name each line's lubricators), on 2 workers."""
+    folder = network_day / "days" / DAY.isoformat()
+    override = tmp_path / "every-train.yaml"
+    override.write_text("lubricators:\n  'T1-*': {every_n_trains: 1}\n", encoding="utf-8")
+    what_if = replay_many(folder, jobs=2, overrides=override)
+    assert what_if.baseline_totals is not None
+    for line in what_if.lines:
+        day = open_day(Path(line.path))
+        model = LineModel(day.config())
+        alone = replay_offline(day, line=model, overrides=load_overrides(override, model))
+        assert line.digest == state_digest(alone.handler.snapshot())
+        assert line.totals == day_totals(alone)
+        assert line.baseline_totals == day_totals(replay_offline(day, line=model))
+        assert line.overridden == sum(lub.startswith("T1-") for lub in model.lubricators) > 0
+    # every train instead of two pulses every three: more grease than recorded
+    assert what_if.totals["grease_g"] > what_if.baseline_totals["grease_g"] > 0.0
+    recorded = replay_many(folder, jobs=1).totals  # the baseline is the day as recorded
+    assert {k: what_if.baseline_totals[k] for k in TOTAL_KEYS} == {k: recorded[k] for k in TOTAL_KEYS}
