@@ -267,7 +267,7 @@ class Ack(BaseModel):
     """Sent on ``lubtwin/<line>/acks`` once an accepted event or command is stored."""
 
     event_id: str
-    kind: Literal["passage", "dispense", "command", "report", "weather"]
+    kind: Literal["passage", "dispense", "command", "report", "weather", "measurement"]
     seq: int = Field(ge=0, description="Sequence number of the state after it.")
     duplicate: bool = False
 

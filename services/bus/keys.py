@@ -2,14 +2,15 @@
 
 Below ``lubtwin/<line>/``:
 
-- in: ``events/passage``, ``events/dispense``, ``events/weather`` (the daemon subscribes to
-  ``events/*``);
+- in: ``events/passage``, ``events/dispense``, ``events/weather``, ``events/measurement``
+  (field readings, ``schemas.measurements``; the daemon subscribes to ``events/*``);
 - out: ``friction/<track>/<rail>`` (gauge-face mu), ``lubricant/<track>/<rail>`` (grease on
   the gauge face, mg/segment), ``adhesion/<track>/<rail>`` (top-of-rail mu: the adhesion
   wheels meet in traction and braking) — the fields —, ``summary``, ``alarms``, ``errors``,
-  ``acks``;
+  ``acks``, ``residuals`` (a ``Residual`` per new or re-computed residual of a reading);
 - queryables: ``state/**`` (``state/summary``,
-  ``state/friction|lubricant|adhesion/<track>/<rail>``, ``state/alarms``, ``state/snapshot``)
+  ``state/friction|lubricant|adhesion/<track>/<rail>``, ``state/alarms``, ``state/residuals``,
+  ``state/snapshot``)
   and ``command/**`` (``command/lubricator``);
 - southbound, to a unit: ``device/<lubricator>/settings`` (``DesiredSettings``); northbound,
   its gateway's ``device/<lubricator>/reported`` (``ReportedSettings``, an input);
@@ -31,7 +32,7 @@ from typing import Literal
 PREFIX = "lubtwin"
 """The first chunk of every key expression of the twin."""
 
-EVENT_KINDS = ("passage", "dispense", "weather")
+EVENT_KINDS = ("passage", "dispense", "weather", "measurement")
 """The event kinds published below ``events/``."""
 
 Quantity = Literal["mu", "lubricant_mg", "adhesion_mu"]
@@ -186,6 +187,11 @@ class LineKeys:
         """``acks``: an ``Ack`` per accepted or duplicate event."""
         return self.below("acks")
 
+    @property
+    def residuals(self) -> str:
+        """``residuals``: a ``Residual`` per new or re-computed residual of a field reading."""
+        return self.below("residuals")
+
     # ----- queryables --------------------------------------------------------------------
     @property
     def state(self) -> str:
@@ -206,6 +212,11 @@ class LineKeys:
     def state_alarms(self) -> str:
         """``state/alarms``: the alarms active now (``AlarmState``)."""
         return self.below("state", "alarms")
+
+    @property
+    def state_residuals(self) -> str:
+        """``state/residuals``: the newest residuals and the per-curve aggregates now."""
+        return self.below("state", "residuals")
 
     def state_field(self, quantity: Quantity, track: str, rail: str) -> str:
         """``state/friction|lubricant|adhesion/<track>/<rail>``: a rail's field now."""

@@ -24,6 +24,7 @@ from schemas.events import (
     ReportedSettings,
     WeatherEvent,
 )
+from schemas.measurements import EnergyReading, Measurement, Residual
 from services.core.device import CONFIRM_TIMEOUT_S, DeviceSettings
 from services.core.health import LineHealth, expected_grease_g
 from services.core.history import (
@@ -35,6 +36,7 @@ from services.core.history import (
     SeenIds,
 )
 from services.core.inputs import (
+    MEASUREMENTS,
     Event,
     InputError,
     InputKind,
@@ -50,7 +52,9 @@ from services.core.inputs import (
 )
 from services.core.ordering import EventTimeline
 from services.core.outputs import Counters, FieldUpdate, Outputs, track_fields
+from services.core.residuals import ResidualStore
 from twin.model import PassageResult, TwinError, TwinModel
+from twin.observation import observe, predict, reading_curve
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +103,8 @@ class TwinHandler:
         )
         self.last_results: dict[str, PassageResult] = {}  # newest applied passage per track
         self.device = DeviceSettings()  # desired and reported settings per lubricator
+        self.residuals = ResidualStore()  # of field readings, with their per-curve aggregates
+        self._new_residuals: list[Residual] = []  # computed while handling the current event
 
     @property
     def line_id(self) -> str:
@@ -157,6 +163,8 @@ class TwinHandler:
             self._on_report(event)
         elif isinstance(event, WeatherEvent):
             self._on_weather(event, out)
+        elif isinstance(event, MEASUREMENTS):
+            self._on_measurement(event)
         else:
             out.desired.append(self._on_command(event))
         for orphan in self.timeline.deposit_expired():
@@ -168,6 +176,7 @@ class TwinHandler:
         for track in sorted(out.changed_tracks):
             out.fields.extend(self.current_fields(track))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
+        out.residuals, self._new_residuals = self._new_residuals, []
         return out
 
     def reject(self, topic: str, reason: str, payload: bytes, event_id: str | None = None) -> Outputs:
@@ -212,6 +221,38 @@ class TwinHandler:
             log.info("weather %s came too late for its place: applied at once", event.event_id)
         out.changed_tracks.update(tracks)
 
+    def _on_measurement(self, reading: Measurement) -> None:
+        """A field reading in its event-time place on its track; it changes no field."""
+        if not self.timeline.place_measurement(reading):
+            log.info("measurement %s came too late for its place: predicted from the newest "
+                     "state", reading.event_id)
+
+    def _on_measurement_applied(self, track: str, item: AppliedItem) -> None:
+        """A reading meets the track's state as of its event time: its residual, kept.
+
+        The one place a reading touches the twin: called when its item is applied in its
+        place, and again whenever a roll-back re-applies it (a late passage before it); the
+        state it meets is then the re-computed one. Open loop: nothing of the model changes.
+        An energy reading has no residual here (no attribution of P_rest yet).
+        """
+        reading = item.measurement
+        if reading is None or isinstance(reading, EnergyReading):
+            return
+        seen = observe(reading)
+        predicted = predict(self.model, reading)
+        residual = seen.measured - predicted
+        entry = Residual(
+            line=self.line_id, event_id=reading.event_id, time_ns=reading.time_ns, track=track,
+            rail=reading.rail, chainage_m=reading.chainage_m, from_m=reading.from_m,
+            to_m=reading.to_m, interface=reading.interface,
+            curve=reading_curve(self.model, reading), quantity=seen.quantity,
+            measured=seen.measured, sigma=seen.sigma, predicted=predicted, residual=residual,
+            normalised=residual / seen.sigma, seq=self.seq + 1,  # the state after this event
+        )
+        if self.residuals.record(entry):
+            self._new_residuals = [r for r in self._new_residuals if r.event_id != entry.event_id]
+            self._new_residuals.append(entry)
+
     def _on_command(self, command: LubricatorCommand) -> DesiredSettings:
         """A command is a desired setting for the unit; the model's settings stay."""
         desired = self.device.desire(command, self.model.settings[command.lubricator])
@@ -229,6 +270,9 @@ class TwinHandler:
 
     def _apply(self, track: str, item: AppliedItem) -> None:
         """Change the model by one item (the timeline decides when); record health."""
+        if item.measurement is not None:
+            self._on_measurement_applied(track, item)
+            return
         if item.weather is not None:
             self.model.apply_weather(track, item.weather)
         if item.passage is None:
@@ -245,8 +289,10 @@ class TwinHandler:
         """Re-apply an item on the way from a checkpoint: the model's change only.
 
         It comes out as when it was last applied (its inputs are unchanged), so its health
-        record and the track's newest result stay as they are.
+        record and the track's newest result stay as they are (a reading's residual too).
         """
+        if item.measurement is not None:
+            return
         if item.weather is not None:
             self.model.apply_weather(track, item.weather)
         if item.passage is None:

@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterable, Iterator
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 
+from schemas.measurements import Measurement
 from twin.events import Dispense, Passage, Weather
 from twin.model import TrackState
 
@@ -123,8 +124,10 @@ class SeenIds(AbstractSet[str]):
 class AppliedItem:
     """An applied change of one track, kept while it can still be rolled back.
 
-    A passage with the dispenses that belong to it, dispenses on their own (no passage), or
-    a weather event's part on this track (``weather``); ``pre`` is the track's state before
+    A passage with the dispenses that belong to it, dispenses on their own (no passage), a
+    weather event's part on this track (``weather``), or a field reading (``measurement``:
+    it changes nothing, its prediction is taken from the state it meets, services.core
+    .handler); ``pre`` is the track's state before
     it, kept only on checkpoints (the first item of a track and then about every
     ``CHECKPOINT_EVERY`` items; ``services.core.ordering``), None on the others.
     """
@@ -135,6 +138,7 @@ class AppliedItem:
     dispenses: list[Dispense]
     pre: TrackState | None = None
     weather: Weather | None = None
+    measurement: Measurement | None = None
 
     @property
     def key(self) -> tuple[int, int]:
@@ -167,11 +171,20 @@ class History:
 
     def new_item(
         self, time_ns: int, passage: Passage | None, dispenses: list[Dispense],
-        weather: Weather | None = None,
+        weather: Weather | None = None, measurement: Measurement | None = None,
     ) -> AppliedItem:
-        """A change not yet applied, numbered in arrival order."""
-        self.order += 1
-        return AppliedItem(time_ns, self.order, passage, dispenses, weather=weather)
+        """A change not yet applied, numbered in arrival order.
+
+        A reading takes the number of the newest change without counting one of its own:
+        the numbers are part of the keys the model stores wheels under, so a run with
+        readings numbers its changes as one without. It sorts after the changes that came
+        before it at its time, and before those that come after.
+        """
+        if measurement is None:
+            self.order += 1
+        return AppliedItem(
+            time_ns, self.order, passage, dispenses, weather=weather, measurement=measurement
+        )
 
     # ----- trains --------------------------------------------------------------------------
     def applied(self, train_id: str) -> tuple[str, AppliedItem] | None:

@@ -24,22 +24,35 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.lubricator import Lubricator, PulseController
+from schemas.measurements import (
+    EnergyReading,
+    FrictionReading,
+    Inspection,
+    Measurement,
+    MeasurementEvent,
+)
 from twin.events import Dispense, Passage, Target, Weather
 from twin.model import TwinError, TwinModel
 
-InputKind = Literal["passage", "dispense", "command", "report", "weather"]
-Event = PassageEvent | DispenseEvent | LubricatorCommand | ReportedSettings | WeatherEvent
+InputKind = Literal["passage", "dispense", "command", "report", "weather", "measurement"]
+Event = (
+    PassageEvent | DispenseEvent | LubricatorCommand | ReportedSettings | WeatherEvent
+    | FrictionReading | Inspection | EnergyReading
+)
+MEASUREMENTS = (FrictionReading, Inspection, EnergyReading)
+"""The classes of a measurement (``schemas.measurements``), for ``isinstance``."""
 
 EVENT_MODELS: dict[
     InputKind,
     type[PassageEvent] | type[DispenseEvent] | type[LubricatorCommand] | type[ReportedSettings]
-    | type[WeatherEvent],
+    | type[WeatherEvent] | type[MeasurementEvent],
 ] = {
     "passage": PassageEvent,
     "dispense": DispenseEvent,
     "command": LubricatorCommand,
     "report": ReportedSettings,  # a unit's reported settings (lubtwin/<line>/device/<id>/reported)
     "weather": WeatherEvent,
+    "measurement": MeasurementEvent,  # a friction reading, inspection or energy reading by kind
 }
 
 REPORT_ID_PREFIX = "reported:"
@@ -68,12 +81,13 @@ def parse_event(kind: InputKind, payload: bytes) -> Event:
     except RecursionError:
         raise InputError("payload is JSON nested too deeply; expected a flat JSON object") from None
     try:
-        return model.model_validate_json(text)
+        event = model.model_validate_json(text)
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or '(object)'}: {e['msg']}" for e in exc.errors()
         )
         raise InputError(f"invalid {kind} event: {problems}") from None
+    return event.root if isinstance(event, MeasurementEvent) else event
 
 
 def check_event_time(
@@ -119,6 +133,8 @@ def event_identity(event: Event) -> tuple[str, InputKind]:
         return REPORT_ID_PREFIX + event.command_id, "report"
     if isinstance(event, WeatherEvent):
         return event.event_id, "weather"
+    if isinstance(event, MEASUREMENTS):
+        return event.event_id, "measurement"
     return event.command_id, "command"
 
 
@@ -152,6 +168,9 @@ def check_event(model: TwinModel, event: Event) -> None:
         return
     if isinstance(event, WeatherEvent):
         check_weather(model, event)
+        return
+    if isinstance(event, MEASUREMENTS):
+        check_measurement(model, event)
         return
     if event.lubricator not in line.lubricators:
         raise TwinError(
@@ -194,6 +213,29 @@ def check_weather(model: TwinModel, event: WeatherEvent) -> None:
             raise TwinError(
                 f"weather {event.event_id}: {name} {value} m is beyond the end of track "
                 f"{event.track} ({length:g} m); expected 0..{length:g} m"
+            )
+
+
+def check_measurement(model: TwinModel, reading: Measurement) -> None:
+    """Raise ``TwinError`` if a reading names a track the line lacks or a place off it.
+
+    Any interface is valid on any rail: a top-of-rail reading where no top-of-rail unit
+    greases is a reading of a dry top of rail (its prediction is the dry top-of-rail mu), and
+    a gauge-face reading away from every flange greaser one of a dry gauge face.
+    """
+    geometry = model.line.geometry
+    if reading.track not in geometry:
+        raise TwinError(
+            f"{reading.kind} {reading.event_id}: unknown track {reading.track!r}, expected one "
+            f"of {sorted(geometry)[:20]}"
+        )
+    length = geometry[reading.track].n_segments * geometry[reading.track].dx_m
+    for name in ("chainage_m", "from_m", "to_m"):
+        value = getattr(reading, name, None)
+        if value is not None and value > length:
+            raise TwinError(
+                f"{reading.kind} {reading.event_id}: {name} {value} m is beyond the end of "
+                f"track {reading.track} ({length:g} m); expected 0..{length:g} m"
             )
 
 

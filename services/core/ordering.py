@@ -36,6 +36,7 @@ import bisect
 from collections.abc import Callable
 from typing import Literal
 
+from schemas.measurements import Measurement
 from services.core.history import (
     MAX_CHECKPOINT_EVERY,
     MAX_WAITING_PER_LUBRICATOR,
@@ -154,6 +155,22 @@ class EventTimeline:
             in_place = self.place(track, item) and in_place
         return in_place
 
+    def place_measurement(self, measurement: Measurement) -> bool:
+        """Put a field reading in its event-time place on its track.
+
+        It changes nothing; the handler takes its prediction from the state it meets there
+        (when applied, and again whenever a roll-back re-applies it). False if it came too
+        late for its place: then it meets the newest state.
+
+        A reading does not move the watermark: it observes the rail and says nothing of the
+        trains, so the windows (reorder, dispense wait) and with them every bit of the state
+        stay those of a run without it. A reading timed after the newest change meets the
+        newest state aged to its time; a passage that comes later with an earlier time
+        re-applies it.
+        """
+        item = self.history.new_item(measurement.time_ns, None, [], measurement=measurement)
+        return self.place(measurement.track, item)
+
     def deposit_expired(self) -> list[Dispense]:
         """Put on the rail the dispenses whose train did not come within the wait; them."""
         expired = self.history.take_expired(self.watermark_ns - self.dispense_wait_ns)
@@ -171,7 +188,12 @@ class EventTimeline:
         self.history.prune(
             self.window_start_ns(), self.watermark_ns - PAST_TRAINS_NS, self._ensure_pre
         )
-        kept = [items[0].key for items in self.history.tracks.values() if items]
+        # the first kept item of a change: a reading changes nothing, so the wheels kept do not
+        # depend on readings (a run with them keeps the bits of one without)
+        kept = [
+            next((i.key for i in items if i.measurement is None), items[0].key)
+            for items in self.history.tracks.values() if items
+        ]
         if kept:
             self.model.forget_wheels_before(min(kept))
         self.model.forget_trains_before(self.watermark_ns - self.model.wheel_forget_after_ns())

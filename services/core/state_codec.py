@@ -4,7 +4,9 @@ One ``.npz`` (no pickles): ``model`` (``TwinSnapshot.to_bytes``), the rail array
 kept pre-state under ``pre/<track>/<k>/<rail>``, and ``meta``, a JSON header with the rest:
 sequence number, watermark, seen ids with their event times (the dedupe horizon expires
 them), counters, pending dispenses, the roll-back history, the trains applied and past,
-lubricator health, desired and reported settings (``services.core.device``); and
+lubricator health, desired and reported settings (``services.core.device``), the residuals
+of field readings (``services.core.residuals``, once there is one; a history item of a reading
+carries it as ``measurement``); and
 ``model_version`` (``twin.model_version``). The model part carries the fleet's wheels and each
 track's grease ledger with its zones' ledgers, every pre-state its track's ledger (snapshot
 format 4, ``twin.model.SNAPSHOT_FORMAT``, with the top of rail: its arrays ``tor_<i>`` in the
@@ -32,10 +34,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from schemas.measurements import MeasurementEvent
 from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
+from services.core.residuals import ResidualStore
 from twin.climate import TrackClimate
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
@@ -296,6 +300,9 @@ def encode_handler(handler: TwinHandler) -> bytes:
                 "passage": None if item.passage is None else asdict(item.passage),
                 "dispenses": [asdict(d) for d in item.dispenses],
                 "weather": None if item.weather is None else asdict(item.weather),
+                # a field reading's item only (states without readings keep their bytes)
+                **({"measurement": item.measurement.model_dump(mode="json")}
+                   if item.measurement is not None else {}),
                 "pre": None if item.pre is None else {
                     "key": pre_key,
                     "trains_seen": item.pre.trains_seen,
@@ -329,6 +336,8 @@ def encode_handler(handler: TwinHandler) -> bytes:
         "reported_reservoir": sorted(handler.health.reported_reservoir),
         "device": handler.device.to_meta(),
         "model_version": MODEL_VERSION,
+        # the residuals of field readings, once there is one (services.core.residuals)
+        **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -370,6 +379,7 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
         handler.health.lubricators[lub].trains.extend(tuple(r) for r in rows)
     handler.health.reported_reservoir = set(meta["reported_reservoir"])
     handler.device = DeviceSettings.from_meta(meta.get("device"), set(line.lubricators))
+    handler.residuals = ResidualStore.from_meta(meta.get("residuals"))
     return handler
 
 
@@ -405,6 +415,8 @@ def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
         [_dispense(d) for d in row["dispenses"]],
         pre,
         None if row.get("weather") is None else Weather(**row["weather"]),
+        None if row.get("measurement") is None
+        else MeasurementEvent.model_validate(row["measurement"]).root,
     )
 
 

@@ -28,6 +28,7 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
+from schemas.measurements import MeasurementEvent, Residual
 from services.bus.keys import QUANTITY_OF_WORD, LineKeys, line_prefix
 from services.log.errors import McapLogError
 from services.log.layout import event_time_of
@@ -88,6 +89,7 @@ _INPUT_MODELS: dict[str, type[BaseModel]] = {
     "command": LubricatorCommand,
     "report": ReportedSettings,
     "weather": WeatherEvent,
+    "measurement": MeasurementEvent,
 }
 
 
@@ -112,6 +114,7 @@ def output_channel(line: str, topic: str) -> ChannelSpec:
             "acks": ("ack", "lubtwin.Ack"),
             "errors": ("error", "lubtwin.ErrorReport"),
             "alarms": ("alarm", "lubtwin.AlarmMessage"),
+            "residuals": ("residual", "lubtwin.Residual"),
         }.get(rest, ("other", "lubtwin.JsonObject"))
     return ChannelSpec("output", kind, schema, topic)
 
@@ -183,6 +186,7 @@ _SCHEMAS: dict[str, Callable[[], dict[str, Any]]] = {
     "lubtwin.LubricatorCommand": LubricatorCommand.model_json_schema,
     "lubtwin.ReportedSettings": ReportedSettings.model_json_schema,
     "lubtwin.WeatherEvent": WeatherEvent.model_json_schema,
+    "lubtwin.MeasurementEvent": MeasurementEvent.model_json_schema,
     "lubtwin.DesiredSettings": lambda: DesiredSettings.model_json_schema(mode="serialization"),
     "lubtwin.RawInput": _raw_input_schema,
     "lubtwin.FieldSample": _field_schema,
@@ -192,6 +196,7 @@ _SCHEMAS: dict[str, Callable[[], dict[str, Any]]] = {
     "lubtwin.Ack": lambda: Ack.model_json_schema(mode="serialization"),
     "lubtwin.ErrorReport": lambda: ErrorReport.model_json_schema(mode="serialization"),
     "lubtwin.AlarmMessage": lambda: AlarmMessage.model_json_schema(mode="serialization"),
+    "lubtwin.Residual": lambda: Residual.model_json_schema(mode="serialization"),
     "lubtwin.JsonObject": _any_object("JsonObject", "A JSON object of no fixed form."),
 }
 """Schema name -> its JSON Schema; inputs as accepted (validation), outputs as dumped."""
@@ -241,6 +246,7 @@ def strict_json(data: Any) -> bytes:
 
 _OUTPUT_MODELS: dict[str, type[BaseModel]] = {
     "ack": Ack, "error": ErrorReport, "desired": DesiredSettings, "alarm": AlarmMessage,
+    "residual": Residual,
 }
 
 

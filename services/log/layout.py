@@ -13,6 +13,7 @@ from schemas.events import (
     ReportedSettings,
     WeatherEvent,
 )
+from schemas.measurements import EnergyReading, FrictionReading, Inspection, MeasurementEvent
 
 NS = 1_000_000_000
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
@@ -36,9 +37,12 @@ def _midnight_ns(day: dt.date, zone: ZoneInfo) -> int:
 
 
 def event_time_of(
-    event: PassageEvent | DispenseEvent | LubricatorCommand | ReportedSettings | WeatherEvent,
+    event: PassageEvent | DispenseEvent | LubricatorCommand | ReportedSettings | WeatherEvent
+    | FrictionReading | Inspection | EnergyReading | MeasurementEvent,
 ) -> int:
     """The event time (ns UTC) that places an event in a service day (a passage: its exit)."""
+    if isinstance(event, MeasurementEvent):  # the payload of the measurement topic: its reading
+        return event.root.time_ns
     return event.exit_time_ns if isinstance(event, PassageEvent) else event.time_ns
 
 

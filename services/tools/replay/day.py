@@ -31,7 +31,7 @@ from twin.model import TwinModel
 NS = 1_000_000_000
 
 
-EVENT_KINDS = ("passage", "dispense", "weather")
+EVENT_KINDS = ("passage", "dispense", "weather", "measurement")
 
 
 SETTLE_S = 0.3
