@@ -4,6 +4,8 @@ import sys
 
 EXIT_NOTHING_SENT = 1
 """``replay``: nothing sent, the twin already holds every event of the file."""
+EXIT_NOT_ALL_ACCEPTED = 1
+"""``measurements import``: some readings were rejected or not answered (each listed)."""
 EXIT_ERROR = 2
 """A bad argument, config or file: reported as one line, never as a traceback."""
 
