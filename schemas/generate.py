@@ -24,7 +24,7 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
-from schemas.measurements import CurveResiduals, MeasurementEvent, Residual
+from schemas.measurements import CurveResiduals, MeasurementEvent, Residual, ResidualsState
 from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
@@ -38,6 +38,7 @@ MODELS: dict[str, type[BaseModel]] = {
     "measurement_event": MeasurementEvent,
     "residual": Residual,
     "curve_residuals": CurveResiduals,
+    "residuals_state": ResidualsState,
     "lubricator_command": LubricatorCommand,
     "signed_command": SignedCommand,
     "desired_settings": DesiredSettings,

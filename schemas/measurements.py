@@ -246,3 +246,25 @@ class CurveResiduals(BaseModel):
     last_time_ns: int
     last_measured: float
     last_predicted: float
+
+
+MAX_RESIDUALS_ANSWER = 1000
+"""Most residuals one ``state/residuals`` answer lists (the newest)."""
+
+
+class ResidualsState(BaseModel):
+    """The answer of ``lubtwin/<line>/state/residuals``: the newest residuals and aggregates.
+
+    Query parameters (optional): ``track=<id>`` (only that track's), ``limit=<n>`` (at most
+    ``MAX_RESIDUALS_ANSWER``, the default).
+    """
+
+    line: str
+    seq: int = Field(ge=0, description="Sequence number of the state described.")
+    kept: int = Field(ge=0, description="Residuals the twin keeps (of every track).")
+    residuals: list[Residual] = Field(
+        max_length=MAX_RESIDUALS_ANSWER, description="The newest residuals, newest first.",
+    )
+    aggregates: dict[str, dict[str, dict[str, CurveResiduals]]] = Field(
+        description="Per track, curve and '<interface>/<quantity>': as in the summary.",
+    )

@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field
 
 from schemas.alarms import AlarmMessage
 from schemas.lubricator import Controller
+from schemas.measurements import CurveResiduals
 
 
 class ZoneSummary(BaseModel):
@@ -227,4 +228,10 @@ class SummaryMessage(BaseModel):
         default=None,
         description="The daemon's active alarms (schemas.alarms), by alarm_id; absent where "
         "no alarm monitor runs (offline replay, what-if).",
+    )
+    residuals: dict[str, dict[str, dict[str, CurveResiduals]]] | None = Field(
+        default=None,
+        description="Residuals of field readings (measured - predicted) per track, per curve "
+        "(or 'tangent'), per '<interface>/<quantity>' (e.g. 'gauge_face/mu'): count, bias, "
+        "RMS and the newest reading, over the residuals kept; absent before the first one.",
     )

@@ -3,6 +3,7 @@
 from dataclasses import asdict
 from typing import Any
 
+from schemas.measurements import MAX_RESIDUALS_ANSWER, ResidualsState
 from services.core.alarms import AlarmMonitor
 from services.core.handler import TwinHandler
 from twin.summary import (
@@ -62,4 +63,31 @@ def line_summary(
     }
     if alarms is not None:
         summary["alarms"] = [m.model_dump(mode="json") for m in alarms.state(handler).active]
+    if len(handler.residuals):  # from the first field reading on (summaries before keep their form)
+        summary["residuals"] = residuals_by_curve(handler)
     return summary
+
+
+def residuals_by_curve(handler: TwinHandler) -> dict[str, dict[str, dict[str, Any]]]:
+    """The residual aggregates as JSON: track -> curve -> ``<interface>/<quantity>`` -> figures."""
+    return {
+        track: {
+            curve: {name: figures.model_dump(mode="json") for name, figures in groups.items()}
+            for curve, groups in curves.items()
+        }
+        for track, curves in handler.residuals.by_curve().items()
+    }
+
+
+def residuals_state(
+    handler: TwinHandler, track: str | None = None, limit: int = MAX_RESIDUALS_ANSWER
+) -> ResidualsState:
+    """The newest residuals (of ``track``; at most ``limit``, newest first) and the aggregates."""
+    count = max(0, min(limit, MAX_RESIDUALS_ANSWER))
+    return ResidualsState(
+        line=handler.line_id,
+        seq=handler.seq,
+        kept=len(handler.residuals),
+        residuals=handler.residuals.newest(count, track),
+        aggregates=handler.residuals.by_curve(),
+    )

@@ -7,14 +7,17 @@ and summaries. Queries read the state under the same lock.
 
 Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``; ``services.bus.keys``):
 
-- in: ``events/passage``, ``events/dispense`` (JSON, ``schemas.events``);
+- in: ``events/passage``, ``events/dispense``, ``events/weather`` (JSON, ``schemas.events``),
+  ``events/measurement`` (field readings, ``schemas.measurements``);
 - out: ``friction/<track>/<rail>``, ``lubricant/<track>/<rail>``, ``adhesion/<track>/<rail>``
   (float32 LE + JSON attachment ``FieldMeta``), ``summary`` (JSON) — the newest of each
   cached for late joiners (``services.bus.latest``) —, ``alarms`` (``AlarmMessage``, raised
-  or cleared; ``services.core.alarms``), ``errors`` (``ErrorReport``), ``acks`` (``Ack``);
+  or cleared; ``services.core.alarms``), ``errors`` (``ErrorReport``), ``acks`` (``Ack``),
+  ``residuals`` (``Residual``: each new or re-computed residual of a field reading);
 - queryables: ``state/summary``, ``state/friction/<track>/<rail>``,
   ``state/lubricant/<track>/<rail>``, ``state/adhesion/<track>/<rail>``, ``state/alarms``
-  (``AlarmState``), ``state/snapshot`` (the exact state, ``.npz``);
+  (``AlarmState``), ``state/residuals`` (``ResidualsState``; parameters ``track``, ``limit``),
+  ``state/snapshot`` (the exact state, ``.npz``);
   ``command/lubricator`` (a ``SignedCommand``: a ``LubricatorCommand`` with an HMAC under a
   key of the daemon's keyring, ``services.bus.auth``; the key never travels);
 - devices: ``device/<lubricator>/settings`` out (``DesiredSettings``, after an accepted
@@ -40,6 +43,7 @@ import zenoh.ext
 from schemas.alarms import AlarmMessage
 from schemas.events import MAX_PAYLOAD_BYTES, DesiredSettings, LubricatorCommand, ReportedSettings
 from schemas.line import LineConfig
+from schemas.measurements import MAX_RESIDUALS_ANSWER
 from services.bus.auth import CommandRefused, CommandVerifier, Keyring, redact_api_keys
 from services.bus.client import TwinClient
 from services.bus.codec import (
@@ -67,7 +71,7 @@ from services.core.inputs import (
     parse_event,
 )
 from services.core.outputs import Outputs
-from services.core.summaries import line_summary, track_summary
+from services.core.summaries import line_summary, residuals_state, track_summary
 from services.daemon.journal import Journal, StorageFull
 from services.daemon.retention import retain
 from services.daemon.settings import DaemonSettings
@@ -321,7 +325,7 @@ class Daemon:
             publisher = latest_publisher(session, key, encoding)
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
-        for key in (keys.errors, keys.acks, keys.alarms):
+        for key in (keys.errors, keys.acks, keys.alarms, keys.residuals):
             publisher = session.declare_publisher(
                 key, encoding=ENCODING_JSON, congestion_control=block, express=True
             )
@@ -494,7 +498,8 @@ class Daemon:
             try:
                 asked = zenoh.KeyExpr(str(query.key_expr))
                 with self._lock:
-                    for key, payload, attachment, encoding in self._state_replies(runtime, asked):
+                    replies = self._state_replies(runtime, asked, str(query.parameters))
+                    for key, payload, attachment, encoding in replies:
                         query.reply(key, payload, encoding=encoding, attachment=attachment)
             except Exception as exc:  # noqa: BLE001
                 log.exception("state query failed")
@@ -505,7 +510,7 @@ class Daemon:
         return callback
 
     def _state_replies(
-        self, runtime: LineRuntime, asked: zenoh.KeyExpr
+        self, runtime: LineRuntime, asked: zenoh.KeyExpr, parameters: str = ""
     ) -> list[tuple[str, bytes, bytes | None, zenoh.Encoding]]:
         name, handler, keys = runtime.name, runtime.handler, runtime.keys
         replies: list[tuple[str, bytes, bytes | None, zenoh.Encoding]] = []
@@ -526,6 +531,11 @@ class Daemon:
         if runtime.alarms is not None and asked.intersects(zenoh.KeyExpr(alarms_key)):
             body = runtime.alarms.state(handler).model_dump_json().encode()
             replies.append((alarms_key, body, None, ENCODING_JSON))
+        residuals_key = keys.state_residuals
+        if asked.intersects(zenoh.KeyExpr(residuals_key)):
+            track, limit = residual_query(parameters)
+            body = residuals_state(handler, track, limit).model_dump_json().encode()
+            replies.append((residuals_key, body, None, ENCODING_JSON))
         for track in runtime.line.geometry:
             for update in handler.current_fields(track):
                 for quantity in QUANTITIES:
@@ -651,7 +661,7 @@ class Daemon:
             self._publish(runtime, outputs)
             self._timed(item, "applied", event_time_of(event))
             changed.update((runtime.name, track) for track in outputs.changed_tracks)
-            if item.kind in ("command", "report"):
+            if item.kind in ("command", "report") or outputs.residuals:
                 settled.add(runtime.name)
             self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
         # one summary per batch and line: under a burst it describes the newest state
@@ -730,6 +740,11 @@ class Daemon:
             runtime.publishers[keys.acks].put(body)
             if runtime.log is not None:
                 runtime.log.log_output(keys.acks, body)
+        for residual in outputs.residuals:  # its reading's event time, like a field's
+            body = residual.model_dump_json().encode()
+            runtime.publishers[keys.residuals].put(body)
+            if runtime.log is not None:
+                runtime.log.log_output(keys.residuals, body, None, residual.time_ns)
         self._publish_errors(runtime, outputs.errors)
         for desired in outputs.desired:
             self._send_desired(runtime, desired)
@@ -823,6 +838,23 @@ class Daemon:
 
 OVERSIZE_PREFIX_BYTES = 256
 """How much of an oversize payload is kept, to log with its refusal (bytes)."""
+
+
+def residual_query(parameters: str) -> tuple[str | None, int]:
+    """(track, limit) of a ``state/residuals`` query's parameters (``track=T1;limit=50``).
+
+    Unknown parameters and a limit that is not a number are ignored (the defaults: every
+    track, ``MAX_RESIDUALS_ANSWER``); the limit is held to 0..``MAX_RESIDUALS_ANSWER``.
+    """
+    track: str | None = None
+    limit = MAX_RESIDUALS_ANSWER
+    for part in parameters.split(";")[:16]:
+        name, _, value = part.partition("=")
+        if name == "track" and 0 < len(value) <= 64:
+            track = value
+        elif name == "limit" and value.isdigit() and len(value) <= 9:
+            limit = min(int(value), MAX_RESIDUALS_ANSWER)
+    return track, limit
 
 
 def _ns(seconds: float | None) -> int | None:

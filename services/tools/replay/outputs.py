@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from services.core.summaries import line_summary, track_summary
+from services.core.summaries import line_summary, residuals_by_curve, track_summary
 from services.tools.replay.day import NS
 from services.tools.replay.offline import DayRun
 from twin.geometry import RAILS
@@ -88,6 +88,9 @@ def curve_figures(run: DayRun) -> list[dict[str, Any]]:
 def day_totals(run: DayRun) -> dict[str, Any]:
     """Line totals of the day: grease (g), consumed (g), energy and saving (J), lubricated m.
 
+    With field readings in the day, ``residuals``: their aggregates per track, curve and
+    ``<interface>/<quantity>`` (``services.core.summaries.residuals_by_curve``).
+
     Per interface: ``grease_g``, ``shots``, ``on_rail_g``, ``balance``, ``zone_balances`` and
     ``wheel_balance`` are the gauge face's (flange greasers); the ``tor_`` ones the top of
     rail's (the top-of-rail units' product). Each balance closes to rounding.
@@ -118,6 +121,8 @@ def day_totals(run: DayRun) -> dict[str, Any]:
         "tor_balance": day_balance(run, TOR).to_dict(),
         "tor_zone_balances": tor_zones,
         "tor_wheel_balance": tor_wheels,
+        # field readings' residuals per track, curve and interface/quantity (a day with some)
+        **({"residuals": residuals_by_curve(run.handler)} if len(run.handler.residuals) else {}),
     }
 
 
