@@ -9,6 +9,7 @@ answered (each listed with the twin's reason); 2: a bad file or argument, or no 
 """
 
 import argparse
+import datetime as dt
 import sys
 from collections import Counter
 from pathlib import Path
@@ -139,8 +140,15 @@ def _check_report(path: Path, readings: list[FileReading], line: LineModel | Non
     against = f"checked against line {line.id}" if line is not None else (
         "not checked against a line (give --line or --config)")
     return (f"lubtwin {COMMAND}: {path}: {len(readings)} readings ({what}), rows "
-            f"{readings[0].row}-{readings[-1].row}, event time {min(times)}..{max(times)} ns; "
+            f"{readings[0].row}-{readings[-1].row}, event time {_utc(min(times))} to "
+            f"{_utc(max(times))}; "
             f"{against}; nothing sent (--check)")
+
+
+def _utc(time_ns: int) -> str:
+    seconds, nanos = divmod(time_ns, 1_000_000_000)
+    stamp = dt.datetime.fromtimestamp(seconds, dt.UTC).strftime("%Y-%m-%dT%H:%M:%S")
+    return f"{stamp}{'' if nanos == 0 else f'.{nanos:09d}'.rstrip('0')}Z"
 
 
 def _print(report: PublishReport) -> int:

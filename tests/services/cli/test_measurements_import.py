@@ -28,8 +28,9 @@ HEAD = "time,track,rail,chainage_m,interface,mu,sigma,instrument\n"
 
 
 def start_daemon(state: Path, port: int) -> Daemon:
-    daemon = Daemon(DaemonSettings(state_dir=state, zenoh=listen_settings(port), mcap_log=False),
-                    [LINE])
+    settings = DaemonSettings(state_dir=state, zenoh=listen_settings(port), mcap_log=False,
+                              max_future_skew_s=3600.0)  # the tests' environment allows a year
+    daemon = Daemon(settings, [LINE])
     daemon.start()
     return daemon
 
@@ -110,7 +111,7 @@ def test_rejected_rows_are_listed_with_the_twins_reason(
     code = run(str(path), "--publish", "--line", "demo", "--connect", f"tcp/127.0.0.1:{port}",
                "--no-multicast")
     out = capsys.readouterr().out
-    assert code == 1
+    assert code == 1, out
     assert "1 applied, 0 duplicates (held already), 1 rejected, 0 unanswered" in out
     line = next(t for t in out.splitlines() if "row 3 (meas-3-" in t)
     assert "rejected:" in line and "ahead" in line
