@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from schemas.alarms import AlarmThresholds
 from schemas.events import EVENT_ID
 from schemas.lubricator import Controller, LubricatorChange, RailSide
+from schemas.measurements import Residual
 from schemas.summary import (
     CurveSummary,
     GreaseBalanceReport,
@@ -551,3 +552,44 @@ class WhatIfResponse(ApiResponse):
     lubricators: list[LubricatorWhatIf]
     totals: WhatIfTotals
     fields: list[FieldWhatIf] | None = None
+
+
+MAX_RESIDUALS_LIMIT = 1000
+"""Most residuals one ``GET /v1/lines/{line}/residuals`` lists (the daemon's answer bound,
+``schemas.measurements.MAX_RESIDUALS_ANSWER``)."""
+
+
+class CurveResidualsPublic(ApiResponse):
+    """The residual aggregates of one curve (or ``tangent``), interface and quantity.
+
+    ``bias`` is the mean and ``rms`` the root mean square of ``measured - predicted`` over
+    the residuals the twin keeps, in the unit of ``quantity`` (mu: -, film_g_per_m: g/m,
+    lubricant_seen: 1 seen / 0 not); ``last_*`` is the newest reading in event time.
+    """
+
+    track: str
+    curve: str = Field(description="Curve id, or 'tangent' off every curve.")
+    interface: Literal["gauge_face", "top_of_rail"]
+    quantity: Literal["mu", "film_g_per_m", "lubricant_seen"]
+    count: int = Field(ge=0)
+    bias: float
+    rms: float = Field(ge=0.0)
+    last_time_ns: int = Field(description="Event time of the newest reading (ns UTC).")
+    last_measured: float
+    last_predicted: float
+
+
+class ResidualsPublic(ApiResponse):
+    """Field readings against the twin: per-curve aggregates and the newest residuals."""
+
+    line: str
+    seq: int = Field(ge=0, description="Sequence number of the state described.")
+    kept: int = Field(ge=0, description="Residuals the twin keeps, of every track.")
+    curves: list[CurveResidualsPublic] = Field(
+        description="Aggregates per track, curve, interface and quantity (filtered by track, "
+        "curve and interface; they are not kept per rail)."
+    )
+    residuals: list[Residual] = Field(
+        max_length=MAX_RESIDUALS_LIMIT,
+        description="The newest residuals that pass the filters, newest first in event time.",
+    )

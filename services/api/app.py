@@ -43,6 +43,7 @@ from services.api.routers import (
     live,
     lubricators,
     metrics,
+    residuals,
     state,
     whatif,
 )
@@ -162,7 +163,8 @@ def create_app(
         redoc_url=None,
     )
     _add_docs(app)
-    for module in (health, metrics, lines, state, alarms, lubricators, audit, whatif, live):
+    for module in (health, metrics, lines, state, alarms, residuals, lubricators, audit, whatif,
+                   live):
         app.include_router(module.router)
     live.mount_page(app)
     _add_error_handlers(app)

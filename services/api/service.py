@@ -21,11 +21,14 @@ from typing import Any
 import anyio
 import anyio.to_thread
 import numpy as np
+from pydantic import ValidationError
 
 from schemas.alarms import AlarmState
 from schemas.api import (
     API_VERSION,
+    MAX_RESIDUALS_LIMIT,
     CurveInfo,
+    CurveResidualsPublic,
     CurveSummaryPublic,
     FieldPublic,
     LastEventPublic,
@@ -34,6 +37,7 @@ from schemas.api import (
     LubricatorUpdate,
     LubricatorUpdated,
     ReadyPublic,
+    ResidualsPublic,
     TrackPublic,
     VersionPublic,
     WhatIfRequest,
@@ -68,6 +72,9 @@ from twin.line_model import LineModel, clip_spans
 from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 
 log = logging.getLogger(__name__)
+
+TANGENT = "tangent"
+"""The curve id of residuals off every curve (``twin.observation.reading_curve``)."""
 
 JSON_DECIMALS = 6
 """Decimals of field values in JSON (the binary format is exact float32)."""
@@ -202,6 +209,53 @@ class TwinService:
         """The active alarms and the thresholds (``schemas.alarms``)."""
         self._line(line)
         return self.source.alarms(line)
+
+    def residuals(
+        self, line: str, track: str | None, rail: str | None, curve: str | None,
+        interface: str | None, limit: int,
+    ) -> ResidualsPublic:
+        """The residual aggregates per curve and the newest residuals, filtered."""
+        model = self._line(line)
+        if track is not None:
+            self._track(model, track)
+        if curve is not None:
+            tracks = [track] if track is not None else list(model.geometry)
+            known = {c.id for t in tracks for c in model.geometry[t].curves} | {TANGENT}
+            if curve not in known:
+                raise NotFound(
+                    f"line {line} has no curve {curve!r}"
+                    + (f" on track {track}" if track is not None else "")
+                    + f"; expected {TANGENT!r} or a curve id, e.g. {sorted(known - {TANGENT})[:5]}"
+                )
+        narrowed = rail is not None or curve is not None or interface is not None
+        state = self.source.residuals(line, track, MAX_RESIDUALS_LIMIT if narrowed else limit)
+        listed = [
+            r for r in state.residuals
+            if (track is None or r.track == track) and (rail is None or r.rail == rail)
+            and (curve is None or r.curve == curve)
+            and (interface is None or r.interface == interface)
+        ][:limit]
+        try:
+            curves = [
+                CurveResidualsPublic(
+                    track=track_id, curve=curve_id, interface=name.partition("/")[0],
+                    quantity=name.partition("/")[2], **figures.model_dump(),
+                )
+                for track_id, by_curve in sorted(state.aggregates.items())
+                if track is None or track_id == track
+                for curve_id, groups in sorted(by_curve.items())
+                if curve is None or curve_id == curve
+                for name, figures in sorted(groups.items())
+                if interface is None or name.partition("/")[0] == interface
+            ]
+            return ResidualsPublic(
+                line=line, seq=state.seq, kept=state.kept, curves=curves, residuals=listed,
+            )
+        except ValidationError as exc:  # a daemon's answer is read as untrusted: never a 500
+            raise Unavailable(
+                f"the twin's residuals of line {line} are not readable: {exc.error_count()} "
+                f"problems, first {exc.errors()[0]['msg']}"
+            ) from None
 
     def curves(self, line: str, track: str | None) -> list[CurveSummaryPublic]:
         """Per-curve summaries over the outer rails, optionally of one track."""

@@ -28,6 +28,7 @@ from pydantic import ValidationError
 
 from schemas.alarms import AlarmState
 from schemas.events import FieldMeta
+from schemas.measurements import ResidualsState
 from services.bus.codec import ENCODING_JSON, decode_field, decode_json, snapshot_seq
 from services.bus.keys import QUANTITIES, LineKeys, Quantity
 
@@ -135,6 +136,26 @@ class TwinClient:
         except ValidationError as exc:
             raise QueryFailed(
                 f"the daemon's answer on {key} is not an alarm state: {exc.error_count()} "
+                f"problems, first {exc.errors()[0]['msg']}"
+            ) from None
+
+    def residuals(self, track: str | None = None, limit: int | None = None) -> ResidualsState:
+        """The newest residuals and the aggregates (``state/residuals``, ``track``/``limit``).
+
+        ``QueryFailed`` if the answer is not a ``ResidualsState``. ``track`` must be one chunk
+        of the line's tracks (the caller checks it): it goes into the query's parameters.
+        """
+        key = self.keys.state_residuals
+        parameters = [f"track={track}"] if track is not None else []
+        if limit is not None:
+            parameters.append(f"limit={limit}")
+        selector = f"{key}?{';'.join(parameters)}" if parameters else key
+        body = self._answers(selector)[0].payload.to_bytes()
+        try:
+            return ResidualsState.model_validate_json(body)
+        except ValidationError as exc:
+            raise QueryFailed(
+                f"the daemon's answer on {key} is not a residuals state: {exc.error_count()} "
                 f"problems, first {exc.errors()[0]['msg']}"
             ) from None
 

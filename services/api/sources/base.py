@@ -12,6 +12,7 @@ from pydantic import SecretStr
 from schemas.alarms import AlarmState
 from schemas.events import LubricatorCommand
 from schemas.lubricator import Lubricator
+from schemas.measurements import ResidualsState
 from services.core.handler import HandlerSettings, TwinHandler
 from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
@@ -127,6 +128,10 @@ class TwinSource(ABC):
     @abstractmethod
     def alarms(self, line: str) -> AlarmState:
         """The active alarms (``schemas.alarms.AlarmState``)."""
+
+    @abstractmethod
+    def residuals(self, line: str, track: str | None, limit: int) -> ResidualsState:
+        """The newest ``limit`` residuals (of ``track``) and every aggregate (``state/residuals``)."""
 
     @abstractmethod
     def view(self, line: str) -> LiveView:

@@ -14,11 +14,12 @@ from typing_extensions import override
 from schemas.alarms import AlarmState
 from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
+from schemas.measurements import ResidualsState
 from services.api.errors import Unavailable
 from services.api.prometheus import EventMetrics, sample_lines
 from services.api.sources.base import LiveView, RailField, TwinSource, copy_state, live_view, rail_field
 from services.core.handler import HandlerSettings
-from services.core.summaries import line_summary
+from services.core.summaries import line_summary, residuals_state
 from services.daemon.daemon import Daemon, EventTiming
 from services.daemon.settings import DaemonSettings
 from services.daemon.startup import handler_settings
@@ -138,6 +139,10 @@ class LocalSource(TwinSource):
             raise Unavailable(f"line {line} has no alarm monitor yet")
         monitor = runtime.alarms
         return self.daemon.read(line, monitor.state)
+
+    @override
+    def residuals(self, line: str, track: str | None, limit: int) -> ResidualsState:
+        return self.daemon.read(line, lambda h: residuals_state(h, track, limit))
 
     @override
     def view(self, line: str) -> LiveView:

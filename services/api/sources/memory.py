@@ -9,10 +9,11 @@ from typing_extensions import override
 
 from schemas.alarms import AlarmState
 from schemas.events import LubricatorCommand
+from schemas.measurements import ResidualsState
 from services.api.sources.base import LiveView, RailField, TwinSource, copy_state, live_view, rail_field
 from services.core.alarms import AlarmMonitor
 from services.core.handler import HandlerSettings, TwinHandler
-from services.core.summaries import line_summary, track_summary
+from services.core.summaries import line_summary, residuals_state, track_summary
 from services.tools.whatif.runs import StateCopy
 from twin.line_model import LineModel
 
@@ -76,6 +77,10 @@ class MemorySource(TwinSource):
             return monitor.state(handler)
 
         return self._read(line, read)
+
+    @override
+    def residuals(self, line: str, track: str | None, limit: int) -> ResidualsState:
+        return self._read(line, lambda h: residuals_state(h, track, limit))
 
     @override
     def view(self, line: str) -> LiveView:

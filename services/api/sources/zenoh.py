@@ -23,6 +23,7 @@ from typing_extensions import override
 from schemas.alarms import AlarmState
 from schemas.events import LubricatorCommand
 from schemas.line import LineConfig
+from schemas.measurements import ResidualsState
 from schemas.summary import SummaryMessage
 from services.api.errors import NotReady, Unavailable
 from services.api.prometheus import sample_lines
@@ -173,6 +174,13 @@ class ZenohSource(TwinSource):
     def alarms(self, line: str) -> AlarmState:
         try:
             return self._client(line).alarms()
+        except BusClientError as exc:
+            raise Unavailable(str(exc)) from None
+
+    @override
+    def residuals(self, line: str, track: str | None, limit: int) -> ResidualsState:
+        try:
+            return self._client(line).residuals(track, limit)
         except BusClientError as exc:
             raise Unavailable(str(exc)) from None
 

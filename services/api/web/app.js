@@ -214,6 +214,7 @@
     state.tableDirty = true;
     noteSeq(summary.seq, summary.event_time_ns);
     for (const track of Object.keys(summary.tracks)) state.dirtyTracks.add(track); // lubricator health
+    noteReadingsSummary(summary);
   }
 
   function connect() {
@@ -1023,6 +1024,172 @@
     $("#curves-sharp").addEventListener("change", renderCurves);
   }
 
+  // ----- field readings: measured points over the predicted mu, residuals per curve ---------
+  // GET /v1/lines/<line>/residuals (every kept residual, newest 1000) after each summary that
+  // changed the aggregates, at most every READINGS_EVERY_MS; the plot shows one track, rail and
+  // interface: the twin's field now (the rail's colour), each reading's measured mu with its
+  // +-sigma bar (a span reading: a bar over its span) and the twin's prediction at the
+  // reading's event time (an open square), which is what its residual compares.
+  const READINGS_EVERY_MS = 2000;
+  const MEASURED = "#cc79a7"; // Okabe-Ito reddish purple: apart from the rails and the minima
+  const PREDICTED_AT = "#009e73";
+  const readings = {
+    residuals: [], curves: [], kept: 0, seq: null, aggregates: null,
+    fetchedAt: 0, pending: false, wanted: false, dirty: false, plot: null, drawn: 0,
+  };
+  state.readings = readings;
+  // the colours on the readings plot at chainage x (m) and mu, shifted right by dxPx css px
+  window.lubtwin.readingPixel = (x, mu, dxPx = 0) => {
+    const plot = readings.plot;
+    if (!plot) return null;
+    const dpr = window.devicePixelRatio || 1;
+    const ctx = $("#rd-canvas").getContext("2d");
+    const d = ctx.getImageData(Math.round((plot.xOf(x) + dxPx) * dpr), Math.round(plot.yOf(mu) * dpr) - 1, 1, 3).data;
+    return [0, 4, 8].map((k) => `${d[k]},${d[k + 1]},${d[k + 2]}`);
+  };
+
+  function readingsSelection() {
+    return { track: $("#rd-track").value, rail: $("#rd-rail").value, face: $("#rd-interface").value };
+  }
+
+  function buildReadings() {
+    const select = $("#rd-track");
+    for (const track of state.line.tracks.slice().sort(byNatural((t) => t.id))) {
+      select.append(el("option", { value: track.id, text: track.id }));
+    }
+    for (const id of ["#rd-track", "#rd-rail", "#rd-interface"]) {
+      $(id).addEventListener("change", () => { readings.dirty = true; });
+    }
+    refreshReadings();
+  }
+
+  // a summary carries the aggregates: fetch the residuals again when they changed
+  function noteReadingsSummary(summary) {
+    const aggregates = JSON.stringify(summary.residuals || null);
+    if (aggregates === readings.aggregates) return;
+    readings.aggregates = aggregates;
+    readings.wanted = true;
+  }
+
+  async function refreshReadings() {
+    if (readings.pending) return;
+    readings.pending = true;
+    readings.wanted = false;
+    readings.fetchedAt = performance.now();
+    try {
+      const body = await getJSON(`v1/lines/${encodeURIComponent(state.line.id)}/residuals?limit=1000`);
+      readings.residuals = body.residuals;
+      readings.curves = body.curves;
+      readings.kept = body.kept;
+      readings.seq = body.seq;
+      renderResiduals();
+      readings.dirty = true;
+    } catch (error) {
+      $("#rd-status").textContent = `residuals not available: ${error.message}`;
+    } finally {
+      readings.pending = false;
+    }
+  }
+
+  // called by the frame loop with the tracks whose fields were just drawn
+  function readingsFrame(now, drawnTracks) {
+    if (drawnTracks.includes($("#rd-track").value)) readings.dirty = true;
+    if (readings.wanted && now - readings.fetchedAt >= READINGS_EVERY_MS) refreshReadings();
+    if (readings.dirty) {
+      readings.dirty = false;
+      drawReadings();
+    }
+  }
+
+  function readingPlace(r) {
+    return r.chainage_m ?? (r.from_m + r.to_m) / 2;
+  }
+
+  function drawReadings() {
+    const { track: trackId, rail, face } = readingsSelection();
+    const track = trackInfo(trackId);
+    const canvas = $("#rd-canvas");
+    if (!track) return;
+    const points = readings.residuals.filter((r) => r.track === trackId && r.rail === rail
+      && r.interface === face && r.quantity === "mu");
+    // the readings' stretch, padded (the whole track when there is none)
+    let [x0, x1] = [0, track.length_m];
+    if (points.length) {
+      const lo = Math.min(...points.map((r) => r.chainage_m ?? r.from_m));
+      const hi = Math.max(...points.map((r) => r.chainage_m ?? r.to_m));
+      const pad = Math.max(50, 0.15 * (hi - lo));
+      [x0, x1] = [Math.max(0, lo - pad), Math.min(track.length_m, hi + pad)];
+    }
+    const f = state.fields[`${trackId}/${rail}`];
+    const now = f ? (face === "top_of_rail" ? f.adhesion_mu : f.mu) : null;
+    let [lo, hi] = face === "top_of_rail" ? adhesionBounds() : muBounds();
+    for (const r of points) {
+      lo = Math.min(lo, r.measured - r.sigma, r.predicted);
+      hi = Math.max(hi, r.measured + r.sigma, r.predicted);
+    }
+    const pad = 0.06 * (hi - lo);
+    const ticks = [];
+    for (let t = Math.ceil((lo - pad) / 0.1) * 0.1; t <= hi + pad; t += 0.1) ticks.push(+t.toFixed(2));
+    const series = now ? [{ values: now, dx: f.dx, first: f.first, color: COLORS[rail], width: 1.6 }] : [];
+    const plot = drawPlot(canvas, {
+      x0, x1, bands: curveBands(track), markers: lubricatorMarkers(trackId),
+      panels: [{
+        label: `${face === "top_of_rail" ? "top-of-rail" : "gauge-face"} μ (-)`,
+        yMin: lo - pad, yMax: hi + pad, ticks, format: (t) => t.toFixed(2), series,
+      }],
+    });
+    if (!plot) return;
+    const box = plot.layout[0];
+    const yOf = (v) => box.top + box.height - ((v - box.panel.yMin) / (box.panel.yMax - box.panel.yMin)) * box.height;
+    const ctx = canvas.getContext("2d");
+    for (const r of points) {
+      const x = plot.xOf(readingPlace(r));
+      ctx.strokeStyle = PREDICTED_AT;
+      ctx.lineWidth = 1.5;
+      ctx.strokeRect(x - 3.5, yOf(r.predicted) - 3.5, 7, 7);
+      ctx.strokeStyle = MEASURED;
+      ctx.fillStyle = MEASURED;
+      ctx.lineWidth = 1.5;
+      ctx.beginPath(); // the +-sigma bar, and the span of a span reading
+      ctx.moveTo(x, yOf(r.measured + r.sigma));
+      ctx.lineTo(x, yOf(r.measured - r.sigma));
+      for (const v of [r.measured + r.sigma, r.measured - r.sigma]) {
+        ctx.moveTo(x - 4, yOf(v));
+        ctx.lineTo(x + 4, yOf(v));
+      }
+      if (r.chainage_m === null || r.chainage_m === undefined) {
+        ctx.moveTo(plot.xOf(r.from_m), yOf(r.measured));
+        ctx.lineTo(plot.xOf(r.to_m), yOf(r.measured));
+      }
+      ctx.stroke();
+      ctx.beginPath();
+      ctx.arc(x, yOf(r.measured), 4, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+    readings.plot = { xOf: plot.xOf, yOf };
+    readings.drawn += 1;
+    canvas.dataset.points = String(points.length);
+    canvas.dataset.range = `${Math.round(x0)}-${Math.round(x1)}`;
+    $("#rd-status").textContent = `${points.length} of ${readings.kept} readings here · residual = measured − predicted (at the reading's time)`;
+  }
+
+  function renderResiduals() {
+    const rows = readings.curves.slice()
+      .sort((a, b) => NATURAL.compare(a.track, b.track) || NATURAL.compare(a.curve, b.curve)
+        || a.interface.localeCompare(b.interface) || a.quantity.localeCompare(b.quantity))
+      .map((c) => el("tr", { "data-residual-curve": `${c.track}/${c.curve}/${c.interface}/${c.quantity}` },
+        el("td", { text: c.track }),
+        el("td", { class: "text", text: c.curve }),
+        el("td", { class: "text", text: c.interface.replace(/_/g, " ") }),
+        el("td", { class: "text", text: c.quantity }),
+        el("td", { text: String(c.count) }),
+        el("td", { class: Math.abs(c.bias) > c.rms / 2 ? "worse" : "", text: (c.bias >= 0 ? "+" : "") + c.bias.toFixed(3) }),
+        el("td", { text: c.rms.toFixed(3) }),
+        el("td", { class: "text", text: `${formatEventTime(c.last_time_ns)}: ${c.last_measured.toFixed(3)} → ${c.last_predicted.toFixed(3)}` })));
+    if (!rows.length) rows.push(el("tr", {}, el("td", { colspan: 8, class: "text hint", text: "no field reading yet (lubtwin measurements import)" })));
+    $("#residuals tbody").replaceChildren(...rows);
+  }
+
   // ----- the frame loop --------------------------------------------------------------------
   let lastDraw = 0;
   let lastTable = 0;
@@ -1032,6 +1199,9 @@
       const tracks = [...state.dirtyTracks];
       state.dirtyTracks.clear();
       for (const t of tracks) drawTrack(t);
+      readingsFrame(now, tracks);
+    } else {
+      readingsFrame(now, []);
     }
     if (state.headerDirty) {
       state.headerDirty = false;
@@ -1083,6 +1253,7 @@
     renderHeader();
     for (const track of state.line.tracks) buildTrack(track);
     buildWhatifForm();
+    buildReadings();
     renderCurves();
     renderLubricators();
     renderBalance();
@@ -1091,6 +1262,7 @@
     window.addEventListener("resize", () => {
       for (const t of state.line.tracks) state.dirtyTracks.add(t.id);
       for (const card of document.querySelectorAll("#whatif-result .plot")) card.redraw?.();
+      readings.dirty = true;
     });
     setInterval(tickAge, 1000);
     setInterval(refreshLubricators, 15000);

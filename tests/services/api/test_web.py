@@ -326,6 +326,8 @@ def test_the_page_draws_the_field_follows_passages_and_runs_a_whatif(
             dispensed = sum(float(row[2].replace(",", "")) for row in zones)
             assert dispensed == pytest.approx(shot_g, abs=0.05 * len(zones))
 
+            see_field_readings(page, server, port, groups)
+
             # a what-if: the form starts with one lubricator switched off
             page.fill("#wi-count", "12")
             page.click("#wi-run")
@@ -419,3 +421,62 @@ def test_the_api_docs_render_with_nothing_fetched_off_the_host(tmp_path: Path, d
         assert [p for p in problems if "Content Security Policy" not in p] == []
     finally:
         server.stop()
+
+
+# ----- field readings on the page (issue 13): measured points over the predicted mu ---------
+
+READING_COLOURS = {"measured": (204, 121, 167), "predicted_at": (0, 158, 115), "right": (213, 94, 0),
+                   "white": (255, 255, 255), "none": (0, 0, 0)}
+"""app.js MEASURED (a reading's dot and sigma bar), PREDICTED_AT (the open square of the
+twin's prediction at the reading's time), the right rail's colour, white, nothing drawn."""
+
+
+def see_field_readings(
+    page: Any, server: ApiServer, port: int, groups: list[tuple[Passage, list[Dispense]]],
+) -> None:
+    """Three gauge-face readings in T1's curve C4 show as points and in the residual table.
+
+    Timed between two passages of T1 (a reading's prediction is the state as of its time);
+    the table's bias is checked against the mean of ``measured - predicted`` of the API's own
+    residuals, and each reading's dot against the canvas pixel at (chainage, measured).
+    """
+    t1 = sorted(p.exit_time_ns for p, _ in groups if p.track == "T1")
+    at = (t1[5] + t1[6]) // 2
+    rows = [(720.0, 0.17), (800.0, 0.24), (900.0, 0.33)]
+    with zenoh.open(client_config(port)) as session:
+        acks = Collector()
+        session.declare_subscriber("lubtwin/demo/acks", acks)
+        time.sleep(0.3)
+        for i, (x, mu) in enumerate(rows):
+            reading = {"kind": "friction", "event_id": f"page-reading-{i}", "time_ns": at + i * 10**9,
+                       "track": "T1", "rail": "right", "chainage_m": x, "interface": "gauge_face",
+                       "mu": mu, "sigma": 0.03, "instrument": "hand_tribometer"}
+            session.put("lubtwin/demo/events/measurement", json.dumps(reading))
+        wait_for(lambda: acks.count() >= len(rows), what="the readings' acks")
+    answer = httpx2.get(f"{server.url}/v1/lines/demo/residuals",
+                        params={"track": "T1", "curve": "C4"}, timeout=10).json()
+    kept = [r for r in answer["residuals"] if r["event_id"].startswith("page-reading-")]
+    assert len(kept) == 3
+    bias = sum(r["measured"] - r["predicted"] for r in kept) / 3
+    row = "#residuals tbody tr[data-residual-curve='T1/C4/gauge_face/mu']"
+    wait_js(page, f"document.querySelector(\"{row}\")?.cells[4].textContent === '3' &&"
+            " document.querySelector('#rd-canvas').dataset.points === '3'", timeout=10_000)
+    assert float(page.locator(row).locator("td").nth(5).inner_text()) == pytest.approx(bias, abs=6e-4)
+
+    def nearest_reading(rgb: str) -> str:
+        got = [int(v) for v in rgb.split(",")]
+        return min(READING_COLOURS, key=lambda k: sum(
+            (a - b) ** 2 for a, b in zip(got, READING_COLOURS[k], strict=True)))
+
+    def colours(x: float, mu: float, dx_px: float = 0.0) -> set[str]:
+        return {nearest_reading(c) for c in page.evaluate(f"window.lubtwin.readingPixel({x}, {mu}, {dx_px})")}
+
+    predicted = {r["chainage_m"]: r["predicted"] for r in kept}
+    for x, mu in rows:
+        # the dot (radius 4 px) beside the 1.5 px sigma bar, at the measured mu
+        assert colours(x, mu, 2.5) == {"measured"}, (x, mu, colours(x, mu, 2.5))
+        assert "measured" not in colours(x, mu, 9.0)
+        # the open square's right edge (3.5 px from its centre) at the predicted mu
+        assert "predicted_at" in colours(x, predicted[x], 3.5), (x, colours(x, predicted[x], 3.5))
+    empty = {nearest_reading(c) for c in page.evaluate("window.lubtwin.readingPixel(760, 0.40)")}
+    assert "measured" not in empty, empty
