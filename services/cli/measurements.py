@@ -19,6 +19,7 @@ import zenoh
 from schemas.loading import ConfigError, load_line
 from services.cli.exits import EXIT_NOT_ALL_ACCEPTED, fail
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
+from services.core.handler import HandlerSettings
 from services.tools.measurements_file import (
     MAX_ROWS,
     FileReading,
@@ -73,6 +74,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
                      "(default 30 s; twice, then they are reported unanswered)")
     imp.add_argument("--daemon-wait-s", type=float, default=60.0, metavar="S",
                      help="--publish: how long to wait for a twin that went away (default 60)")
+    imp.add_argument("--reorder-window", type=float, default=None, metavar="S",
+                     help="--publish: the daemon's reorder window, if not the default "
+                     f"{HandlerSettings().reorder_window_s:g} s: readings older than it behind "
+                     "the twin's newest event are predicted from its newest state (warned)")
     imp.add_argument("--residual-wait", type=float, default=2.0, metavar="S",
                      help="--publish: how long to wait for the residuals after the acks "
                      "(default 2 s)")
@@ -114,6 +119,8 @@ def command(args: argparse.Namespace) -> int:
                 session, args.line, readings, max_in_flight=args.max_in_flight,
                 answer_timeout_s=args.answer_timeout, daemon_wait_s=args.daemon_wait_s,
                 residual_wait_s=args.residual_wait,
+                reorder_window_s=(HandlerSettings().reorder_window_s if args.reorder_window is None
+                                  else args.reorder_window),
                 notify=lambda text: print(f"lubtwin {COMMAND}: {text}", file=sys.stderr, flush=True),
             )
         return _print(report)

@@ -104,6 +104,15 @@ def _append(
     past = None if settings.max_past_age_s is None else int(settings.max_past_age_s * 1e9)
     report = PublishReport(target.line, [], [], verb="journaled",
                            destination=f"the journal of {target.state_dir}")
+    oldest = handler.timeline.window_start_ns()
+    late = [r.row for r in readings if r.event.time_ns < oldest]
+    if late:
+        rows = ", ".join(map(str, late[:10])) + (" ..." if len(late) > 10 else "")
+        report.warnings.append(
+            f"{len(late)} readings (rows {rows}) are older than the twin's roll-back window "
+            f"({settings.reorder_window_s:g} s behind its newest event): it predicts them from "
+            "its newest state, not from the state at their own time"
+        )
     accepted = []
     verdicts: list[Outcome | None] = []
     for r in readings:

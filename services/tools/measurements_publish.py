@@ -23,9 +23,10 @@ import zenoh
 from pydantic import ValidationError
 
 from schemas.measurements import Residual
-from services.bus.client import DaemonPresence, TwinClient
+from services.bus.client import BusClientError, DaemonPresence, TwinClient
 from services.bus.codec import ENCODING_JSON, decode_ack, decode_error_report
 from services.bus.keys import LineKeys
+from services.core.handler import HandlerSettings
 from services.tools.measurements_file import FileReading
 
 PRESENCE_TIMEOUT_S = 2.0
@@ -125,6 +126,7 @@ class PublishReport:
     residuals: list[Residual]
     resent: int = 0
     outages: int = 0
+    warnings: list[str] = field(default_factory=list)
     verb: str = "sent"
     destination: str | None = None
     """Where the readings went (default the line's measurement topic)."""
@@ -153,7 +155,8 @@ class PublishReport:
         """The report printed at the end."""
         root = LineKeys(self.line).root
         where = self.destination or f"{root}/events/measurement"
-        out = [f"{self.verb} {len(self.outcomes)} readings to {where}: "
+        out = [f"warning: {text}" for text in self.warnings]
+        out += [f"{self.verb} {len(self.outcomes)} readings to {where}: "
                f"{self.count('applied')} applied, {self.count('duplicate')} duplicates (held "
                f"already), {self.count('rejected')} rejected, {self.count('unanswered')} unanswered"]
         if self.outages or self.resent:
@@ -186,6 +189,7 @@ def publish_readings(
     answer_timeout_s: float = 30.0,
     daemon_wait_s: float = 60.0,
     residual_wait_s: float = 2.0,
+    reorder_window_s: float = HandlerSettings().reorder_window_s,
     notify: Callable[[str], None] | None = None,
 ) -> PublishReport:
     """Send every reading to ``line``'s twin and wait for its answers (module docs)."""
@@ -200,10 +204,11 @@ def publish_readings(
             "the line, check --connect, or validate the file alone with --check"
         )
     answers = _Answers(frozenset(r.event.event_id for r in readings))
+    warnings = late_warnings(client, readings, reorder_window_s)
     payloads = [r.event.model_dump_json(exclude_none=True).encode() for r in readings]
     declared: list[Any] = []
     presence = DaemonPresence(session, line)
-    report = PublishReport(line, [], [])
+    report = PublishReport(line, [], [], warnings=warnings)
     try:
         declared.append(session.declare_subscriber(keys.acks, answers.on_ack))
         declared.append(session.declare_subscriber(keys.errors, answers.on_error))
@@ -271,6 +276,32 @@ def publish_readings(
         for entity in reversed(declared):
             entity.undeclare()
     return report
+
+
+def late_warnings(
+    client: TwinClient, readings: Sequence[FileReading], reorder_window_s: float,
+) -> list[str]:
+    """A warning if readings are older than the twin's roll-back window (else none).
+
+    The twin places a reading in event time only within its reorder window behind its
+    newest event time (``services.core.ordering``); an older one is predicted from the
+    twin's newest state, so its residual compares it with the rail as it is now.
+    """
+    try:
+        watermark = int(client.summary().get("event_time_ns", 0))
+    except (BusClientError, TypeError, ValueError):
+        return []
+    oldest = watermark - int(reorder_window_s * 1e9)
+    late = [r for r in readings if r.event.time_ns < oldest]
+    if not late:
+        return []
+    rows = ", ".join(str(r.row) for r in late[:10]) + (" ..." if len(late) > 10 else "")
+    return [
+        f"{len(late)} readings (rows {rows}) are older than the twin's roll-back window "
+        f"({reorder_window_s:g} s behind its newest event, the daemon's --reorder-window): it "
+        "predicts them from its newest state, not from the state at their own time, so their "
+        "residuals compare them with the rail as it is now"
+    ]
 
 
 def _await_return(

@@ -116,6 +116,7 @@ def test_every_residual_and_the_aggregates(client: TestClient) -> None:
     ({"interface": "top_of_rail"}, ["r2"], 1),
     ({"limit": 2}, ["r4", "r3"], 4),
     ({"curve": "C4", "limit": 1}, ["r4"], 3),
+    ({"rail": "right", "limit": 1}, ["r2"], 4),  # the newest right one, not the newest one filtered
 ])
 def test_filters(client: TestClient, params: dict[str, object], ids: list[str], curves: int) -> None:
     body = get(client, **params)

@@ -17,13 +17,16 @@ import zenoh
 
 from schemas.loading import load_line
 from services.cli.main import main
+from services.core.inputs import passage_event
 from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
+from twin.traffic import passages_for_day
 
 LINE = load_line("demo")
 MU_DRY = 0.45  # seed 000, SPEC section 1 (gauge face, dry)
 BOGOTA = dt.timezone(dt.timedelta(hours=-5))
+NS = 1_000_000_000
 HEAD = "time,track,rail,chainage_m,interface,mu,sigma,instrument\n"
 
 
@@ -161,3 +164,25 @@ def test_journal_import_into_a_stopped_daemon(tmp_path: Path, capsys: pytest.Cap
     assert run(str(path), "--journal", str(tmp_path / "nothing")) == 2
     assert "no journal.sqlite3 here" in capsys.readouterr().err
     json.dumps(kept)  # plain numbers
+
+
+def test_readings_older_than_the_roll_back_window_are_warned(
+    running: tuple[Daemon, int, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    daemon, port, _ = running
+    passage = passages_for_day(daemon.lines["demo"].line, dt.date(2026, 12, 14))[0]
+    with zenoh.open(client_config(port)) as session:
+        acks = Collector()
+        session.declare_subscriber("lubtwin/demo/acks", acks)
+        time.sleep(0.3)
+        session.put("lubtwin/demo/events/passage", passage_event(passage).model_dump_json())
+        wait_for(lambda: acks.count() >= 1, what="the passage's ack")
+    at = dt.datetime.fromtimestamp(passage.exit_time_ns // NS, dt.UTC)
+    rows = [(at - dt.timedelta(minutes=m)).isoformat() for m in (60, 1)]  # an hour, a minute before
+    path = tmp_path / "late.csv"
+    path.write_text(HEAD + "".join(f"{t},T1,right,720,gauge_face,0.2,0.02,hand_tribometer\n" for t in rows))
+    assert run(str(path), "--publish", "--line", "demo", "--connect", f"tcp/127.0.0.1:{port}",
+               "--no-multicast") == 0
+    out = capsys.readouterr().out
+    assert "warning: 1 readings (rows 2) are older than the twin's roll-back window (120 s" in out
+    assert "2 applied" in out
