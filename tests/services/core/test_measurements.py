@@ -106,7 +106,8 @@ def test_a_late_passage_before_the_reading_recomputes_it() -> None:
     assert again.predicted == with_it[i]
     assert again.seq == h.seq > first.seq
     assert h.residuals.residuals["tribo-1"] == again
-    assert h.residuals.by_curve()["T1"][again.curve]["gauge_face/mu"].count == 1
+    agg = h.residuals.by_curve()["T1"][again.curve]["gauge_face/mu"]
+    assert (agg.count, agg.bias, agg.last_predicted) == (1, again.residual, again.predicted)
 
 
 def test_readings_change_nothing_of_the_twin() -> None:
@@ -210,7 +211,9 @@ def test_aggregates_by_hand_and_bounded_store() -> None:
     assert (agg.last_time_ns, agg.last_measured) == (3, 0.5)
     assert not store.record(r("a", 1, 0.3, 0.2))  # the same again: no change
     assert store.record(r("a", 1, 0.3, 0.25))  # re-computed: replaces
-    assert store.aggregates[("T1", "C4", "gauge_face", "mu")].count == 3
+    agg = store.aggregates[("T1", "C4", "gauge_face", "mu")]
+    residuals[0] = 0.3 - 0.25
+    assert agg.count == 3 and agg.bias == pytest.approx(sum(residuals) / 3, abs=1e-15)
     assert store.record(r("d", 4, 0.2, 0.2, curve="tangent"))  # a fourth: the oldest (a) goes
     assert set(store.residuals) == {"b", "c", "d"}
     assert store.aggregates[("T1", "C4", "gauge_face", "mu")].count == 2
