@@ -248,6 +248,33 @@ class CurveResiduals(BaseModel):
     last_predicted: float
 
 
+class EnergyAttributionReport(BaseModel):
+    """An energy reading's ``P_rest`` and where the twin says it goes (W unless stated).
+
+    ``twin.energy_attribution.attribute_energy`` at the state as of the reading's event time,
+    for the consist and direction of its train's passage on the track. No baseline of the
+    train is known to the twin, so there is no predicted ``P_rest`` and no residual: only
+    the twin's contact power at its fields (``contact_w``), against a dry run
+    (``predicted_change_w``), and the split of ``P_rest`` over the section's curves.
+    """
+
+    line: str
+    event_id: str
+    time_ns: int
+    track: str
+    train_id: str
+    from_m: float
+    to_m: float
+    p_rest_w: float
+    sigma_w: float
+    contact_w: float
+    dry_contact_w: float
+    predicted_change_w: float
+    per_curve_w: dict[str, float]
+    shares: dict[str, float]
+    seq: int = Field(ge=0)
+
+
 MAX_RESIDUALS_ANSWER = 1000
 """Most residuals one ``state/residuals`` answer lists (the newest)."""
 
@@ -267,4 +294,8 @@ class ResidualsState(BaseModel):
     )
     aggregates: dict[str, dict[str, dict[str, CurveResiduals]]] = Field(
         description="Per track, curve and '<interface>/<quantity>': as in the summary.",
+    )
+    energy: list[EnergyAttributionReport] = Field(
+        default_factory=list, max_length=MAX_RESIDUALS_ANSWER,
+        description="The newest energy readings' attributions (of the track), newest first.",
     )

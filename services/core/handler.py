@@ -24,7 +24,7 @@ from schemas.events import (
     ReportedSettings,
     WeatherEvent,
 )
-from schemas.measurements import EnergyReading, Measurement, Residual
+from schemas.measurements import EnergyAttributionReport, EnergyReading, Measurement, Residual
 from services.core.device import CONFIRM_TIMEOUT_S, DeviceSettings
 from services.core.health import LineHealth, expected_grease_g
 from services.core.history import (
@@ -52,7 +52,8 @@ from services.core.inputs import (
 )
 from services.core.ordering import EventTimeline
 from services.core.outputs import Counters, FieldUpdate, Outputs, track_fields
-from services.core.residuals import ResidualStore
+from services.core.residuals import MAX_RESIDUALS, ResidualStore
+from twin.energy_attribution import attribute_energy
 from twin.model import PassageResult, TwinError, TwinModel
 from twin.observation import observe, predict, reading_curve
 
@@ -105,6 +106,8 @@ class TwinHandler:
         self.device = DeviceSettings()  # desired and reported settings per lubricator
         self.residuals = ResidualStore()  # of field readings, with their per-curve aggregates
         self._new_residuals: list[Residual] = []  # computed while handling the current event
+        self.energy: dict[str, EnergyAttributionReport] = {}  # energy readings, by event id
+        self._new_energy: list[EnergyAttributionReport] = []
 
     @property
     def line_id(self) -> str:
@@ -177,6 +180,7 @@ class TwinHandler:
             out.fields.extend(self.current_fields(track))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
         out.residuals, self._new_residuals = self._new_residuals, []
+        out.energy, self._new_energy = self._new_energy, []
         return out
 
     def reject(self, topic: str, reason: str, payload: bytes, event_id: str | None = None) -> Outputs:
@@ -236,7 +240,10 @@ class TwinHandler:
         An energy reading has no residual here (no attribution of P_rest yet).
         """
         reading = item.measurement
-        if reading is None or isinstance(reading, EnergyReading):
+        if reading is None:
+            return
+        if isinstance(reading, EnergyReading):
+            self._attribute_energy(track, reading)
             return
         seen = observe(reading)
         predicted = predict(self.model, reading)
@@ -252,6 +259,47 @@ class TwinHandler:
         if self.residuals.record(entry):
             self._new_residuals = [r for r in self._new_residuals if r.event_id != entry.event_id]
             self._new_residuals.append(entry)
+
+    def _attribute_energy(self, track: str, reading: EnergyReading) -> None:
+        """``P_rest`` of an energy reading attributed at the state it meets (kept, bounded).
+
+        The consist and direction are those of the train's newest passage on the track in
+        the roll-back history; a reading whose train has no passage there yet is kept
+        without one (a passage that comes later with an earlier time re-applies it).
+        """
+        passage = next(
+            (i.passage for i in reversed(self.history.tracks[track])
+             if i.passage is not None and i.passage.train_id == reading.train_id),
+            None,
+        )
+        if passage is None:
+            log.info("energy reading %s: no passage of train %s on %s yet: not attributed",
+                     reading.event_id, reading.train_id, track)
+            return
+        try:
+            found = attribute_energy(
+                self.model.line, self.model, reading, consist=passage.consist,
+                direction=passage.direction,
+            )
+        except ValueError as exc:  # a speed far from the consist's profile, say
+            log.info("energy reading %s not attributed: %s", reading.event_id, exc)
+            return
+        report = EnergyAttributionReport(
+            line=self.line_id, event_id=reading.event_id, time_ns=reading.time_ns,
+            track=track, train_id=reading.train_id, from_m=reading.from_m, to_m=reading.to_m,
+            p_rest_w=found.p_rest_w, sigma_w=found.sigma_w, contact_w=found.contact_w,
+            dry_contact_w=found.dry_contact_w, predicted_change_w=found.predicted_change_w,
+            per_curve_w=found.per_curve_w, shares=found.shares, seq=self.seq + 1,
+        )
+        old = self.energy.get(reading.event_id)
+        if old is not None and old.model_dump(exclude={"seq"}) == report.model_dump(exclude={"seq"}):
+            return
+        self.energy[reading.event_id] = report
+        if len(self.energy) > MAX_RESIDUALS:
+            oldest = min(self.energy.values(), key=lambda r: (r.time_ns, r.event_id))
+            del self.energy[oldest.event_id]
+        self._new_energy = [r for r in self._new_energy if r.event_id != reading.event_id]
+        self._new_energy.append(report)
 
     def _on_command(self, command: LubricatorCommand) -> DesiredSettings:
         """A command is a desired setting for the unit; the model's settings stay."""

@@ -6,7 +6,7 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.events import Ack, DesiredSettings, ErrorReport
-from schemas.measurements import Residual
+from schemas.measurements import EnergyAttributionReport, Residual
 from twin.geometry import RAILS
 from twin.line_model import ContactSpans
 from twin.model import TwinModel
@@ -59,6 +59,7 @@ class Outputs:
     errors: list[ErrorReport] = field(default_factory=list)
     desired: list[DesiredSettings] = field(default_factory=list)  # to send the units
     residuals: list[Residual] = field(default_factory=list)  # new or changed, of field readings
+    energy: list[EnergyAttributionReport] = field(default_factory=list)  # of energy readings
     changed_tracks: set[str] = field(default_factory=set)
     accepted: bool = False
     duplicate: bool = False

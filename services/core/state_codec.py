@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from schemas.measurements import MeasurementEvent
+from schemas.measurements import EnergyAttributionReport, MeasurementEvent
 from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
@@ -338,6 +338,8 @@ def encode_handler(handler: TwinHandler) -> bytes:
         "model_version": MODEL_VERSION,
         # the residuals of field readings, once there is one (services.core.residuals)
         **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
+        **({"energy": [r.model_dump(mode="json") for r in handler.energy.values()]}
+           if handler.energy else {}),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -380,6 +382,9 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
     handler.health.reported_reservoir = set(meta["reported_reservoir"])
     handler.device = DeviceSettings.from_meta(meta.get("device"), set(line.lubricators))
     handler.residuals = ResidualStore.from_meta(meta.get("residuals"))
+    handler.energy = {
+        r["event_id"]: EnergyAttributionReport.model_validate(r) for r in meta.get("energy", [])
+    }
     return handler
 
 

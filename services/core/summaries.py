@@ -90,4 +90,8 @@ def residuals_state(
         kept=len(handler.residuals),
         residuals=handler.residuals.newest(count, track),
         aggregates=handler.residuals.by_curve(),
+        energy=sorted(
+            (r for r in handler.energy.values() if track is None or r.track == track),
+            key=lambda r: (r.time_ns, r.event_id), reverse=True,
+        )[:count],
     )

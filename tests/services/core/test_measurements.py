@@ -220,3 +220,41 @@ def test_aggregates_by_hand_and_bounded_store() -> None:
     assert store.aggregates[("T1", "tangent", "gauge_face", "mu")].count == 1
     back = ResidualStore.from_meta(store.to_meta(), limit=3)
     assert back.aggregates == store.aggregates and back.residuals == store.residuals
+
+
+def energy_reading(at_ns: int, train_id: str) -> bytes:
+    return json.dumps({
+        "kind": "energy", "event_id": "energy-1", "time_ns": at_ns, "track": "T1",
+        "train_id": train_id, "from_m": 200.0, "to_m": 1400.0, "mass_kg": 2.2e5,
+        "mean_speed_m_s": 11.0, "gradient": 0.0, "frontal_area_m2": 9.0,
+        "catenary_voltage_v": 1500.0, "current_a": 450.0,
+    }).encode()
+
+
+def test_an_energy_reading_is_attributed_at_its_event_time() -> None:
+    from schemas.measurements import EnergyReading
+    from twin.energy_attribution import attribute_energy
+
+    inputs, at = stream()
+    t1 = [(i, json.loads(p)) for i, (k, p) in enumerate(inputs) if k == "passage" and b'"T1"' in p]
+    _, held = max((x for x in t1 if x[1]["exit_time_ns"] < at), key=lambda x: x[0])
+    payload = energy_reading(held["exit_time_ns"] - 30 * 10**9, held["train_id"])
+    # by hand: attribute_energy on a run of the events before the reading's time only
+    earlier = before(inputs, held["exit_time_ns"] - 30 * 10**9)
+    expected = attribute_energy(
+        LINE, earlier.model, EnergyReading.model_validate_json(payload),
+        consist=held["consist"], direction=held.get("direction") or "forward",
+    )
+    h = handler()
+    feed(h, inputs)  # every event first: the reading arrives last, before its train's exit
+    [report] = h.handle_raw("measurement", payload).energy
+    assert report.p_rest_w == expected.p_rest_w and report.contact_w == expected.contact_w
+    assert report.per_curve_w == expected.per_curve_w and report.seq == h.seq
+    assert report.contact_w != attribute_energy(  # not the fields at its arrival
+        LINE, h.model, EnergyReading.model_validate_json(payload), consist=held["consist"],
+    ).contact_w
+    restored = restore_handler(LINE, h.snapshot(), h.settings)
+    assert restored.energy == h.energy and restored.snapshot() == h.snapshot()
+    unknown = energy_reading(at, "no-such-train").replace(b"energy-1", b"energy-2")
+    out = h.handle_raw("measurement", unknown)
+    assert out.accepted and out.energy == [] and "energy-2" not in h.energy
