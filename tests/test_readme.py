@@ -19,7 +19,8 @@ README = ROOT / "README.md"
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 EXAMPLE = re.compile(r"<!-- example: (\w+) -->\n```json\n(.*?)\n```", re.S)
 KIND = {"passage_event": "passage", "dispense_event": "dispense", "lubricator_command": "command",
-        "reported_settings": "report", "weather_event": "weather"}
+        "reported_settings": "report", "weather_event": "weather",
+        "measurement_event": "measurement"}
 
 
 @pytest.mark.parametrize("path", [README, *DOCS], ids=lambda p: p.name)
@@ -45,6 +46,9 @@ def test_readme_examples_match_the_models_and_the_generated_schemas() -> None:
     for name, body in examples():
         MODELS[name].model_validate_json(json.dumps(body))  # strict: no coercion, no extras
         schema = json.loads((ROOT / "schemas" / "json" / f"{name}.schema.json").read_text())
+        if "discriminator" in schema:  # a union on kind (measurements): the kind's own schema
+            ref = schema["discriminator"]["mapping"][body["kind"]].rsplit("/", 1)[-1]
+            schema = schema["$defs"][ref]
         assert set(body) <= set(schema["properties"]), (name, set(body) - set(schema["properties"]))
         assert set(schema.get("required", [])) <= set(body), name
 
@@ -57,7 +61,7 @@ def test_the_demo_twin_takes_the_readme_examples_in_order() -> None:
         assert out.errors == [] and out.accepted, (name, out.errors)
         if name == "lubricator_command":  # desired only, until the unit reports it
             assert handler.model.settings["T1-C4-1"].controller.pulses == 2  # type: ignore[union-attr]
-    assert handler.counters.passages_applied == 1 and handler.counters.accepted == 5
+    assert handler.counters.passages_applied == 1 and handler.counters.accepted == len(examples())
     # two pulses of 1.4 cm³ at 0.9 g/cm³ went onto the rail; some of it the train consumed
     # (T1-C4-1 is the curve-4 top-of-rail unit: its shot is on the top of rail, issue 12)
     on_rails_mg = handler.model.total_on_rails_mg() + handler.model.total_tor_mg()
