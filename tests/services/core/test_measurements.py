@@ -41,7 +41,7 @@ def handler() -> TwinHandler:
     return TwinHandler(TwinModel(LINE), HandlerSettings(reorder_window_s=7200.0))
 
 
-def reading(at_ns: int, chainage_m: float, **kw: Any) -> bytes:
+def reading(at_ns: int, chainage_m: float | None, **kw: Any) -> bytes:
     body: dict[str, Any] = {
         "kind": "friction", "event_id": "tribo-1", "time_ns": at_ns, "track": "T1",
         "rail": "right", "chainage_m": chainage_m, "interface": "gauge_face", "mu": 0.2,
@@ -143,6 +143,9 @@ def test_duplicates_and_bad_readings() -> None:
         reading(at, 10.0, event_id="b4", from_m=1.0, to_m=2.0): "not both",
         b'{"kind": "friction"': "not UTF-8 JSON",
         reading(at, 10.0, event_id="b5", kind="seismic"): "does not match any of the expected tags",
+        reading(at, 10.0, event_id="b6", note="x" * 20_000): "larger than the 16384 accepted",
+        reading(at, None, event_id="b7", interface="top_of_rail", from_m=5.0,
+                to_m=6_000.0): "to_m 6000.0 m is beyond the end of track T1",
     }
     for payload, why in bad.items():
         out = h.handle_raw("measurement", payload, topic="lubtwin/demo/events/measurement")

@@ -27,6 +27,7 @@ from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
 from services.log.layout import day_files
 from services.log.reader import read_day
+from services.tools.replay.bus import replay_to_bus
 from services.tools.replay.offline import replay_offline
 from services.tools.replay.outputs import day_totals
 from tests.services.core.test_measurements import reading
@@ -148,6 +149,22 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     run = replay_offline(log)
     assert run.handler.residuals.residuals == ref.residuals.residuals
     assert day_totals(run)["residuals"] == residuals_by_curve(ref)
+
+    # replayed onto the bus into another daemon: acked like every event, the same residuals
+    port = free_port()
+    target = Daemon(DaemonSettings(state_dir=tmp_path / "replay", zenoh=listen_settings(port)),
+                    [line.config.model_copy(update={"id": "demo-replay"})])
+    target.start()
+    try:
+        with zenoh.open(client_config(port)) as bus:
+            report = replay_to_bus(log, bus, as_line="demo-replay", speed=None)
+        assert report.sent["measurement"] == 3 and report.errors == 1  # the off-track one
+        replayed = target.lines["demo-replay"].handler.residuals.residuals
+        assert {k: r.model_copy(update={"line": "demo"}) for k, r in replayed.items()} == (
+            ref.residuals.residuals
+        )
+    finally:
+        target.stop()
 
 
 def test_sigkill_right_after_a_readings_ack_loses_nothing(tmp_path: Path) -> None:
