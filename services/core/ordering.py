@@ -168,8 +168,38 @@ class EventTimeline:
         newest state aged to its time; a passage that comes later with an earlier time
         re-applies it.
         """
+        track = measurement.track
         item = self.history.new_item(measurement.time_ns, None, [], measurement=measurement)
-        return self.place(measurement.track, item)
+        items = self.history.tracks[track]
+        position = bisect.bisect_right(items, item.key, key=_key)
+        cut_key = self.history.cut_keys.get(track)
+        if position == len(items):
+            self._apply_now(track, item)
+            return True
+        if item.time_ns < self.window_start_ns() or (cut_key is not None and item.key < cut_key):
+            self.apply_late(track, item)
+            return False
+        # it changes nothing, so nothing after it is re-applied (as ``place`` would): the
+        # state before it is its successor's; that one's pre-state where it keeps one
+        items.insert(position, item)
+        item.pre = items[position + 1].pre
+        self._apply_in_place(track, position)
+        return True
+
+    def _apply_in_place(self, track: str, position: int) -> None:
+        """Apply the change-free item at ``position`` on the state as of it; put the track back.
+
+        From the checkpoint at or before it, the items in between re-applied (``replay``), as
+        ``_ensure_pre`` does: at most K - 1 of them, not every item after it.
+        """
+        items = self.history.tracks[track]
+        start = self._checkpoint_at_or_before(items, position)
+        now = self.model.track_state(track)
+        self.model.restore_track_state(items[start].pre)  # type: ignore[arg-type]
+        for item in items[start:position]:
+            self._replay(track, item)
+        self._apply(track, items[position])
+        self.model.restore_track_state(now)
 
     def deposit_expired(self) -> list[Dispense]:
         """Put on the rail the dispenses whose train did not come within the wait; them."""
