@@ -75,8 +75,14 @@ class EventTimeline:
         *,
         checkpoint_every: int = 1,
         replay: Callable[[str, AppliedItem], None] | None = None,
+        readings_change_state: bool = False,
     ) -> None:
-        """``replay`` re-applies an item that comes out as before (default ``apply``)."""
+        """``replay`` re-applies an item that comes out as before (default ``apply``).
+
+        ``readings_change_state``: a reading's item changes the state (assimilation), so one
+        placed in the past re-applies every item after it like a passage; False (open loop):
+        it changes nothing, and nothing after it is re-applied.
+        """
         if not 1 <= checkpoint_every <= MAX_CHECKPOINT_EVERY:
             raise ValueError(
                 f"checkpoint_every {checkpoint_every} must be an item count in "
@@ -89,6 +95,7 @@ class EventTimeline:
         self._apply = apply
         self._replay = replay or apply
         self.checkpoint_every = checkpoint_every
+        self.readings_change_state = readings_change_state
         self.watermark_ns = 0
 
     def advance(self, time_ns: int) -> None:
@@ -170,6 +177,8 @@ class EventTimeline:
         """
         track = measurement.track
         item = self.history.new_item(measurement.time_ns, None, [], measurement=measurement)
+        if self.readings_change_state:
+            return self.place(track, item)
         items = self.history.tracks[track]
         position = bisect.bisect_right(items, item.key, key=_key)
         cut_key = self.history.cut_keys.get(track)
