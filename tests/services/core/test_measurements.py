@@ -41,7 +41,7 @@ def handler() -> TwinHandler:
     return TwinHandler(TwinModel(LINE), HandlerSettings(reorder_window_s=7200.0))
 
 
-def reading(at_ns: int, chainage_m: float, **kw: Any) -> bytes:
+def reading(at_ns: int, chainage_m: float | None, **kw: Any) -> bytes:
     body: dict[str, Any] = {
         "kind": "friction", "event_id": "tribo-1", "time_ns": at_ns, "track": "T1",
         "rail": "right", "chainage_m": chainage_m, "interface": "gauge_face", "mu": 0.2,
@@ -106,7 +106,8 @@ def test_a_late_passage_before_the_reading_recomputes_it() -> None:
     assert again.predicted == with_it[i]
     assert again.seq == h.seq > first.seq
     assert h.residuals.residuals["tribo-1"] == again
-    assert h.residuals.by_curve()["T1"][again.curve]["gauge_face/mu"].count == 1
+    agg = h.residuals.by_curve()["T1"][again.curve]["gauge_face/mu"]
+    assert (agg.count, agg.bias, agg.last_predicted) == (1, again.residual, again.predicted)
 
 
 def test_readings_change_nothing_of_the_twin() -> None:
@@ -142,6 +143,9 @@ def test_duplicates_and_bad_readings() -> None:
         reading(at, 10.0, event_id="b4", from_m=1.0, to_m=2.0): "not both",
         b'{"kind": "friction"': "not UTF-8 JSON",
         reading(at, 10.0, event_id="b5", kind="seismic"): "does not match any of the expected tags",
+        reading(at, 10.0, event_id="b6", note="x" * 20_000): "larger than the 16384 accepted",
+        reading(at, None, event_id="b7", interface="top_of_rail", from_m=5.0,
+                to_m=6_000.0): "to_m 6000.0 m is beyond the end of track T1",
     }
     for payload, why in bad.items():
         out = h.handle_raw("measurement", payload, topic="lubtwin/demo/events/measurement")
@@ -210,10 +214,50 @@ def test_aggregates_by_hand_and_bounded_store() -> None:
     assert (agg.last_time_ns, agg.last_measured) == (3, 0.5)
     assert not store.record(r("a", 1, 0.3, 0.2))  # the same again: no change
     assert store.record(r("a", 1, 0.3, 0.25))  # re-computed: replaces
-    assert store.aggregates[("T1", "C4", "gauge_face", "mu")].count == 3
+    agg = store.aggregates[("T1", "C4", "gauge_face", "mu")]
+    residuals[0] = 0.3 - 0.25
+    assert agg.count == 3 and agg.bias == pytest.approx(sum(residuals) / 3, abs=1e-15)
     assert store.record(r("d", 4, 0.2, 0.2, curve="tangent"))  # a fourth: the oldest (a) goes
     assert set(store.residuals) == {"b", "c", "d"}
     assert store.aggregates[("T1", "C4", "gauge_face", "mu")].count == 2
     assert store.aggregates[("T1", "tangent", "gauge_face", "mu")].count == 1
     back = ResidualStore.from_meta(store.to_meta(), limit=3)
     assert back.aggregates == store.aggregates and back.residuals == store.residuals
+
+
+def energy_reading(at_ns: int, train_id: str) -> bytes:
+    return json.dumps({
+        "kind": "energy", "event_id": "energy-1", "time_ns": at_ns, "track": "T1",
+        "train_id": train_id, "from_m": 200.0, "to_m": 1400.0, "mass_kg": 2.2e5,
+        "mean_speed_m_s": 11.0, "gradient": 0.0, "frontal_area_m2": 9.0,
+        "catenary_voltage_v": 1500.0, "current_a": 450.0,
+    }).encode()
+
+
+def test_an_energy_reading_is_attributed_at_its_event_time() -> None:
+    from schemas.measurements import EnergyReading
+    from twin.energy_attribution import attribute_energy
+
+    inputs, at = stream()
+    t1 = [(i, json.loads(p)) for i, (k, p) in enumerate(inputs) if k == "passage" and b'"T1"' in p]
+    _, held = max((x for x in t1 if x[1]["exit_time_ns"] < at), key=lambda x: x[0])
+    payload = energy_reading(held["exit_time_ns"] - 30 * 10**9, held["train_id"])
+    # by hand: attribute_energy on a run of the events before the reading's time only
+    earlier = before(inputs, held["exit_time_ns"] - 30 * 10**9)
+    expected = attribute_energy(
+        LINE, earlier.model, EnergyReading.model_validate_json(payload),
+        consist=held["consist"], direction=held.get("direction") or "forward",
+    )
+    h = handler()
+    feed(h, inputs)  # every event first: the reading arrives last, before its train's exit
+    [report] = h.handle_raw("measurement", payload).energy
+    assert report.p_rest_w == expected.p_rest_w and report.contact_w == expected.contact_w
+    assert report.per_curve_w == expected.per_curve_w and report.seq == h.seq
+    assert report.contact_w != attribute_energy(  # not the fields at its arrival
+        LINE, h.model, EnergyReading.model_validate_json(payload), consist=held["consist"],
+    ).contact_w
+    restored = restore_handler(LINE, h.snapshot(), h.settings)
+    assert restored.energy == h.energy and restored.snapshot() == h.snapshot()
+    unknown = energy_reading(at, "no-such-train").replace(b"energy-1", b"energy-2")
+    out = h.handle_raw("measurement", unknown)
+    assert out.accepted and out.energy == [] and "energy-2" not in h.energy
