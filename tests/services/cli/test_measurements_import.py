@@ -8,6 +8,7 @@ The daemon starts from an empty state (no train has run): every gauge-face predi
 import datetime as dt
 import json
 import math
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,10 +50,10 @@ def running(tmp_path: Path) -> Iterator[tuple[Daemon, int, Path]]:
 
 
 def campaign(tmp_path: Path, rows: list[tuple[float, float, str]], *, name: str = "c4.csv",
-             late_s: float = 3600.0) -> Path:
+             late_s: float = 3600.0, step_s: float = 60.0) -> Path:
     """Rows (chainage, mu, interface) on T1's right rail in C4, a minute apart, an hour ago."""
     start = dt.datetime.now(BOGOTA).replace(microsecond=0) - dt.timedelta(seconds=late_s)
-    lines = [f"{(start + dt.timedelta(minutes=i)).isoformat()},T1,right,{x},{face},{mu},0.02,"
+    lines = [f"{(start + dt.timedelta(seconds=i * step_s)).isoformat()},T1,right,{x},{face},{mu},0.02,"
              "hand_tribometer\n" for i, (x, mu, face) in enumerate(rows)]
     path = tmp_path / name
     path.write_text(HEAD + "".join(lines))
@@ -186,3 +187,73 @@ def test_readings_older_than_the_roll_back_window_are_warned(
     out = capsys.readouterr().out
     assert "warning: 1 readings (rows 2) are older than the twin's roll-back window (120 s" in out
     assert "2 applied" in out
+
+
+def test_inspections_and_energy_readings_go_through(
+    running: tuple[Daemon, int, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    daemon, port, _ = running
+    start = (dt.datetime.now(BOGOTA) - dt.timedelta(hours=1)).replace(microsecond=0)
+    times = [(start + dt.timedelta(minutes=i)).isoformat() for i in range(3)]
+    path = tmp_path / "kinds.csv"
+    path.write_text(
+        "kind,time,track,rail,chainage_m,from_m,to_m,interface,instrument,lubricant_seen,"
+        "film_class,train_id,mass_kg,mean_speed_m_s,gradient,frontal_area_m2,"
+        "catenary_voltage_v,power_w\n"
+        f"inspection,{times[0]},T1,right,730,,,gauge_face,visual,yes,,,,,,,,\n"
+        f"inspection,{times[1]},T1,right,,700,760,gauge_face,visual,,thin,,,,,,,\n"
+        f"energy,{times[2]},T1,,,690,1010,,,,,R99,143000,12.5,0.002,9.8,1500,250000\n"
+    )
+    assert run(str(path), "--publish", "--line", "demo", "--connect", f"tcp/127.0.0.1:{port}",
+               "--no-multicast") == 0
+    out = capsys.readouterr().out
+    assert "3 applied" in out
+    # the empty twin has no grease: lubricant seen (1) against none predicted (0), and the
+    # thin class's band centre against 0 g/m
+    assert "T1 C4 gauge_face lubricant_seen: 1 readings, bias +1.0000" in out
+    assert "T1 C4 gauge_face film_g_per_m: 1 readings" in out
+    kept = daemon.read("demo", lambda h: {r.quantity: r.predicted for r in h.residuals.residuals.values()})
+    assert kept == {"lubricant_seen": 0.0, "film_g_per_m": 0.0}
+
+
+def test_publish_waits_for_a_twin_that_went_away_and_sends_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    from services.tools.measurements_file import read_measurement_rows
+    from services.tools.measurements_publish import publish_readings
+
+    port = free_port()
+    state = tmp_path / "state"
+    daemon = start_daemon(state, port)
+    rows = [(690.0 + i * 0.5, 0.2, "gauge_face") for i in range(400)]
+    readings = read_measurement_rows(campaign(tmp_path, rows, step_s=1.0))
+    result: dict[str, object] = {}
+    notes: list[str] = []
+
+    def send() -> None:
+        with zenoh.open(client_config(port)) as session:
+            # a long answer timeout: only the twin coming back may trigger the re-send here
+            result["report"] = publish_readings(session, "demo", readings, max_in_flight=1,
+                                                daemon_wait_s=60.0, answer_timeout_s=600.0,
+                                                notify=notes.append)
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        wait_for(lambda: daemon.read("demo", lambda h: len(h.residuals)) >= 20, what="20 applied")
+    finally:
+        daemon.stop()
+    time.sleep(1.0)
+    daemon = start_daemon(state, port)  # the same state and port: the import carries on
+    try:
+        sender.join(timeout=60)
+        assert not sender.is_alive(), "the import did not resume when the twin came back"
+        report = result["report"]
+        assert report.outages == 1 and report.complete, report.lines()  # type: ignore[attr-defined]
+        statuses = {o.status for o in report.outcomes}  # type: ignore[attr-defined]
+        assert statuses <= {"applied", "duplicate"}
+        held = daemon.read("demo", lambda h: set(h.residuals.residuals))
+        assert held == {r.event.event_id for r in readings}
+        assert any("went away" in n for n in notes) and any("is back" in n for n in notes)
+    finally:
+        daemon.stop()
