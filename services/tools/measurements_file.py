@@ -165,9 +165,18 @@ def _text(value: object) -> str:
     return str(value)
 
 
+class NanosUTC(int):
+    """A time already in ns since the epoch, UTC: a parquet timestamp with a time zone."""
+
+
 def _time(value: object) -> int:
-    if isinstance(value, int) and not isinstance(value, bool):
-        return value  # a parquet timestamp with a time zone, already ns UTC
+    if isinstance(value, NanosUTC):
+        return int(value)
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        raise CellError(
+            f"{value!r} is a number, not a time; expected ISO 8601 text with its offset (e.g. "
+            f"{TIME_EXAMPLE}) or, in parquet, a timestamp column with a time zone"
+        )
     if not isinstance(value, str):
         raise CellError(f"{value!r} is not a time; expected ISO 8601 text, e.g. {TIME_EXAMPLE}")
     return parse_time_ns(value)
@@ -360,7 +369,9 @@ def _parquet_rows(path: Path) -> Iterator[tuple[int, dict[str, object]]]:
                     f"{path}, column time: timestamps without a time zone; expected them "
                     "with one (UTC or the local zone), or ISO 8601 text with an offset"
                 ])
-            column = pc.cast(pc.cast(column, pa.timestamp("ns", column.type.tz)), pa.int64())
+            nanos = pc.cast(pc.cast(column, pa.timestamp("ns", column.type.tz)), pa.int64())
+            columns.append([None if v is None else NanosUTC(v) for v in nanos.to_pylist()])
+            continue
         columns.append(column.to_pylist())
     for index in range(table.num_rows):
         cells = {}

@@ -126,6 +126,8 @@ class PublishReport:
     residuals: list[Residual]
     resent: int = 0
     outages: int = 0
+    resent_rows: set[int] = field(default_factory=set)
+    """Indices (in file order) of the readings sent more than once."""
     warnings: list[str] = field(default_factory=list)
     verb: str = "sent"
     destination: str | None = None
@@ -161,6 +163,12 @@ class PublishReport:
                f"already), {self.count('rejected')} rejected, {self.count('unanswered')} unanswered"]
         if self.outages or self.resent:
             out.append(f"the twin went away {self.outages} time(s); {self.resent} readings re-sent")
+            again = [self.outcomes[i] for i in sorted(self.resent_rows) if i < len(self.outcomes)]
+            held = [o.row for o in again if o.status == "duplicate"]
+            if held:
+                out.append(f"  {len(held)} re-sent readings (rows {', '.join(map(str, held[:10]))}"
+                           f"{' ...' if len(held) > 10 else ''}) were answered as duplicates: "
+                           "most likely their first copy was applied and its ack lost")
         for o in self.outcomes:
             if o.status == "rejected":
                 out.append(f"  row {o.row} ({o.event_id}): rejected: {o.reason}")
@@ -322,6 +330,7 @@ def _resend(publisher: zenoh.Publisher, payloads: list[bytes], indices: list[int
     for i in indices:
         publisher.put(payloads[i])
     report.resent += len(indices)
+    report.resent_rows.update(indices)
 
 
 def _outcomes(readings: Sequence[FileReading], answers: _Answers, report: PublishReport) -> set[str]:

@@ -255,5 +255,7 @@ def test_publish_waits_for_a_twin_that_went_away_and_sends_again(
         held = daemon.read("demo", lambda h: set(h.residuals.residuals))
         assert held == {r.event.event_id for r in readings}
         assert any("went away" in n for n in notes) and any("is back" in n for n in notes)
+        text = "\n".join(report.lines())  # type: ignore[attr-defined]
+        assert "the twin went away 1 time(s)" in text
     finally:
         daemon.stop()

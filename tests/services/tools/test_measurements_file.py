@@ -239,6 +239,9 @@ def test_parquet_gives_the_same_readings(tmp_path: Path) -> None:
     naive = tmp_path / "naive.parquet"
     pq.write_table(pa.table({"time": pa.array([0, 1], pa.timestamp("s")), **columns}), naive)
     assert "timestamps without a time zone" in problem(naive)
+    numbers = tmp_path / "numbers.parquet"  # epoch seconds? ns? refused, not guessed
+    pq.write_table(pa.table({"time": [1797260700, 1797260880], **columns}), numbers)
+    assert f"{numbers} row 2, column time: 1797260700 is a number, not a time" in problem(numbers)
     bad = tmp_path / "bad.parquet"
     pq.write_table(pa.table({"time": ["2026-12-14T10:05:00Z", "x"], **columns}), bad)
     assert f"{bad} row 3, column time: 'x' is not an ISO 8601 time" in problem(bad)
