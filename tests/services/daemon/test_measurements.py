@@ -167,31 +167,49 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
         target.stop()
 
 
+def send_until_acked(
+    session: zenoh.Session, acks: Collector, kind: str, event_id: str, payload: bytes,
+    timeout_s: float = 30.0,
+) -> Ack:
+    """Publish an event again every second until its ack comes (an at-least-once sender).
+
+    A daemon that has just started may not have its subscription known to this session yet:
+    a sample sent then reaches no one, as a real sender's would.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        seen = len(acks.json())
+        put(session, kind, payload)
+        until = time.monotonic() + 1.0
+        while time.monotonic() < until:
+            for body in acks.json()[seen:]:
+                if body["event_id"] == event_id:
+                    return Ack.model_validate(body)
+            time.sleep(0.01)
+    raise AssertionError(f"no ack of {event_id} within {timeout_s} s")
+
+
 def test_sigkill_right_after_a_readings_ack_loses_nothing(tmp_path: Path) -> None:
     port = free_port()
     config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
     state_dir = tmp_path / "state"
-    stream = event_stream(N_PASSAGES)
+    env = {"LUBTWIN_SNAPSHOT_EVERY": "7"}  # restarts load a snapshot and a journal tail
     with zenoh.open(config.zenoh_config()) as session:
         acks = Collector()
         session.declare_subscriber("lubtwin/demo/acks", acks)
-        proc = start_daemon(port, state_dir, {"LUBTWIN_SNAPSHOT_EVERY": "7"})
+        proc = start_daemon(port, state_dir, env)
         try:
-            for kind, _, payload in stream:
-                put(session, kind, payload)
-            wait_for(lambda: acks.count() >= len(stream), timeout=30.0, what="the events' acks")
+            for kind, event_id, payload in event_stream(N_PASSAGES):
+                send_until_acked(session, acks, kind, event_id, payload)
             first, last = readings()
-            put(session, "measurement", first)
-            wait_for(lambda: acks.count() >= len(stream) + 1, what="the first reading's ack")
-            put(session, "measurement", last)
-            wait_for(lambda: acks.count() >= len(stream) + 2, what="the second reading's ack")
+            send_until_acked(session, acks, "measurement", "tribo-1", first)
+            ack = send_until_acked(session, acks, "measurement", "insp-1", last)
+            assert not ack.duplicate
         finally:
             end(proc, signal.SIGKILL)  # right after the ack: the residual may not be out
-        proc = start_daemon(port, state_dir, {"LUBTWIN_SNAPSHOT_EVERY": "7"})
-        try:
-            put(session, "measurement", last)  # a sender without the ack would send it again
-            wait_for(lambda: acks.count() >= len(stream) + 3, what="the duplicate's ack")
-            assert Ack.model_validate(acks.json()[-1]).duplicate
+        proc = start_daemon(port, state_dir, env)
+        try:  # a sender that missed the ack sends it again: a duplicate
+            assert send_until_acked(session, acks, "measurement", "insp-1", last).duplicate
             snapshot = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=10.0)
                         if r.ok][0].payload.to_bytes()
             answer = [r.ok for r in session.get("lubtwin/demo/state/residuals", timeout=10.0)
