@@ -1,11 +1,12 @@
-"""A day file as tables for analysts: inputs, acks, errors, summaries, alarms (and fields).
+"""A day file as tables for analysts: inputs, acks, errors, summaries, alarms, residuals (and fields).
 
 ``export_day(path, out_dir, fmt)`` writes one table per kind, ``<out_dir>/<stem>.<table>.<fmt>``
 (``stem`` the file's name without ``.mcap``), one row per message in file order:
 
 - ``inputs``: every input, on its own channel or on ``inputs/raw``;
-- ``acks``, ``errors``, ``summaries``, ``alarms``: the outputs of those kinds (alarms raised
-  and cleared, ``schemas.alarms.AlarmMessage``);
+- ``acks``, ``errors``, ``summaries``, ``alarms``, ``residuals``: the outputs of those kinds
+  (alarms raised and cleared, ``schemas.alarms.AlarmMessage``; residuals of field readings,
+  ``schemas.measurements.Residual``: a row each time one is computed or re-computed);
 - ``fields`` (only with ``fields=True``; large: a row per segment and sample): ``topic``,
   ``quantity`` (``mu``, ``lubricant_mg``, ``adhesion_mu``), ``track``, ``rail``, ``seq``,
   ``segment``, ``chainage_m`` (the segment's start,
@@ -52,9 +53,12 @@ from services.log.reader import read_day
 
 Format = Literal["parquet", "csv"]
 FORMATS: tuple[Format, ...] = ("parquet", "csv")
-TABLES = ("inputs", "acks", "errors", "summaries", "alarms")
+TABLES = ("inputs", "acks", "errors", "summaries", "alarms", "residuals")
 """The tables always written (``fields`` on request)."""
-_OUTPUT_TABLE = {"ack": "acks", "error": "errors", "summary": "summaries", "alarm": "alarms"}
+_OUTPUT_TABLE = {
+    "ack": "acks", "error": "errors", "summary": "summaries", "alarm": "alarms",
+    "residual": "residuals",
+}
 _FIXED = ("index", "topic", "event_time_ns", "wall_time_ns", "kind", "raw", "reason", "payload")
 _FIXED_OUTPUT = _FIXED[:4]
 

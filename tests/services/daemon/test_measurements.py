@@ -25,6 +25,7 @@ from services.core.summaries import residuals_by_curve
 from services.daemon.daemon import Daemon, residual_query
 from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
+from services.log.export import export_day
 from services.log.layout import day_files
 from services.log.reader import read_day
 from services.tools.replay.bus import replay_to_bus
@@ -144,6 +145,9 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     logged = [Residual.model_validate_json(r.payload) for r in log.outputs()
               if r.topic == "lubtwin/demo/residuals"]
     assert logged == live
+    tables = export_day(path, tmp_path / "export", "csv", channels=["lubtwin/demo/residuals"])
+    rows = tables["residuals"].read_text().splitlines()
+    assert len(rows) == 3 and "normalised" in rows[0]  # a header and a row per residual
 
     # replayed offline: the same residuals, in the day's totals
     run = replay_offline(log)
