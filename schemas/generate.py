@@ -24,7 +24,13 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
-from schemas.measurements import CurveResiduals, MeasurementEvent, Residual, ResidualsState
+from schemas.measurements import (
+    CurveResiduals,
+    EnergyAttributionReport,
+    MeasurementEvent,
+    Residual,
+    ResidualsState,
+)
 from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
@@ -39,6 +45,7 @@ MODELS: dict[str, type[BaseModel]] = {
     "residual": Residual,
     "curve_residuals": CurveResiduals,
     "residuals_state": ResidualsState,
+    "energy_attribution": EnergyAttributionReport,
     "lubricator_command": LubricatorCommand,
     "signed_command": SignedCommand,
     "desired_settings": DesiredSettings,

@@ -7,7 +7,8 @@ Below ``lubtwin/<line>/``:
 - out: ``friction/<track>/<rail>`` (gauge-face mu), ``lubricant/<track>/<rail>`` (grease on
   the gauge face, mg/segment), ``adhesion/<track>/<rail>`` (top-of-rail mu: the adhesion
   wheels meet in traction and braking) — the fields —, ``summary``, ``alarms``, ``errors``,
-  ``acks``, ``residuals`` (a ``Residual`` per new or re-computed residual of a reading);
+  ``acks``, ``residuals`` (a ``Residual`` per new or re-computed residual of a reading),
+  ``energy`` (an ``EnergyAttributionReport`` per attributed energy reading);
 - queryables: ``state/**`` (``state/summary``,
   ``state/friction|lubricant|adhesion/<track>/<rail>``, ``state/alarms``, ``state/residuals``,
   ``state/snapshot``)
@@ -191,6 +192,11 @@ class LineKeys:
     def residuals(self) -> str:
         """``residuals``: a ``Residual`` per new or re-computed residual of a field reading."""
         return self.below("residuals")
+
+    @property
+    def energy(self) -> str:
+        """``energy``: an ``EnergyAttributionReport`` per new or re-computed energy attribution."""
+        return self.below("energy")
 
     # ----- queryables --------------------------------------------------------------------
     @property

@@ -13,7 +13,8 @@ Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``; ``services.bus.k
   (float32 LE + JSON attachment ``FieldMeta``), ``summary`` (JSON) — the newest of each
   cached for late joiners (``services.bus.latest``) —, ``alarms`` (``AlarmMessage``, raised
   or cleared; ``services.core.alarms``), ``errors`` (``ErrorReport``), ``acks`` (``Ack``),
-  ``residuals`` (``Residual``: each new or re-computed residual of a field reading);
+  ``residuals`` (``Residual``: each new or re-computed residual of a field reading),
+  ``energy`` (``EnergyAttributionReport``: each new or re-computed energy attribution);
 - queryables: ``state/summary``, ``state/friction/<track>/<rail>``,
   ``state/lubricant/<track>/<rail>``, ``state/adhesion/<track>/<rail>``, ``state/alarms``
   (``AlarmState``), ``state/residuals`` (``ResidualsState``; parameters ``track``, ``limit``),
@@ -325,7 +326,7 @@ class Daemon:
             publisher = latest_publisher(session, key, encoding)
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
-        for key in (keys.errors, keys.acks, keys.alarms, keys.residuals):
+        for key in (keys.errors, keys.acks, keys.alarms, keys.residuals, keys.energy):
             publisher = session.declare_publisher(
                 key, encoding=ENCODING_JSON, congestion_control=block, express=True
             )
@@ -661,7 +662,7 @@ class Daemon:
             self._publish(runtime, outputs)
             self._timed(item, "applied", event_time_of(event))
             changed.update((runtime.name, track) for track in outputs.changed_tracks)
-            if item.kind in ("command", "report") or outputs.residuals:
+            if item.kind in ("command", "report") or outputs.residuals or outputs.energy:
                 settled.add(runtime.name)
             self._answer(item, {"accepted": outputs.accepted, "seq": runtime.handler.seq})
         # one summary per batch and line: under a burst it describes the newest state
@@ -745,6 +746,11 @@ class Daemon:
             runtime.publishers[keys.residuals].put(body)
             if runtime.log is not None:
                 runtime.log.log_output(keys.residuals, body, None, residual.time_ns)
+        for report in outputs.energy:
+            body = report.model_dump_json().encode()
+            runtime.publishers[keys.energy].put(body)
+            if runtime.log is not None:
+                runtime.log.log_output(keys.energy, body, None, report.time_ns)
         self._publish_errors(runtime, outputs.errors)
         for desired in outputs.desired:
             self._send_desired(runtime, desired)

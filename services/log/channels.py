@@ -28,7 +28,7 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
-from schemas.measurements import MeasurementEvent, Residual
+from schemas.measurements import EnergyAttributionReport, MeasurementEvent, Residual
 from services.bus.keys import QUANTITY_OF_WORD, LineKeys, line_prefix
 from services.log.errors import McapLogError
 from services.log.layout import event_time_of
@@ -115,6 +115,7 @@ def output_channel(line: str, topic: str) -> ChannelSpec:
             "errors": ("error", "lubtwin.ErrorReport"),
             "alarms": ("alarm", "lubtwin.AlarmMessage"),
             "residuals": ("residual", "lubtwin.Residual"),
+            "energy": ("energy", "lubtwin.EnergyAttributionReport"),
         }.get(rest, ("other", "lubtwin.JsonObject"))
     return ChannelSpec("output", kind, schema, topic)
 
@@ -197,6 +198,9 @@ _SCHEMAS: dict[str, Callable[[], dict[str, Any]]] = {
     "lubtwin.ErrorReport": lambda: ErrorReport.model_json_schema(mode="serialization"),
     "lubtwin.AlarmMessage": lambda: AlarmMessage.model_json_schema(mode="serialization"),
     "lubtwin.Residual": lambda: Residual.model_json_schema(mode="serialization"),
+    "lubtwin.EnergyAttributionReport": lambda: EnergyAttributionReport.model_json_schema(
+        mode="serialization"
+    ),
     "lubtwin.JsonObject": _any_object("JsonObject", "A JSON object of no fixed form."),
 }
 """Schema name -> its JSON Schema; inputs as accepted (validation), outputs as dumped."""
@@ -246,7 +250,7 @@ def strict_json(data: Any) -> bytes:
 
 _OUTPUT_MODELS: dict[str, type[BaseModel]] = {
     "ack": Ack, "error": ErrorReport, "desired": DesiredSettings, "alarm": AlarmMessage,
-    "residual": Residual,
+    "residual": Residual, "energy": EnergyAttributionReport,
 }
 
 

@@ -12,12 +12,13 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from mcap.reader import make_reader
 
 from schemas.events import Ack
 from schemas.loading import load_line
-from schemas.measurements import Residual, ResidualsState
+from schemas.measurements import EnergyAttributionReport, Residual, ResidualsState
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.state_codec import restore_handler
@@ -60,6 +61,19 @@ def readings() -> list[bytes]:
     return [reading(at, 324.5), inspection]
 
 
+def energy_payload() -> bytes:
+    """An on-board energy reading of T1's newest train over 200-1400 m, a minute before its
+    exit (inside the daemon's 120 s reorder window: its passage is still in the history)."""
+    groups, _ = controlled_day(N_PASSAGES)
+    train = [p for p, _ in groups if p.track == "T1"][-1]
+    return json.dumps({
+        "kind": "energy", "event_id": "energy-1", "time_ns": train.exit_time_ns - 60 * 10**9,
+        "track": "T1", "train_id": train.train_id, "from_m": 200.0, "to_m": 1400.0,
+        "mass_kg": 2.2e5, "mean_speed_m_s": 11.0, "gradient": 0.0, "frontal_area_m2": 9.0,
+        "catenary_voltage_v": 1500.0, "current_a": 450.0,
+    }).encode()
+
+
 def put(session: zenoh.Session, kind: str, payload: bytes) -> None:
     session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
 
@@ -97,9 +111,14 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
                 wait_for(lambda n=n: residuals.count() >= n, what="the residual")
             bad = reading(reading_time(), 99_999.0, event_id="off-track")
             put(session, "measurement", bad)
+            energy = Collector()
+            session.declare_subscriber("lubtwin/demo/energy", energy)
+            time.sleep(0.2)
+            put(session, "measurement", energy_payload())
+            wait_for(lambda: energy.count() >= 1, what="the energy attribution")
             got = [Ack.model_validate(a) for a in acks.json()]
-            assert [(a.event_id, a.kind) for a in got[-2:]] == [
-                ("tribo-1", "measurement"), ("insp-1", "measurement")
+            assert [(a.event_id, a.kind) for a in got[-3:]] == [
+                ("tribo-1", "measurement"), ("insp-1", "measurement"), ("energy-1", "measurement")
             ]
             live = [Residual.model_validate(r) for r in residuals.json()]
             replies = [r.ok for r in session.get(
@@ -112,6 +131,9 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     finally:
         daemon.stop()
     ref = reference(line)
+    [attributed] = ref.handle_raw("measurement", energy_payload()).energy
+    assert EnergyAttributionReport.model_validate(energy.json()[0]) == attributed
+    assert sum(attributed.per_curve_w.values()) == pytest.approx(attributed.p_rest_w)
     expected = sorted(ref.residuals.residuals.values(), key=lambda r: r.time_ns)
     assert live == expected  # the same prediction, residual and seq as the one handler's
     assert live[0].curve == "C2" and live[0].quantity == "mu" and live[0].predicted < 0.45
@@ -126,8 +148,8 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
         entries = [(e.kind, e.topic) for e in journal.entries_after("demo", 0)]
     finally:
         journal.close()
-    assert entries[-2:] == [("measurement", "lubtwin/demo/events/measurement")] * 2
-    assert len(entries) == len(event_stream(N_PASSAGES)) + 2
+    assert entries[-3:] == [("measurement", "lubtwin/demo/events/measurement")] * 3
+    assert len(entries) == len(event_stream(N_PASSAGES)) + 3
 
     # logged: the input channel of its kind, the residual output channel
     [path] = day_files(settings.mcap_dir, "demo")
@@ -141,7 +163,10 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     out = by_topic["lubtwin/demo/residuals"]
     assert mcap.schemas[out.schema_id].name == "lubtwin.Residual"
     log = read_day(path)
-    assert [r.kind for r in log.inputs()].count("measurement") == 3  # the refused one too
+    assert [r.kind for r in log.inputs()].count("measurement") == 4  # the refused one too
+    assert mcap.schemas[by_topic["lubtwin/demo/energy"].schema_id].name == (
+        "lubtwin.EnergyAttributionReport"
+    )
     logged = [Residual.model_validate_json(r.payload) for r in log.outputs()
               if r.topic == "lubtwin/demo/residuals"]
     assert logged == live
@@ -152,6 +177,7 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     # replayed offline: the same residuals, in the day's totals
     run = replay_offline(log)
     assert run.handler.residuals.residuals == ref.residuals.residuals
+    assert run.handler.energy == ref.energy
     assert day_totals(run)["residuals"] == residuals_by_curve(ref)
 
     # replayed onto the bus into another daemon: acked like every event, the same residuals
@@ -162,7 +188,7 @@ def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_re
     try:
         with zenoh.open(client_config(port)) as bus:
             report = replay_to_bus(log, bus, as_line="demo-replay", speed=None)
-        assert report.sent["measurement"] == 3 and report.errors == 1  # the off-track one
+        assert report.sent["measurement"] == 4 and report.errors == 1  # the off-track one
         replayed = target.lines["demo-replay"].handler.residuals.residuals
         assert {k: r.model_copy(update={"line": "demo"}) for k, r in replayed.items()} == (
             ref.residuals.residuals
