@@ -264,22 +264,28 @@ class TwinHandler:
         """``P_rest`` of an energy reading attributed at the state it meets (kept, bounded).
 
         The consist and direction are those of the train's newest passage on the track in
-        the roll-back history; a reading whose train has no passage there yet is kept
-        without one (a passage that comes later with an earlier time re-applies it).
+        the roll-back history; without one there (not come yet, or older than the reorder
+        window), a line of one consist is taken to run it forward (assumption: a train id
+        does not say its consist); otherwise the reading is not attributed (a passage that
+        comes later with an earlier time re-applies it).
         """
         passage = next(
             (i.passage for i in reversed(self.history.tracks[track])
              if i.passage is not None and i.passage.train_id == reading.train_id),
             None,
         )
-        if passage is None:
-            log.info("energy reading %s: no passage of train %s on %s yet: not attributed",
+        consists = self.model.line.config.consists
+        if passage is not None:
+            consist, direction = passage.consist, passage.direction
+        elif len(consists) == 1:
+            consist, direction = consists[0].id, "forward"
+        else:
+            log.info("energy reading %s: no passage of train %s on %s known: not attributed",
                      reading.event_id, reading.train_id, track)
             return
         try:
             found = attribute_energy(
-                self.model.line, self.model, reading, consist=passage.consist,
-                direction=passage.direction,
+                self.model.line, self.model, reading, consist=consist, direction=direction,
             )
         except ValueError as exc:  # a speed far from the consist's profile, say
             log.info("energy reading %s not attributed: %s", reading.event_id, exc)

@@ -258,6 +258,7 @@ def test_an_energy_reading_is_attributed_at_its_event_time() -> None:
     ).contact_w
     restored = restore_handler(LINE, h.snapshot(), h.settings)
     assert restored.energy == h.energy and restored.snapshot() == h.snapshot()
+    # a train with no passage in the history: the line's one consist, run forward
     unknown = energy_reading(at, "no-such-train").replace(b"energy-1", b"energy-2")
-    out = h.handle_raw("measurement", unknown)
-    assert out.accepted and out.energy == [] and "energy-2" not in h.energy
+    [other] = h.handle_raw("measurement", unknown).energy
+    assert other.train_id == "no-such-train" and other.contact_w > 0.0
