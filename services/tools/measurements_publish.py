@@ -229,15 +229,18 @@ def publish_readings(
         time.sleep(SETTLE_S)
         presence.present.wait(PRESENCE_TIMEOUT_S)
 
-        def open_ids(upto: int) -> list[int]:
-            return [i for i in range(upto) if not answers.answered(readings[i].event.event_id)]
+        pending: list[int] = []  # sent and not answered yet: at most max_in_flight while sending
 
-        def wait_until(at_most: int, upto: int) -> None:
+        def open_ids() -> list[int]:
+            pending[:] = [i for i in pending if not answers.answered(readings[i].event.event_id)]
+            return list(pending)
+
+        def wait_until(at_most: int, *, final: bool = False) -> None:
             resends = 0
             last_change, last_count = time.monotonic(), -1
             with answers.cond:
                 while True:
-                    waiting = open_ids(upto)
+                    waiting = open_ids()
                     if len(waiting) <= at_most:
                         return
                     if not presence.present.is_set():
@@ -255,13 +258,21 @@ def publish_readings(
                                 "readings it holds are answered as duplicates (same ids)"
                             )
                         resends, last_change = 0, time.monotonic()
-                        _resend(publisher, payloads, open_ids(upto), report)
+                        _resend(publisher, payloads, open_ids(), report)
                         continue
                     if len(waiting) != last_count:
                         last_change, last_count = time.monotonic(), len(waiting)
                     elif time.monotonic() - last_change >= answer_timeout_s:
                         if resends >= RESENDS:
-                            return  # the rest is reported unanswered
+                            if final:
+                                return  # the rest is reported unanswered
+                            raise PublishError(
+                                f"the twin on {keys.root} stopped answering: {len(waiting)} readings "
+                                f"without an ack or error after {RESENDS + 1} sends, "
+                                f"{answer_timeout_s:g} s apart; {len(answers.acks)} were "
+                                "acknowledged. Run the same import again: the readings it holds "
+                                "are answered as duplicates (same ids)"
+                            )
                         resends += 1
                         tell(f"{len(waiting)} readings without an answer for "
                              f"{answer_timeout_s:g} s: sending them again")
@@ -270,9 +281,11 @@ def publish_readings(
                     answers.cond.wait(timeout=0.2)
 
         for index, payload in enumerate(payloads):
-            wait_until(max_in_flight - 1, index)
+            wait_until(max_in_flight - 1)
             publisher.put(payload)
-        wait_until(0, len(payloads))
+            with answers.cond:
+                pending.append(index)
+        wait_until(0, final=True)
         applied = _outcomes(readings, answers, report)
         deadline = time.monotonic() + residual_wait_s
         with answers.cond:

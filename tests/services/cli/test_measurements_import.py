@@ -259,3 +259,26 @@ def test_publish_waits_for_a_twin_that_went_away_and_sends_again(
         assert "the twin went away 1 time(s)" in text
     finally:
         daemon.stop()
+
+
+def test_a_silent_twin_is_reported_not_waited_for_forever(tmp_path: Path) -> None:
+    """A session holding the line's token but answering nothing: re-sent, then given up."""
+    from services.bus.keys import LineKeys
+    from services.tools.measurements_file import read_measurement_rows
+    from services.tools.measurements_publish import PublishError, publish_readings
+
+    port = free_port()
+    silent = zenoh.open(listen_settings(port).zenoh_config())
+    token = silent.liveliness().declare_token(LineKeys("demo").daemon_token(str(silent.zid())))
+    readings = read_measurement_rows(campaign(tmp_path, [(720.0, 0.2, "gauge_face")] * 3))
+    try:
+        with zenoh.open(client_config(port)) as session:
+            with pytest.raises(PublishError, match="stopped answering: 1 readings without an ack"):
+                publish_readings(session, "demo", readings, max_in_flight=1, answer_timeout_s=0.3)
+            report = publish_readings(session, "demo", readings, max_in_flight=8, answer_timeout_s=0.3)
+        assert report.count("unanswered") == 3 and not report.complete
+        assert report.resent == 2 * 3  # each sent three times in all
+        assert "row 2 (meas-2-" in "\n".join(report.lines())
+    finally:
+        token.undeclare()
+        silent.close()
