@@ -240,7 +240,7 @@ def _line_problems(path: Path, row: int, event: Measurement, line: LineModel) ->
     if geometry is None:
         return [f"{_where(path, row, 'track')}: {event.track!r} is not a track of line "
                 f"{line.id}; expected one of {', '.join(sorted(line.geometry))}"]
-    length = geometry.length_m
+    length = geometry.n_segments * geometry.dx_m  # as the daemon holds it (check_measurement)
     out = []
     for column in PLACE_COLUMNS:
         value = getattr(event, column, None)
