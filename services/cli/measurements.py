@@ -17,6 +17,7 @@ from pathlib import Path
 import zenoh
 
 from schemas.loading import ConfigError, load_line
+from services.bus.keys import KeyChunkError, check_chunk
 from services.cli.exits import EXIT_NOT_ALL_ACCEPTED, fail
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
 from services.core.handler import HandlerSettings
@@ -104,6 +105,7 @@ def _line_model(args: argparse.Namespace) -> LineModel | None:
 def command(args: argparse.Namespace) -> int:
     """``lubtwin measurements import``."""
     try:
+        _check_options(args)
         if args.journal is not None:
             return _journal(args)
         line = _line_model(args)
@@ -124,8 +126,20 @@ def command(args: argparse.Namespace) -> int:
                 notify=lambda text: print(f"lubtwin {COMMAND}: {text}", file=sys.stderr, flush=True),
             )
         return _print(report)
-    except (MeasurementFileError, PublishError, JournalImportError, OSError) as exc:
+    except (MeasurementFileError, PublishError, JournalImportError, KeyChunkError, OSError) as exc:
         return fail(COMMAND, exc)
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse a line id that cannot be a bus key chunk and out-of-range numbers, before any I/O."""
+    if args.line is not None:
+        check_chunk(args.line, "line id (--line)")
+    if args.max_in_flight < 1:
+        raise PublishError(f"--max-in-flight must be at least 1, got {args.max_in_flight}")
+    for option, value in (("--answer-timeout", args.answer_timeout), ("--daemon-wait-s", args.daemon_wait_s),
+                          ("--residual-wait", args.residual_wait), ("--reorder-window", args.reorder_window)):
+        if value is not None and not 0 <= value <= 86_400:
+            raise PublishError(f"{option} must be seconds from 0 to 86400, got {value:g}")
 
 
 def _journal(args: argparse.Namespace) -> int:

@@ -130,6 +130,12 @@ def test_check_and_bad_files(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert f"{path} row 3, column chainage_m: 7200 m lies beyond the end of track T1" in err
     assert run(str(path), "--publish") == 2
     assert "--publish needs --line" in capsys.readouterr().err
+    assert run(str(path), "--publish", "--line", "de*mo") == 2
+    assert "the line id (--line) 'de*mo' holds '*'" in capsys.readouterr().err
+    assert run(str(path), "--publish", "--line", "demo", "--max-in-flight", "0") == 2
+    assert "--max-in-flight must be at least 1" in capsys.readouterr().err
+    assert run(str(path), "--publish", "--line", "demo", "--answer-timeout", "nan") == 2
+    assert "--answer-timeout must be seconds from 0 to 86400, got nan" in capsys.readouterr().err
 
 
 def test_publish_without_a_twin(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
