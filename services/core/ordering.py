@@ -36,6 +36,7 @@ import bisect
 from collections.abc import Callable
 from typing import Literal
 
+from schemas.measurements import Measurement
 from services.core.history import (
     MAX_CHECKPOINT_EVERY,
     MAX_WAITING_PER_LUBRICATOR,
@@ -74,8 +75,14 @@ class EventTimeline:
         *,
         checkpoint_every: int = 1,
         replay: Callable[[str, AppliedItem], None] | None = None,
+        readings_change_state: bool = False,
     ) -> None:
-        """``replay`` re-applies an item that comes out as before (default ``apply``)."""
+        """``replay`` re-applies an item that comes out as before (default ``apply``).
+
+        ``readings_change_state``: a reading's item changes the state (assimilation), so one
+        placed in the past re-applies every item after it like a passage; False (open loop):
+        it changes nothing, and nothing after it is re-applied.
+        """
         if not 1 <= checkpoint_every <= MAX_CHECKPOINT_EVERY:
             raise ValueError(
                 f"checkpoint_every {checkpoint_every} must be an item count in "
@@ -88,6 +95,7 @@ class EventTimeline:
         self._apply = apply
         self._replay = replay or apply
         self.checkpoint_every = checkpoint_every
+        self.readings_change_state = readings_change_state
         self.watermark_ns = 0
 
     def advance(self, time_ns: int) -> None:
@@ -154,6 +162,54 @@ class EventTimeline:
             in_place = self.place(track, item) and in_place
         return in_place
 
+    def place_measurement(self, measurement: Measurement) -> bool:
+        """Put a field reading in its event-time place on its track.
+
+        It changes nothing; the handler takes its prediction from the state it meets there
+        (when applied, and again whenever a roll-back re-applies it). False if it came too
+        late for its place: then it meets the newest state.
+
+        A reading does not move the watermark: it observes the rail and says nothing of the
+        trains, so the windows (reorder, dispense wait) and with them every bit of the state
+        stay those of a run without it. A reading timed after the newest change meets the
+        newest state aged to its time; a passage that comes later with an earlier time
+        re-applies it.
+        """
+        track = measurement.track
+        item = self.history.new_item(measurement.time_ns, None, [], measurement=measurement)
+        if self.readings_change_state:
+            return self.place(track, item)
+        items = self.history.tracks[track]
+        position = bisect.bisect_right(items, item.key, key=_key)
+        cut_key = self.history.cut_keys.get(track)
+        if position == len(items):
+            self._apply_now(track, item)
+            return True
+        if item.time_ns < self.window_start_ns() or (cut_key is not None and item.key < cut_key):
+            self.apply_late(track, item)
+            return False
+        # it changes nothing, so nothing after it is re-applied (as ``place`` would): the
+        # state before it is its successor's; that one's pre-state where it keeps one
+        items.insert(position, item)
+        item.pre = items[position + 1].pre
+        self._apply_in_place(track, position)
+        return True
+
+    def _apply_in_place(self, track: str, position: int) -> None:
+        """Apply the change-free item at ``position`` on the state as of it; put the track back.
+
+        From the checkpoint at or before it, the items in between re-applied (``replay``), as
+        ``_ensure_pre`` does: at most K - 1 of them, not every item after it.
+        """
+        items = self.history.tracks[track]
+        start = self._checkpoint_at_or_before(items, position)
+        now = self.model.track_state(track)
+        self.model.restore_track_state(items[start].pre)  # type: ignore[arg-type]
+        for item in items[start:position]:
+            self._replay(track, item)
+        self._apply(track, items[position])
+        self.model.restore_track_state(now)
+
     def deposit_expired(self) -> list[Dispense]:
         """Put on the rail the dispenses whose train did not come within the wait; them."""
         expired = self.history.take_expired(self.watermark_ns - self.dispense_wait_ns)
@@ -171,7 +227,12 @@ class EventTimeline:
         self.history.prune(
             self.window_start_ns(), self.watermark_ns - PAST_TRAINS_NS, self._ensure_pre
         )
-        kept = [items[0].key for items in self.history.tracks.values() if items]
+        # the first kept item of a change: a reading changes nothing, so the wheels kept do not
+        # depend on readings (a run with them keeps the bits of one without)
+        kept = [
+            next((i.key for i in items if i.measurement is None), items[0].key)
+            for items in self.history.tracks.values() if items
+        ]
         if kept:
             self.model.forget_wheels_before(min(kept))
         self.model.forget_trains_before(self.watermark_ns - self.model.wheel_forget_after_ns())
