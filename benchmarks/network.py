@@ -79,7 +79,8 @@ def main() -> int:
     parser.add_argument("--network", type=Path, default=None, metavar="DIR",
                         help="a network directory (made there if missing; default a temp dir)")
     parser.add_argument("--seed", type=int, default=18)
-    parser.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--jobs", type=int, nargs="+", default=[2, 1],
+                        help="job counts to run, in this order (default 2 1; 1 is the reference)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         days = prepare(args.network or Path(tmp) / "network", args.seed)
@@ -88,7 +89,7 @@ def main() -> int:
         print(f"machine: {cores} cores, load average {load[0]:.1f} (1 min) before the runs")
         runs = {jobs: replay(days, jobs) for jobs in args.jobs}
         load_after = os.getloadavg()[0]
-    first = runs[args.jobs[0]]
+    first = runs[1] if 1 in runs else runs[args.jobs[0]]  # the reference: one job
     totals = first["totals"]
     km = totals["track_km"]
     print(f"network day: {len(first['lines'])} lines, {km:.0f} km of track, "
@@ -106,7 +107,7 @@ def main() -> int:
         same = ({k: v["digest"] for k, v in run["lines"].items()}
                 == {k: v["digest"] for k, v in first["lines"].items()}
                 and run["totals"] == first["totals"])
-        print(f"  end-state digests and totals as --jobs {args.jobs[0]}: {'yes' if same else 'NO'}")
+        print(f"  end-state digests and totals as the reference's: {'yes' if same else 'NO'}")
         ok &= same
         if jobs == 2:
             ok &= run["process_wall_s"] <= TARGET_WALL_S and speedup >= TARGET_SPEEDUP
