@@ -52,7 +52,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
                              description="Generate a service day of every line of a network.")
     day.add_argument("--network", type=Path, required=True, metavar="DIR",
                      help="a directory written by 'lubtwin network generate'")
-    day.add_argument("--date", required=True, type=dt.date.fromisoformat, metavar="YYYY-MM-DD")
+    day.add_argument("--date", required=True, type=dt.date.fromisoformat, metavar="YYYY-MM-DD",
+                     help="the service day (local date of the lines)")
     day.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     day.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="worker processes (default: every core)")
