@@ -59,9 +59,11 @@ def prepare(network: Path, seed: int) -> Path:
     return days
 
 
-def replay(days: Path, jobs: int) -> dict[str, Any]:
+def replay(days: Path, jobs: int, keep: Path | None = None) -> dict[str, Any]:
     """One ``lubtwin replay --offline`` process; its report and the figures around it."""
     with tempfile.TemporaryDirectory() as tmp:
+        if keep is not None:
+            tmp = str(keep / f"jobs-{jobs}")
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         started = time.perf_counter()
         lubtwin("replay", str(days), "--offline", "--jobs", str(jobs), "--out", tmp)
@@ -79,6 +81,8 @@ def main() -> int:
     parser.add_argument("--network", type=Path, default=None, metavar="DIR",
                         help="a network directory (made there if missing; default a temp dir)")
     parser.add_argument("--seed", type=int, default=18)
+    parser.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                        help="keep each run's outputs (network.json) in DIR/jobs-N/")
     parser.add_argument("--jobs", type=int, nargs="+", default=[2, 1],
                         help="job counts to run, in this order (default 2 1; 1 is the reference)")
     args = parser.parse_args()
@@ -87,7 +91,7 @@ def main() -> int:
         load = os.getloadavg()
         cores = os.cpu_count() or 1
         print(f"machine: {cores} cores, load average {load[0]:.1f} (1 min) before the runs")
-        runs = {jobs: replay(days, jobs) for jobs in args.jobs}
+        runs = {jobs: replay(days, jobs, args.keep) for jobs in args.jobs}
         load_after = os.getloadavg()[0]
     first = runs[1] if 1 in runs else runs[args.jobs[0]]  # the reference: one job
     totals = first["totals"]
@@ -102,12 +106,22 @@ def main() -> int:
         print(f"--jobs {jobs}: wall {run['process_wall_s']:.1f} s from process start "
               f"(replay {timing['wall_s']:.1f} s), {totals['passages'] / run['process_wall_s']:,.0f} "
               f"passages/s, speed-up {speedup:.2f}x; CPU: lines {timing['cpu_s']:.1f} s, "
-              f"process tree {run['tree_cpu_s']:.1f} s; peak RSS per worker "
+              f"this process's children {run['tree_cpu_s']:.1f} s (not the pool's workers); "
+              "peak RSS per worker "
               + ", ".join(f"{kib / 1024:.0f} MiB" for kib in rss.values()))
         same = ({k: v["digest"] for k, v in run["lines"].items()}
                 == {k: v["digest"] for k, v in first["lines"].items()}
                 and run["totals"] == first["totals"])
         print(f"  end-state digests and totals as the reference's: {'yes' if same else 'NO'}")
+        per_worker: dict[str, float] = {}
+        for name in run["lines"]:
+            worker = str(timing["lines"][name]["worker"])
+            per_worker[worker] = per_worker.get(worker, 0.0) + timing["lines"][name]["cpu_s"]
+        if len(per_worker) > 1:
+            # neighbours on a shared machine stretch wall time, much less CPU time: the
+            # speed-up the work's split allows is total CPU over the busiest worker's
+            print("  CPU per worker " + ", ".join(f"{v:.1f} s" for v in per_worker.values())
+                  + f": CPU-bound speed-up {timing['cpu_s'] / max(per_worker.values()):.2f}x")
         ok &= same
         if jobs == 2:
             ok &= run["process_wall_s"] <= TARGET_WALL_S and speedup >= TARGET_SPEEDUP

@@ -171,7 +171,8 @@ def network_report(result: NetworkReplay) -> dict[str, Any]:
         "timing": {
             "jobs": result.jobs, "wall_s": result.wall_s, "cpu_s": result.cpu_s,
             "peak_rss_kib": {str(pid): kib for pid, kib in result.peak_rss_kib().items()},
-            "lines": {line.line: {"wall_s": line.wall_s, "cpu_s": line.cpu_s}
+            "lines": {line.line: {"wall_s": line.wall_s, "cpu_s": line.cpu_s,
+                                  "worker": line.worker, "peak_rss_kib": line.peak_rss_kib}
                       for line in result.lines},
         },
     }
