@@ -18,6 +18,9 @@ MANIFEST = "network.yaml"
 MAX_LINES = 1000
 """Most lines a manifest may list (a bound on what a network directory makes us load)."""
 
+MAX_MANIFEST_BYTES = 4 * 2**20
+"""Largest manifest read (bytes): 1000 lines take about 200 KiB."""
+
 
 class NetworkError(ValueError):
     """A network that cannot be generated, read or run; the message says what and why."""
@@ -90,6 +93,10 @@ def read_manifest(root: Path) -> NetworkManifest:
     """Read ``root/network.yaml``; NetworkError says what is wrong."""
     path = Path(root) / MANIFEST
     try:
+        size = path.stat().st_size
+        if size > MAX_MANIFEST_BYTES:
+            raise NetworkError(f"{path} holds {size} bytes: a manifest is at most "
+                               f"{MAX_MANIFEST_BYTES} bytes")
         raw = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise NetworkError(f"cannot read the network manifest {path}: {exc}") from None

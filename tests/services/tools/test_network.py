@@ -121,3 +121,8 @@ def test_bad_requests_are_refused_with_what_was_expected(tmp_path: Path,
     (tmp_path / "y" / "network.yaml").write_text("network: y\nlines: []\n", encoding="utf-8")
     with pytest.raises(NetworkError, match="network.yaml"):
         read_manifest(tmp_path / "y")
+    (tmp_path / "y" / "network.yaml").write_bytes(b"#" * (4 * 2**20 + 1))
+    with pytest.raises(NetworkError, match="a manifest is at most 4194304 bytes"):
+        read_manifest(tmp_path / "y")
+    with pytest.raises(NetworkError, match="cannot read the network manifest"):
+        read_manifest(tmp_path / "nowhere")
