@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 MANIFEST = "network.yaml"
 """The manifest's file name in a network directory."""
@@ -40,6 +40,15 @@ class NetworkLine(_Strict):
     track_km: float = Field(gt=0.0, le=64_000.0, description="Sum of its tracks' lengths (km).")
     lubricators: int = Field(ge=0, description="Lubricators seed 000's rule places (count).")
     daemon: str = Field(min_length=1, max_length=64, description="The daemon serving it.")
+
+    @field_validator("file")
+    @classmethod
+    def _inside(cls, value: str) -> str:
+        parts = Path(value).parts
+        if Path(value).is_absolute() or ".." in parts:
+            raise ValueError(f"file {value!r} must be a path inside the network directory "
+                             "(relative, without '..')")
+        return value
 
 
 class NetworkDaemon(_Strict):

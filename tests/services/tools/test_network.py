@@ -118,7 +118,13 @@ def test_bad_requests_are_refused_with_what_was_expected(tmp_path: Path,
     assert main(["network", "generate", "--lines", "1", "--daemons", "1", "--out",
                  str(tmp_path / "y")]) == 2
     assert "already holds a network" in capsys.readouterr().err
-    (tmp_path / "y" / "network.yaml").write_text("network: y\nlines: []\n", encoding="utf-8")
+    manifest = tmp_path / "y" / "network.yaml"
+    escaping = manifest.read_text(encoding="utf-8").replace("file: lines/n01.yaml",
+                                                             "file: ../../etc/n01.yaml")
+    manifest.write_text(escaping, encoding="utf-8")
+    with pytest.raises(NetworkError, match="must be a path inside the network directory"):
+        read_manifest(tmp_path / "y")
+    manifest.write_text("network: y\nlines: []\n", encoding="utf-8")
     with pytest.raises(NetworkError, match="network.yaml"):
         read_manifest(tmp_path / "y")
     (tmp_path / "y" / "network.yaml").write_bytes(b"#" * (4 * 2**20 + 1))
