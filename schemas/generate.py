@@ -24,6 +24,7 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
+from schemas.optimise import OptimiseResult
 from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
@@ -44,6 +45,7 @@ MODELS: dict[str, type[BaseModel]] = {
     "summary_message": SummaryMessage,
     "alarm_message": AlarmMessage,
     "alarm_state": AlarmState,
+    "optimise_result": OptimiseResult,
 }
 
 

@@ -8,6 +8,7 @@ from schemas.alarms import AlarmThresholds
 from schemas.common import ConfigModel
 from schemas.consist import Consist
 from schemas.lubricator import Lubricator, LubricatorPlacement
+from schemas.optimise import OptimiseTargets
 from schemas.parameters import ModelParameters
 from schemas.traffic import TrafficPattern
 
@@ -149,6 +150,11 @@ class LineConfig(ConfigModel):
     traffic: TrafficPattern
     alarms: AlarmThresholds = Field(
         AlarmThresholds(), description="When the twin raises alarms on this line (schemas.alarms)."
+    )
+    optimise: OptimiseTargets = Field(
+        OptimiseTargets(),
+        description="What the dosing optimiser must achieve on this line: targets by radius "
+        "class, the top-of-rail band, refill intervals, allowed settings (schemas.optimise).",
     )
 
     @model_validator(mode="after")

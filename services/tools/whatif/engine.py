@@ -26,6 +26,7 @@ from schemas.api import Horizon, WhatIfRequest, WhatIfResponse
 from schemas.lubricator import Lubricator
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.inputs import dispense_event, passage_event
+from services.core.outputs import FieldUpdate
 from services.core.state_codec import StateError, restore_handler
 from services.tools.replay.overrides import PatternError, match_lubricators
 from services.tools.whatif.answer import whatif_response
@@ -208,12 +209,15 @@ class WhatIfEngine:
         passages: Sequence[Passage],
         overrides: Mapping[str, Lubricator],
         deadline: float | None = None,
+        *,
+        after_passage: Callable[[str, Sequence[FieldUpdate]], None] | None = None,
     ) -> dict[str, HorizonRun]:
         """Drive a fresh copy of ``state`` through a group's passages; each track's figures.
 
         ``passages`` (on the group's tracks, in exit-time order) run jointly, as the live twin
         would take them; each is preceded by the dispenses its lubricators' settings (with
-        ``overrides``) give it.
+        ``overrides``) give it. ``after_passage(track, fields)``, if given, sees the published
+        fields after each passage (the dosing optimiser's coverage, ``services.tools.optimise``).
         """
         handler = self._restore(state)
         model = handler.model
@@ -264,6 +268,8 @@ class WhatIfEngine:
             for update in out.fields:  # the published fields after the passage (float32)
                 if update.track == track:
                     sums.add_published_field(update.rail, update.mu, mu_mid)
+            if after_passage is not None:
+                after_passage(track, out.fields)
         for track in group:
             results[track].add_losses_between(lost_before[track], model.losses_mg([track]))
         return {

@@ -1,0 +1,249 @@
+"""The dosing optimiser: its proposal re-checked by runs it did not make (issue 14).
+
+A small line (tests/twin/_helpers.small_line): one track, two left-hand curves with their own
+flange greaser on the outer (right) rail, a right-hand curve with nothing on its outer (left)
+rail, a left-hand curve with no greaser of its own far after the second, and a wide curve with
+no target. Today's settings are generous (3 pulses every train), so the optimiser has grease
+to save. The re-checks:
+
+- an **independent replay**: a fresh twin driven passage by passage with the dispenses the
+  proposed settings give (``twin.controllers``), the coverage of every target counted segment
+  by segment in plain Python on ``TwinModel.mu_field`` after each passage;
+- a plain ``WhatIfRequest`` with the proposal's changes as overrides through the what-if
+  engine, for the grease.
+"""
+
+import datetime as dt
+import math
+import threading
+from functools import cache
+from typing import Any
+
+import pytest
+
+from schemas.api import HoursHorizon, WhatIfRequest
+from schemas.line import LineConfig
+from schemas.lubricator import Lubricator
+from schemas.optimise import OptimiseProgress, OptimiseResult
+from services.core.handler import TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.tools.optimise import OptimiseCancelled, OptimiseError, OptimiseProblem, optimise
+from services.tools.whatif.engine import WhatIfEngine
+from services.tools.whatif.runs import StateCopy
+from tests.twin._helpers import small_line
+from twin.controllers import controller_dispenses
+from twin.line_model import LineModel
+from twin.lubricator_change import apply_change
+from twin.model import TwinModel
+
+NOW = dt.datetime(2026, 12, 20, 12, 0, tzinfo=dt.UTC)
+HOURS = 24.0
+GENEROUS = {"type": "pulses", "pulses": 3, "every_n_trains": 1}
+
+
+def greaser(lub_id: str, chainage_m: float) -> dict[str, Any]:
+    return {"id": lub_id, "track": "T1", "chainage_m": chainage_m, "rails": ["right"],
+            "controller": GENEROUS, "applicator_length_m": 2.0}
+
+
+def make_config(**optimise_block: Any) -> LineConfig:
+    base = small_line(
+        length_m=2400.0,
+        curves=[
+            {"id": "C1", "start_m": 200, "end_m": 500, "radius_m": 300, "turns": "left",
+             "cant_mm": 100, "transition_m": 30},
+            {"id": "C2", "start_m": 700, "end_m": 950, "radius_m": 400, "turns": "left",
+             "cant_mm": 100, "transition_m": 30},
+            {"id": "C3", "start_m": 1100, "end_m": 1350, "radius_m": 300, "turns": "right",
+             "cant_mm": 100, "transition_m": 30},
+            {"id": "C4", "start_m": 1500, "end_m": 1600, "radius_m": 2000, "turns": "left",
+             "transition_m": 20},
+            {"id": "C5", "start_m": 1900, "end_m": 2150, "radius_m": 300, "turns": "left",
+             "cant_mm": 100, "transition_m": 30},
+        ],
+        lubricators=[greaser("L1", 215.0), greaser("L2", 715.0)],
+    )
+    raw = base.model_dump(mode="json", exclude_none=True)
+    raw["traffic"] = {
+        "periods": [{"start": "06:00", "end": "12:00", "headway_min": 5}],
+        "runs": [{"track": "T1", "consists": ["train"]}],
+    }
+    # a 0.6 share: these curves start dry and the horizon is short
+    raw["optimise"] = {"settings": {"pulses_max": 4, "every_max": 4},
+                       "flange": [{"radius_below_m": 1000.0, "min_fraction": 0.6}],
+                       **optimise_block}
+    return LineConfig.model_validate(raw)
+
+
+def problem(config: LineConfig | None = None, **kwargs: Any) -> OptimiseProblem:
+    config = config or make_config()
+    handler = TwinHandler(TwinModel(LineModel(config)))
+    state = StateCopy(handler.seq, handler.watermark_ns, handler.snapshot())
+    # a fixed start (an empty twin starts at the next service day of the wall clock)
+    state = StateCopy(state.seq, int(NOW.timestamp()) * 1_000_000_000, state.snapshot)
+    return OptimiseProblem(config, state=state, hours=HOURS, **kwargs)
+
+
+@cache
+def solved() -> OptimiseResult:
+    return optimise(problem(), jobs=1)
+
+
+def horizon_passages(line: LineModel, start_ns: int) -> list[Any]:
+    return list(WhatIfEngine(line).plan(HoursHorizon(type="hours", hours=HOURS), start_ns,
+                                        list(line.geometry)).passages)
+
+
+def naive_replay(
+    config: LineConfig, settings: dict[str, Lubricator], start_ns: int,
+) -> tuple[dict[str, float], dict[str, float]]:
+    """(coverage per gauge-face target, grease per lubricator (g)), independently counted."""
+    line = LineModel(config)
+    handler = TwinHandler(TwinModel(line))
+    handler.model.settings.update(settings)
+    targets: dict[str, tuple[str, list[int], float]] = {}
+    for curve in line.curves("T1"):
+        if curve.radius_m >= 1000.0:
+            continue
+        spans = line.contact_spans("T1", curve.outer_rail)
+        segments = [i for i in range(curve.first_segment, curve.end_segment)
+                    if any(a <= i < b for a, b in spans)]
+        targets[f"T1/{curve.id}"] = (curve.outer_rail, segments, 0.2)
+    met = dict.fromkeys(targets, 0)
+    grease: dict[str, float] = {}
+    passages = horizon_passages(line, start_ns)
+    for passage in passages:
+        for dispense in controller_dispenses(handler.model, passage):
+            assert handler.handle(dispense_event(dispense)).accepted
+            grease[dispense.lubricator] = grease.get(dispense.lubricator, 0.0) + dispense.mass_g
+        assert handler.handle(passage_event(passage)).accepted
+        for key, (rail, segments, mu_max) in targets.items():
+            mu = handler.model.mu_field("T1", rail)
+            met[key] += sum(1 for i in segments if float(mu[i]) <= mu_max)
+    coverage = {
+        key: met[key] / (len(passages) * len(segments)) if segments else 0.0
+        for key, (_, segments, _) in targets.items()
+    }
+    return coverage, grease
+
+
+def proposed_settings(result: OptimiseResult, config: LineConfig) -> dict[str, Lubricator]:
+    """Today's settings with the proposal's changes applied (the apply path's rule)."""
+    line = LineModel(config)
+    settings = dict(TwinModel(line).settings)
+    for lub in result.lubricators:
+        if lub.change is not None:
+            settings[lub.id] = apply_change(settings[lub.id], lub.change)
+    return settings
+
+
+def test_the_proposal_meets_every_feasible_target_in_an_independent_replay() -> None:
+    result = solved()
+    config = make_config()
+    start = result.horizon.start_time_ns
+    today_cov, today_grease = naive_replay(config, dict(TwinModel(LineModel(config)).settings),
+                                           start)
+    cov, grease = naive_replay(config, proposed_settings(result, config), start)
+    feasible = {c.target: c for c in result.curves if c.feasible}
+    assert set(feasible) == {"T1/C1", "T1/C2"}
+    for key in feasible:
+        assert today_cov[key] >= 0.6  # today's generous settings meet them: grease to save
+        assert cov[key] >= 0.6, (key, cov[key])
+        assert cov[key] == pytest.approx(feasible[key].proposed_fraction, abs=1e-6)
+        assert today_cov[key] == pytest.approx(feasible[key].today_fraction, abs=1e-6)
+    assert sum(grease.values()) < sum(today_grease.values())
+    assert result.proposed.grease_g_per_day == pytest.approx(sum(grease.values()) / 1.0)
+    assert result.today.grease_g_per_day == pytest.approx(sum(today_grease.values()))
+    assert result.proposed.targets_met == result.proposed.targets_feasible == 2
+    # the front: by grease, each point more coverage than the last; the proposal among the sets
+    grease_axis = [p.grease_g_per_day for p in result.front]
+    assert grease_axis == sorted(grease_axis)
+    assert all(a.coverage < b.coverage for a, b in zip(result.front, result.front[1:], strict=False))
+    (mine,) = [p for p in result.evaluated if p.label == "proposed"]
+    assert mine.grease_g_per_day == pytest.approx(result.proposed.grease_g_per_day)
+
+
+def test_a_plain_whatif_with_the_proposal_as_overrides_fires_the_same_grease() -> None:
+    result = solved()
+    line = LineModel(make_config())
+    engine = WhatIfEngine(line, now=lambda: NOW)
+    state = problem().state
+    assert state is not None
+    overrides = {
+        lub.id: lub.change.model_dump(exclude_none=True)
+        for lub in result.lubricators if lub.change is not None
+    }
+    assert overrides, "the generous settings leave grease to save"
+    answer = engine.run(state, WhatIfRequest.model_validate(
+        {"horizon": {"type": "hours", "hours": HOURS}, "overrides": overrides}))
+    by_id = {lub.id: lub for lub in answer.lubricators}
+    for lub in result.lubricators:
+        assert by_id[lub.id].scenario.grease_g == pytest.approx(lub.proposed_grease_g_per_day)
+        assert by_id[lub.id].baseline.grease_g == pytest.approx(lub.today_grease_g_per_day)
+    assert answer.totals.scenario.grease_g <= answer.totals.baseline.grease_g
+
+
+def test_infeasible_targets_are_reported_with_their_reason() -> None:
+    result = solved()
+    why = {i.target: i for i in result.infeasible}
+    assert why["T1/C3"].code == "no_lubricator"
+    assert "no flange lubricator stands upstream" in why["T1/C3"].reason
+    assert "left" in why["T1/C3"].reason  # its outer rail
+    c5 = why["T1/C5"]
+    assert c5.code == "out_of_reach" and c5.nearest_lubricator == "L2"
+    assert c5.distance_m == pytest.approx(1900.0 - 715.0)
+    assert f"{c5.best_fraction:.0%}" in c5.reason and "target 60%" in c5.reason
+    assert "T1/C4" not in {c.target for c in result.curves}  # R 2000 m: no radius class
+    # the proposal never makes an infeasible target worse than today
+    for curve in result.curves:
+        if not curve.feasible and curve.required_fraction is not None:
+            assert curve.proposed_fraction >= curve.required_fraction
+
+
+def test_one_job_and_two_jobs_give_the_same_result() -> None:
+    two = optimise(problem(), jobs=2)
+    assert two.model_dump(exclude={"elapsed_s"}) == solved().model_dump(exclude={"elapsed_s"})
+
+
+def test_progress_is_reported_and_a_cancel_stops_between_rounds() -> None:
+    seen: list[OptimiseProgress] = []
+    cancel = threading.Event()
+
+    def watch(p: OptimiseProgress) -> None:
+        seen.append(p)
+        if p.stage == "bisect":
+            cancel.set()
+
+    with pytest.raises(OptimiseCancelled, match="cancelled"):
+        optimise(problem(), jobs=1, progress=watch, cancel=cancel)
+    assert [p.stage for p in seen][:2] == ["start", "bounds"]
+    assert seen[-1].stage == "bisect" and seen[-1].runs_done >= 2
+
+
+def test_a_fixed_lubricator_keeps_its_settings_and_bad_targets_are_refused() -> None:
+    fixed = optimise(problem(make_config(lubricators={"L2": {"fixed": True}})), jobs=1)
+    lub = {lub.id: lub for lub in fixed.lubricators}["L2"]
+    assert lub.fixed and lub.change is None and lub.proposed == lub.today
+    with pytest.raises(OptimiseError, match=r"unknown lubricators \['L9'\]"):
+        optimise(problem(make_config(lubricators={"L9": {"fixed": True}})), jobs=1)
+    with pytest.raises(OptimiseError, match="unknown curves"):
+        optimise(problem(make_config(curves={"T1/C99": {"skip": True}})), jobs=1)
+    with pytest.raises(OptimiseError, match="hours"):
+        optimise(OptimiseProblem(make_config(), hours=0.0), jobs=1)
+    with pytest.raises(OptimiseError, match="jobs"):
+        optimise(problem(), jobs=0)
+
+
+def test_per_curve_targets_and_radius_classes() -> None:
+    targets = make_config(
+        flange=[{"radius_below_m": 350.0, "mu_max": 0.18, "min_fraction": 0.9},
+                {"radius_below_m": 1000.0}],
+        curves={"T1/C2": {"min_fraction": 0.5}, "T1/C3": {"skip": True}},
+    ).optimise
+    c1 = targets.flange_target("T1", "C1", 300.0)
+    assert c1 is not None and (c1.mu_max, c1.min_fraction) == (0.18, 0.9)
+    c2 = targets.flange_target("T1", "C2", 400.0)
+    assert c2 is not None and (c2.mu_max, c2.min_fraction) == (0.2, 0.5)
+    assert targets.flange_target("T1", "C3", 300.0) is None
+    assert targets.flange_target("T1", "C4", 2000.0) is None
+    assert math.isclose(targets.refill_days_of("L1"), 14.0)
