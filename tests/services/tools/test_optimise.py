@@ -24,10 +24,12 @@ import pytest
 from schemas.api import HoursHorizon, WhatIfRequest
 from schemas.line import LineConfig
 from schemas.lubricator import Lubricator
-from schemas.optimise import OptimiseProgress, OptimiseResult
+from schemas.optimise import OptimiseProgress, OptimiseResult, SettingsRange
 from services.core.handler import TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.tools.optimise import OptimiseCancelled, OptimiseError, OptimiseProblem, optimise
+from services.tools.optimise.ladder import ladder
+from services.tools.optimise.result import change_between
 from services.tools.whatif.engine import WhatIfEngine
 from services.tools.whatif.runs import StateCopy
 from tests.twin._helpers import small_line
@@ -194,10 +196,12 @@ def test_infeasible_targets_are_reported_with_their_reason() -> None:
     assert c5.distance_m == pytest.approx(1900.0 - 715.0)
     assert f"{c5.best_fraction:.0%}" in c5.reason and "target 60%" in c5.reason
     assert "T1/C4" not in {c.target for c in result.curves}  # R 2000 m: no radius class
-    # the proposal never makes an infeasible target worse than today
-    for curve in result.curves:
-        if not curve.feasible and curve.required_fraction is not None:
-            assert curve.proposed_fraction >= curve.required_fraction
+    # the proposal never makes an infeasible target worse than today (C5 lives on L2's carry)
+    outcome = {c.target: c for c in result.curves}
+    assert outcome["T1/C5"].today_fraction > 0.0
+    assert outcome["T1/C5"].required_fraction == pytest.approx(outcome["T1/C5"].today_fraction)
+    assert outcome["T1/C5"].proposed_fraction >= outcome["T1/C5"].today_fraction
+    assert outcome["T1/C3"].required_fraction is None  # blocked: nothing to hold
 
 
 def test_one_job_and_two_jobs_give_the_same_result() -> None:
@@ -247,3 +251,21 @@ def test_per_curve_targets_and_radius_classes() -> None:
     assert targets.flange_target("T1", "C3", 300.0) is None
     assert targets.flange_target("T1", "C4", 2000.0) is None
     assert math.isclose(targets.refill_days_of("L1"), 14.0)
+
+
+def test_the_change_of_every_rung_turns_today_into_that_rung() -> None:
+    today = TwinModel(LineModel(make_config())).settings["L1"]
+    rungs = ladder(today, SettingsRange(pulses_max=3, every_max=3))
+    assert not rungs[0].enabled  # off first, then rising grease per train
+    rates = [r.controller.shot_mass_g / r.controller.every_n_trains for r in rungs[1:]]
+    assert rates == sorted(rates) and len(set(rates)) == len(rates) == 7  # 1/3 .. 3 pulses
+    # of equal rates the most frequent shot is kept: 1x1, never 2x2 or 3x3
+    assert all(math.gcd(r.controller.pulses, r.controller.every_n_trains) == 1 for r in rungs[1:])
+    for rung in rungs:
+        change = change_between(today, rung)
+        if rung == today:
+            assert change is None
+            continue
+        assert change is not None
+        applied = apply_change(today, change)
+        assert (applied.enabled, applied.controller) == (rung.enabled, rung.controller)
