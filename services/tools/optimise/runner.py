@@ -14,7 +14,9 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 from schemas.lubricator import Lubricator
 from services.core.handler import HandlerSettings
 from services.tools.optimise.evaluate import Evaluation, Evaluator, evaluate_in_worker, init_worker
+from services.tools.optimise.problem import OptimiseError
 from services.tools.optimise.targets import Target
+from services.tools.whatif.errors import WhatIfError
 from services.tools.whatif.runs import StateCopy
 from twin.events import Passage
 from twin.line_model import LineModel
@@ -59,11 +61,14 @@ class Runner:
                 new[key] = dict(settings)
         if new:
             todo = list(new.items())
-            if self._pool is not None:
-                results = list(self._pool.map(evaluate_in_worker, [s for _, s in todo]))
-            else:
-                assert self._local is not None
-                results = [self._local.evaluate(s) for _, s in todo]
+            try:
+                if self._pool is not None:
+                    results = list(self._pool.map(evaluate_in_worker, [s for _, s in todo]))
+                else:
+                    assert self._local is not None
+                    results = [self._local.evaluate(s) for _, s in todo]
+            except WhatIfError as exc:  # a horizon the engine refuses: the problem's fault
+                raise OptimiseError(f"a what-if run of the search failed: {exc.message}") from None
             for (key, settings), result in zip(todo, results, strict=True):
                 self.memo[key] = (settings, result)
             self.runs += len(todo)

@@ -235,11 +235,11 @@ class _Search:
         rail = target.rails[0]
         kind = "flange" if target.kind == "gauge_face" else "top_of_rail"
         segment = self.line.lubricator_segment
-        first = int(target.segments[0][1][-1]) if target.size else 0
+        last = int(target.segments[0][1][-1]) if target.size else 0
         found = [
             lub for lub in self.top
             if self.today[lub].track == target.track and rail in self.today[lub].rails
-            and self.today[lub].kind == kind and segment(self.today[lub]) <= first
+            and self.today[lub].kind == kind and segment(self.today[lub]) <= last
         ]
         found.sort(key=lambda k: (-segment(self.today[k]), k))
         if target.owner in found:
@@ -327,7 +327,7 @@ def _start_handler(line: LineModel, state: StateCopy | None) -> TwinHandler:
 
 
 def _horizon(
-    line: LineModel, problem: OptimiseProblem, handler: TwinHandler
+    line: LineModel, problem: OptimiseProblem, watermark_ns: int
 ) -> tuple[tuple[Passage, ...], Horizon]:
     if problem.passages is not None:
         passages = tuple(sorted(problem.passages, key=lambda p: (p.exit_time_ns, p.track,
@@ -337,14 +337,14 @@ def _horizon(
             raise OptimiseError(
                 f"passages on unknown tracks {unknown}; line {line.id} has {sorted(line.geometry)}"
             )
-        start = max(0, handler.watermark_ns) or passages[0].entry_time_ns
+        start = max(0, watermark_ns) or passages[0].entry_time_ns
         days = problem.horizon_days or 1.0
         return passages, Horizon("day", start, passages[-1].exit_time_ns, len(passages), days)
     assert problem.hours is not None
     engine = WhatIfEngine(line)
     try:
         plan = engine.plan(HoursHorizon(type="hours", hours=problem.hours),
-                           max(0, handler.watermark_ns), list(line.geometry))
+                           max(0, watermark_ns), list(line.geometry))
     except WhatIfError as exc:
         raise OptimiseError(f"the horizon of {problem.hours:g} hours: {exc.message}") from None
     if not plan.passages:
@@ -393,7 +393,7 @@ def optimise(
             f"optimise.curves names unknown curves {unknown}; expected '<track>/<curve id>' "
             f"keys such as {sorted(curve_keys)[:5]}"
         )
-    passages, horizon = _horizon(line, problem, handler)
+    passages, horizon = _horizon(line, problem, state.watermark_ns)
     targets = resolve_targets(line, targets_config)
     today = dict(handler.model.settings)
     searched = sorted(

@@ -19,10 +19,12 @@ import threading
 from functools import cache
 from typing import Any
 
+import numpy as np
 import pytest
 
 from schemas.api import HoursHorizon, WhatIfRequest
 from schemas.line import LineConfig
+from schemas.loading import load_line
 from schemas.lubricator import Lubricator
 from schemas.optimise import OptimiseProgress, OptimiseResult, SettingsRange
 from services.core.handler import TwinHandler
@@ -99,34 +101,56 @@ def horizon_passages(line: LineModel, start_ns: int) -> list[Any]:
 def naive_replay(
     config: LineConfig, settings: dict[str, Lubricator], start_ns: int,
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """(coverage per gauge-face target, grease per lubricator (g)), independently counted."""
+    """(share per target, grease per lubricator (g)), independently counted.
+
+    Gauge face: curves below 1000 m, outer rail where a flange touches, mu <= the class's
+    mu_max after every passage on the track; top of rail: 210 m from each unit on its rails,
+    top-of-rail mu in [0.30, 0.40] (the defaults, written out here).
+    """
     line = LineModel(config)
     handler = TwinHandler(TwinModel(line))
     handler.model.settings.update(settings)
-    targets: dict[str, tuple[str, list[int], float]] = {}
-    for curve in line.curves("T1"):
-        if curve.radius_m >= 1000.0:
-            continue
-        spans = line.contact_spans("T1", curve.outer_rail)
-        segments = [i for i in range(curve.first_segment, curve.end_segment)
-                    if any(a <= i < b for a, b in spans)]
-        targets[f"T1/{curve.id}"] = (curve.outer_rail, segments, 0.2)
+    mu_max = config.optimise.flange[0].mu_max
+    targets: dict[str, tuple[str, str, list[tuple[str, list[int]]]]] = {}
+    for track in line.geometry:
+        for curve in line.curves(track):
+            if curve.radius_m >= 1000.0:
+                continue
+            spans = line.contact_spans(track, curve.outer_rail)
+            segments = [i for i in range(curve.first_segment, curve.end_segment)
+                        if any(a <= i < b for a, b in spans)]
+            if segments:
+                targets[f"{track}/{curve.id}"] = ("flange", track, [(curve.outer_rail, segments)])
+    for lub in line.lubricators.values():
+        if lub.kind == "top_of_rail":
+            first = line.lubricator_segment(lub)
+            stretch = list(range(first, min(first + 210, line.geometry[lub.track].n_segments)))
+            targets[f"{lub.track}/{lub.id}/top_of_rail"] = (
+                "tor", lub.track, [(rail, stretch) for rail in lub.rails])
     met = dict.fromkeys(targets, 0)
+    on_track: dict[str, int] = {}
     grease: dict[str, float] = {}
-    passages = horizon_passages(line, start_ns)
-    for passage in passages:
+    for passage in horizon_passages(line, start_ns):
         for dispense in controller_dispenses(handler.model, passage):
             assert handler.handle(dispense_event(dispense)).accepted
             grease[dispense.lubricator] = grease.get(dispense.lubricator, 0.0) + dispense.mass_g
         assert handler.handle(passage_event(passage)).accepted
-        for key, (rail, segments, mu_max) in targets.items():
-            mu = handler.model.mu_field("T1", rail)
-            met[key] += sum(1 for i in segments if float(mu[i]) <= mu_max)
-    coverage = {
-        key: met[key] / (len(passages) * len(segments)) if segments else 0.0
-        for key, (_, segments, _) in targets.items()
+        on_track[passage.track] = on_track.get(passage.track, 0) + 1
+        for key, (kind, track, where) in targets.items():
+            if track != passage.track:
+                continue
+            for rail, segments in where:
+                if kind == "flange":
+                    mu = handler.model.mu_field(track, rail).astype(np.float32)
+                    met[key] += sum(1 for i in segments if float(mu[i]) <= mu_max)
+                else:
+                    tor = handler.model.adhesion_field(track, rail).astype(np.float32)
+                    met[key] += sum(1 for i in segments if 0.30 <= float(tor[i]) <= 0.40)
+    share = {
+        key: met[key] / (on_track.get(track, 0) * sum(len(s) for _, s in where))
+        for key, (_, track, where) in targets.items()
     }
-    return coverage, grease
+    return share, grease
 
 
 def proposed_settings(result: OptimiseResult, config: LineConfig) -> dict[str, Lubricator]:
@@ -269,3 +293,25 @@ def test_the_change_of_every_rung_turns_today_into_that_rung() -> None:
         assert change is not None
         applied = apply_change(today, change)
         assert (applied.enabled, applied.controller) == (rung.enabled, rung.controller)
+
+
+@pytest.mark.slow
+def test_the_demo_lines_proposal_holds_in_an_independent_replay() -> None:
+    """The demo line, all 30 lubricators, 24 h: every feasible target met, less grease."""
+    config = load_line("demo")
+    result = optimise(problem(config), jobs=2)
+    start = result.horizon.start_time_ns
+    today_share, today_grease = naive_replay(config, dict(TwinModel(LineModel(config)).settings),
+                                             start)
+    share, grease = naive_replay(config, proposed_settings(result, config), start)
+    outcome = {c.target: c for c in result.curves}
+    assert set(outcome) == set(share)
+    for key, c in outcome.items():
+        assert share[key] == pytest.approx(c.proposed_fraction, abs=1e-6), key
+        assert today_share[key] == pytest.approx(c.today_fraction, abs=1e-6), key
+        if c.feasible:
+            assert share[key] >= c.min_fraction, key
+        elif c.required_fraction is not None:
+            assert share[key] >= today_share[key], key
+    assert sum(grease.values()) <= sum(today_grease.values())
+    assert result.proposed.targets_met == result.proposed.targets_feasible
