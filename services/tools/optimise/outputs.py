@@ -102,6 +102,13 @@ def summary_table(result: OptimiseResult) -> str:
         f"{'shortest reservoir':<22}{_days(t.min_reservoir_life_days):>12}"
         f"{_days(p.min_reservoir_life_days):>12}",
     ]
+    rows += ["", "front (no evaluated set has less grease and more coverage):",
+             f"  {'grease g/day':>12} {'coverage':>9} {'targets met':>12}  set"]
+    rows += [
+        f"  {p.grease_g_per_day:>12.1f} {p.coverage:>9.1%} "
+        f"{f'{p.targets_met}/{result.proposed.targets_feasible}':>12}  {p.label}"
+        for p in result.front
+    ]
     if result.infeasible:
         rows.append("")
         rows.append(f"{len(result.infeasible)} target(s) cannot be met:")

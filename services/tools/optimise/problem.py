@@ -3,6 +3,7 @@
 from dataclasses import dataclass
 
 from schemas.line import LineConfig
+from schemas.optimise import OptimiseTargets
 from services.core.handler import HandlerSettings
 from services.tools.whatif.runs import StateCopy
 from twin.events import Passage
@@ -39,6 +40,7 @@ class OptimiseProblem:
     take precedence). ``horizon_days``: the divisor of the per-day figures (default hours / 24,
     or 1 for given passages: a day file is one service day). ``max_rounds``: rounds of what-if
     runs the search may take (two runs a round; the search stops early when it is done).
+    ``targets``: replaces the config's ``optimise:`` block (e.g. a request's own targets).
     """
 
     config: LineConfig
@@ -48,6 +50,12 @@ class OptimiseProblem:
     horizon_days: float | None = None
     handler_settings: HandlerSettings | None = None
     max_rounds: int = 16
+    targets: OptimiseTargets | None = None
+
+    @property
+    def chosen_targets(self) -> OptimiseTargets:
+        """``targets`` if given, else the line config's ``optimise:`` block."""
+        return self.targets if self.targets is not None else self.config.optimise
 
     def check(self) -> None:
         """``OptimiseError`` if the problem is out of bounds."""

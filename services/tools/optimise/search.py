@@ -379,7 +379,7 @@ def optimise(
         raise OptimiseError(f"line {problem.config.id}: {exc}") from None
     handler = _start_handler(line, problem.state)
     state = problem.state or StateCopy(handler.seq, handler.watermark_ns, handler.snapshot())
-    targets_config = problem.config.optimise
+    targets_config = problem.chosen_targets
     unknown = sorted(set(targets_config.lubricators) - set(line.lubricators))
     if unknown:
         raise OptimiseError(

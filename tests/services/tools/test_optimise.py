@@ -252,6 +252,10 @@ def test_a_fixed_lubricator_keeps_its_settings_and_bad_targets_are_refused() -> 
     fixed = optimise(problem(make_config(lubricators={"L2": {"fixed": True}})), jobs=1)
     lub = {lub.id: lub for lub in fixed.lubricators}["L2"]
     assert lub.fixed and lub.change is None and lub.proposed == lub.today
+    # a problem's own targets replace the line's block (the API's request body)
+    own = make_config(curves={"T1/C1": {"skip": True}}).optimise
+    skipped = optimise(problem(targets=own), jobs=1)
+    assert "T1/C1" not in {c.target for c in skipped.curves} and skipped.targets == own
     with pytest.raises(OptimiseError, match=r"unknown lubricators \['L9'\]"):
         optimise(problem(make_config(lubricators={"L9": {"fixed": True}})), jobs=1)
     with pytest.raises(OptimiseError, match="unknown curves"):

@@ -38,6 +38,7 @@ def test_the_cli_writes_the_result_the_figure_and_a_settings_fragment(
         assert settings.controller == changed[lub_id].proposed.controller
         assert settings.enabled == changed[lub_id].proposed.enabled
     assert "feasible targets met" in printed and "T1/C3 [no_lubricator]" in printed
+    assert "front (no evaluated set has less grease and more coverage)" in printed
     assert f"{result.proposed.grease_g_per_day:.1f}" in printed
 
 
