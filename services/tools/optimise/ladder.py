@@ -12,6 +12,10 @@ from schemas.lubricator import Lubricator, PerWheelController, PulseController
 from schemas.optimise import SettingsRange
 from services.tools.optimise.problem import OptimiseError
 
+MAX_COMBINATIONS = 5000
+"""Most settings (pulses or doses x intervals) one lubricator's allowed range may give: a
+bound on the work a range asks for (the defaults give 60)."""
+
 
 def ladder(lubricator: Lubricator, allowed: SettingsRange) -> list[Lubricator]:
     """The lubricator at every allowed setting, by rising grease per train (rung 0 may be off).
@@ -26,6 +30,15 @@ def ladder(lubricator: Lubricator, allowed: SettingsRange) -> list[Lubricator]:
     controller = lubricator.controller
     rates: dict[Fraction, Lubricator] = {}
     everies = range(allowed.every_min, allowed.every_max + 1)
+    if isinstance(controller, PulseController):
+        amounts = allowed.pulses_max - allowed.pulses_min + 1
+    else:
+        amounts = int((allowed.dose_max_g - allowed.dose_min_g) / allowed.dose_step_g + 1e-9) + 1
+    if max(0, amounts) * len(everies) > MAX_COMBINATIONS:
+        raise OptimiseError(
+            f"{where}: the allowed range gives {amounts * len(everies)} settings, more than "
+            f"{MAX_COMBINATIONS}; narrow the pulses (or dose) and every-N-trains ranges"
+        )
     if isinstance(controller, PulseController):
         if allowed.pulses_min > allowed.pulses_max:
             raise OptimiseError(

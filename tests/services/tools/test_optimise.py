@@ -262,6 +262,9 @@ def test_a_fixed_lubricator_keeps_its_settings_and_bad_targets_are_refused() -> 
         optimise(problem(make_config(curves={"T1/C99": {"skip": True}})), jobs=1)
     with pytest.raises(OptimiseError, match="hours"):
         optimise(OptimiseProblem(make_config(), hours=0.0), jobs=1)
+    wide = {"settings": {"pulses_max": 50, "every_max": 1000}}
+    with pytest.raises(OptimiseError, match="50000 settings, more than 5000; narrow"):
+        optimise(problem(make_config(**wide)), jobs=1)
     with pytest.raises(OptimiseError, match="jobs"):
         optimise(problem(), jobs=0)
 
