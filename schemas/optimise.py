@@ -229,8 +229,8 @@ class LubricatorProposal(OptimiseModel):
     )
     refill_interval_days: float = Field(gt=0.0, description="Days to its next planned refill.")
     owns: list[str] = Field(
-        description="Targets ('<track>/<curve>' or '<track>/<unit>/top_of_rail') it is the "
-        "nearest upstream lubricator of.",
+        description="Targets ('<track>/<curve>' or '<track>/<unit>/top_of_rail') the search "
+        "sized it for: it stands in the curve, or is the nearest upstream of a curve with none.",
     )
 
 
@@ -251,7 +251,15 @@ class CurveOutcome(OptimiseModel):
     mu_min: float | None = Field(None, description="Band floor (-) (top of rail only).")
     mu_max: float = Field(description="Highest mu that counts (-).")
     min_fraction: float = Field(ge=0.0, le=1.0, description="Required share (0..1).")
-    owner: str | None = Field(description="The nearest upstream lubricator that can act on it.")
+    owner: str | None = Field(
+        description="The first lubricator standing in the curve, else the nearest upstream on "
+        "its rail (the top-of-rail unit itself).",
+    )
+    owners: list[str] = Field(
+        default_factory=list,
+        description="Every lubricator the search sizes for it: those standing in the curve, "
+        "else the nearest upstream.",
+    )
     feasible: bool = Field(description="Met with every lubricator at its most (the bound run).")
     required_fraction: float | None = Field(
         None, ge=0.0, le=1.0,

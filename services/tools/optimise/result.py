@@ -212,13 +212,13 @@ def build_result(record: SearchRecord, *, elapsed_s: float) -> OptimiseResult:
             today_reservoir_life_days=_life_days(level, today_day),
             proposed_reservoir_life_days=_life_days(level, proposed_day),
             refill_interval_days=record.refill_days[lub_id],
-            owns=[t.key for t in record.targets if t.owner == lub_id],
+            owns=[t.key for t in record.targets if lub_id in t.owners],
         ))
     curves = [
         CurveOutcome(
             target=t.key, kind=t.kind, track=t.track, curve=t.curve, rails=list(t.rails),
             radius_m=t.radius_m, start_m=t.start_m, end_m=t.end_m, mu_min=t.mu_min,
-            mu_max=t.mu_max, min_fraction=t.min_fraction, owner=t.owner,
+            mu_max=t.mu_max, min_fraction=t.min_fraction, owner=t.owner, owners=list(t.owners),
             feasible=t.key in record.feasible,
             required_fraction=(None if t.key not in record.required
                                else min(1.0, record.required[t.key])),

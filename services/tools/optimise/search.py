@@ -14,7 +14,7 @@ sized by the lubricator that owns it (``targets``) and the whole line is checked
    and two thirds of its interval, every lubricator at its own probe, the rest at their
    lowest rung): a lubricator whose targets are met at a probe keeps the part below it.
 3. **repair**: the bisection's result is run as a whole; a feasible target it misses raises
-   its owner one rung (or, at its top, the nearest lubricator upstream on its rail), the whole
+   its owners one rung (or, at their top, the nearest lubricator upstream on its rail), the whole
    is run again, until every feasible target is met.
 4. **descend**: group testing of one-rung reductions: batches (alternate lubricators on each
    rail first, halved when they fail) lowered together and run as a whole; a batch that
@@ -186,7 +186,7 @@ class _Search:
 
     def owned(self, lub: str) -> list[Target]:
         """The held targets ``lub`` owns."""
-        return [t for t in self.targets if t.owner == lub and t.key in self.required]
+        return [t for t in self.targets if lub in t.owners and t.key in self.required]
 
     def bisect(self) -> dict[str, int]:
         """Each owner's lowest rung meeting its targets, all searched at once (module docs)."""
@@ -221,17 +221,26 @@ class _Search:
         return lo
 
     def raise_for(self, levels: dict[str, int], targets: list[Target], steps: int) -> dict[str, int]:
-        """``levels`` with, for each missed target, its owner (else the nearest upstream) raised."""
+        """``levels`` with, for each missed target, its owners raised (else the nearest upstream).
+
+        Each owner below its most is raised by ``steps`` rungs (once, however many of its
+        targets are missed); with every owner at its most, the nearest lubricator upstream of
+        the target below its most.
+        """
         raised = dict(levels)
+        done: set[str] = set()
         for target in targets:
-            for lub in self.upstream(target):
-                if raised[lub] < self.top[lub]:
-                    raised[lub] = min(self.top[lub], raised[lub] + steps)
-                    break
+            owners = [k for k in target.owners if k in self.top and levels[k] < self.top[k]]
+            if not owners:
+                owners = [k for k in self.upstream(target) if levels[k] < self.top[k]][:1]
+            for lub in owners:
+                if lub not in done:
+                    raised[lub] = min(self.top[lub], levels[lub] + steps)
+                    done.add(lub)
         return raised
 
     def upstream(self, target: Target) -> list[str]:
-        """Searched lubricators that can act on ``target``, its owner first, then upstream."""
+        """Searched lubricators that can act on ``target``, nearest first."""
         rail = target.rails[0]
         kind = "flange" if target.kind == "gauge_face" else "top_of_rail"
         segment = self.line.lubricator_segment
@@ -242,9 +251,6 @@ class _Search:
             and self.today[lub].kind == kind and segment(self.today[lub]) <= last
         ]
         found.sort(key=lambda k: (-segment(self.today[k]), k))
-        if target.owner in found:
-            found.remove(target.owner)
-            found.insert(0, target.owner)
         return found
 
     def repair(self, levels: dict[str, int]) -> dict[str, int]:

@@ -3,10 +3,12 @@
 A gauge-face target measures a curve's outer rail where flanges touch it
 (``LineModel.contact_spans``: elsewhere no flange meets the rail); a top-of-rail target the
 stretch from a friction-modifier unit to ``reach_m`` downstream on each rail it treats
-(``schemas.optimise``). The **owner** of a target is the nearest lubricator upstream of it on
-its rail that puts product on that interface (forward running direction): the one the search
-sizes for it. Ownership only steers the search and words the reasons; whether a target is met
-is always measured on a whole-line run.
+(``schemas.optimise``). The **owners** of a gauge-face target are the flange lubricators on
+its rail standing inside the curve (before its last contact segment), or, with none inside,
+the nearest one upstream of it (forward running direction): the ones the search sizes for it;
+``owner`` is the first of them (the one a reason names). A top-of-rail unit owns its own
+stretch. Ownership only steers the search and words the reasons; whether a target is met is
+always measured on a whole-line run.
 """
 
 from dataclasses import dataclass
@@ -44,6 +46,7 @@ class Target:
     owner: str | None
     distance_m: float | None  # owner to the start of the stretch (m); 0 if inside it
     blocked: InfeasibleCode | None = None
+    owners: tuple[str, ...] = ()
 
     @property
     def rails(self) -> list[str]:
@@ -77,7 +80,9 @@ def resolve_targets(line: LineModel, targets: OptimiseTargets) -> list[Target]:
                 continue
             rail = curve.outer_rail
             idx = contact_segments(line, track, rail, curve.first_segment, curve.end_segment)
-            owner, distance = None, None
+            owner: str | None = None
+            distance: float | None = None
+            owners: tuple[str, ...] = ()
             blocked: InfeasibleCode | None = None
             if len(idx) == 0:
                 blocked = "no_contact"
@@ -87,9 +92,17 @@ def resolve_targets(line: LineModel, targets: OptimiseTargets) -> list[Target]:
                     if lub.track == track and lub.kind == "flange" and rail in lub.rails
                     and line.lubricator_segment(lub) <= int(idx[-1])
                 ]
-                if upstream:
+                standing = sorted(
+                    (lub for lub in upstream
+                     if line.lubricator_segment(lub) >= curve.first_segment),
+                    key=lambda lub: (line.lubricator_segment(lub), lub.id),
+                )
+                if standing:
+                    owners = tuple(lub.id for lub in standing)
+                    owner, distance = owners[0], 0.0
+                elif upstream:
                     nearest = max(upstream, key=lambda lub: (line.lubricator_segment(lub), lub.id))
-                    owner = nearest.id
+                    owner, owners = nearest.id, (nearest.id,)
                     distance = max(0.0, curve.start_m - nearest.chainage_m)
                 else:
                     blocked = "no_lubricator"
@@ -98,7 +111,7 @@ def resolve_targets(line: LineModel, targets: OptimiseTargets) -> list[Target]:
                 radius_m=curve.radius_m, start_m=curve.start_m, end_m=curve.end_m,
                 segments=((rail, idx),), mu_min=None, mu_max=flange.mu_max,
                 min_fraction=flange.min_fraction, owner=owner, distance_m=distance,
-                blocked=blocked,
+                blocked=blocked, owners=owners,
             ))
     band = targets.top_of_rail
     for lub in sorted(line.lubricators.values(), key=lambda u: (u.track, u.chainage_m, u.id)):
@@ -115,6 +128,6 @@ def resolve_targets(line: LineModel, targets: OptimiseTargets) -> list[Target]:
             start_m=lo * dx, end_m=hi * dx,
             segments=tuple((rail, np.arange(lo, hi, dtype=np.int64)) for rail in lub.rails),
             mu_min=band.mu_min, mu_max=band.mu_max, min_fraction=band.min_fraction,
-            owner=lub.id, distance_m=0.0,
+            owner=lub.id, distance_m=0.0, owners=(lub.id,),
         ))
     return found
