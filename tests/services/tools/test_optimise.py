@@ -322,3 +322,23 @@ def test_the_demo_lines_proposal_holds_in_an_independent_replay() -> None:
             assert share[key] >= today_share[key], key
     assert sum(grease.values()) <= sum(today_grease.values())
     assert result.proposed.targets_met == result.proposed.targets_feasible
+
+
+def test_a_long_curve_sizes_every_unit_standing_in_it() -> None:
+    raw = make_config().model_dump(mode="json", exclude_none=True)
+    raw["tracks"][0]["curves"] = [
+        {"id": "C1", "start_m": 200, "end_m": 1000, "radius_m": 300, "turns": "left",
+         "cant_mm": 100, "transition_m": 30},
+    ]
+    raw["lubricators"] = [greaser("A", 215.0), greaser("B", 600.0)]
+    config = LineConfig.model_validate(raw)
+    result = optimise(problem(config), jobs=1)
+    (curve,) = result.curves
+    assert curve.owners == ["A", "B"] and curve.owner == "A" and curve.feasible
+    assert {lub.id: lub.owns for lub in result.lubricators} == {"A": ["T1/C1"], "B": ["T1/C1"]}
+    share, grease = naive_replay(config, proposed_settings(result, config),
+                                 result.horizon.start_time_ns)
+    assert share["T1/C1"] >= 0.6
+    assert share["T1/C1"] == pytest.approx(curve.proposed_fraction, abs=1e-6)
+    assert sum(grease.values()) == pytest.approx(result.proposed.grease_g_per_day)
+    assert result.proposed.grease_g_per_day < result.today.grease_g_per_day
