@@ -26,22 +26,41 @@ DPI = 110
 
 
 def front_figure(result: OptimiseResult) -> Figure:
-    """Grease per day (g) against coverage (%), the front, today and the proposal."""
+    """Grease per day (g) against coverage (%), the front, today and the proposal.
+
+    The grease axis ends at 1.5 times the larger of today's and the proposal's grease: sets
+    beyond it (e.g. every unit at its most) sit on the right edge as triangles, named with
+    their grease.
+    """
     fig, ax = plt.subplots(figsize=(8.0, 5.0))
-    xs = [p.grease_g_per_day for p in result.evaluated]
-    ys = [100.0 * p.coverage for p in result.evaluated]
-    ax.scatter(xs, ys, s=14, color="0.7", label="evaluated settings")
-    ax.plot([p.grease_g_per_day for p in result.front], [100.0 * p.coverage for p in result.front],
+    marked = [p.grease_g_per_day for p in result.evaluated if p.label in ("today", "proposed")]
+    x_max = 1.5 * max(marked + [1.0])
+
+    def x(value: float) -> float:
+        return min(value, x_max)
+
+    inside = [p for p in result.evaluated if p.grease_g_per_day <= x_max]
+    beyond = [p for p in result.evaluated if p.grease_g_per_day > x_max]
+    ax.scatter([p.grease_g_per_day for p in inside], [100.0 * p.coverage for p in inside],
+               s=14, color="0.7", label="evaluated settings")
+    ax.plot([x(p.grease_g_per_day) for p in result.front],
+            [100.0 * p.coverage for p in result.front],
             "-o", color="tab:blue", markersize=4, label="front (less grease, more coverage)")
+    for p in beyond:
+        ax.scatter([x_max], [100.0 * p.coverage], marker=">", s=40, color="0.4", zorder=3)
+        ax.annotate(f"{p.label}: {p.grease_g_per_day:,.0f} g/day", (x_max, 100.0 * p.coverage),
+                    textcoords="offset points", xytext=(-8, 6), ha="right", fontsize=7)
     for label, marker, color in (("today", "s", "tab:red"), ("proposed", "*", "tab:green")):
         chosen = [p for p in result.evaluated if p.label == label]
         if chosen:
             ax.scatter([p.grease_g_per_day for p in chosen], [100.0 * p.coverage for p in chosen],
-                       s=120, marker=marker, color=color, zorder=3, label=label)
+                       s=120, marker=marker, color=color, zorder=4, label=label)
+    ax.set_xlim(0.0, x_max * 1.02)
     ax.set_xlabel("grease per day, flange grease + top-of-rail product (g/day)")
     ax.set_ylabel("coverage of the feasible targets (%)")
+    days = result.horizon.days
     ax.set_title(f"line {result.line}: grease per day against coverage "
-                 f"({result.horizon.passages} passages, {result.horizon.days:g} days)")
+                 f"({result.horizon.passages} passages, {days:g} day{'s' if days != 1 else ''})")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()

@@ -9,6 +9,7 @@ from schemas.loading import load_line
 from schemas.optimise import OptimiseResult
 from services.cli.main import main
 from services.tools.optimise.day import day_horizon
+from services.tools.optimise.outputs import front_figure
 from services.tools.optimise.problem import OptimiseError
 from services.tools.replay.overrides import load_overrides
 from tests.services.tools.test_optimise import make_config
@@ -40,6 +41,11 @@ def test_the_cli_writes_the_result_the_figure_and_a_settings_fragment(
     assert "feasible targets met" in printed and "T1/C3 [no_lubricator]" in printed
     assert "front (no evaluated set has less grease and more coverage)" in printed
     assert f"{result.proposed.grease_g_per_day:.1f}" in printed
+    # the figure: every evaluated set within the grease axis (today's 3x1 is the most but one)
+    ax = front_figure(result).axes[0]
+    assert len(ax.collections[0].get_offsets()) == len(result.evaluated)
+    assert ax.get_xlim()[1] >= max(p.grease_g_per_day for p in result.evaluated)
+    assert "1 day)" in ax.get_title()
 
 
 def test_the_cli_says_what_was_wrong(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
