@@ -16,10 +16,11 @@ sized by the lubricator that owns it (``targets``) and the whole line is checked
 3. **repair**: the bisection's result is run as a whole; a feasible target it misses raises
    its owners one rung (or, at their top, the nearest lubricator upstream on its rail), the whole
    is run again, until every feasible target is met.
-4. **descend**: group testing of one-rung reductions: batches (alternate lubricators on each
-   rail first, halved when they fail) lowered together and run as a whole; a batch that
-   keeps every target met is taken, and tried again; a failing single lubricator stays.
-   Stops when no batch is left or the rounds run out (``max_rounds``).
+4. **descend**: one-rung reductions where the targets have room: each round lowers the half
+   of the lubricators whose owned targets have the most room over their share together, and
+   the one with the most room alone; an acceptable one with less grease is taken; a single
+   reduction that fails is not tried again. Stops after three rounds without a reduction, or
+   when the rounds run out (``max_rounds``).
 
 Every run is a whole horizon through the what-if engine. A set of settings is **acceptable**
 when it holds every target to its share and keeps the adhesion minimum (if the bound run does);
@@ -56,6 +57,9 @@ log = logging.getLogger(__name__)
 
 PROBES = 2
 """Sets of settings per round: the two cores' worth (fixed, so that jobs never change a result)."""
+
+IDLE_ROUNDS = 3
+"""Rounds of the descent without a reduction after which it stops."""
 
 
 @dataclass
@@ -271,56 +275,59 @@ class _Search:
         return levels
 
     def descend(self, levels: dict[str, int]) -> dict[str, int]:
-        """One-rung reductions by group testing while rounds are left (module docs)."""
+        """One-rung reductions where the targets have room, while rounds are left (module docs).
+
+        Each round tries two sets: the lubricators whose held targets have the most room
+        (``margins``), the first half of them lowered together, and the one with the most
+        room lowered alone. The acceptable one with less grease is taken; a single reduction
+        that fails is not tried again. Stops after ``IDLE_ROUNDS`` rounds without a reduction.
+        """
         (current,) = self.runner.evaluate([self.settings(levels)])
-        queue = [batch for batch in self.alternate_batches(levels) if batch]
-        while queue and self.rounds < self.max_rounds:
-            batches = queue[:PROBES]
-            del queue[:PROBES]
+        frozen: set[str] = set()
+        idle = 0
+        while self.rounds < self.max_rounds and idle < IDLE_ROUNDS:
+            order = [k for k in self.margins(levels, current) if k not in frozen]
+            if not order:
+                break
+            batches = [order[: max(1, len(order) // 2)], order[:1]]
+            if len(batches[0]) == 1:
+                batches = batches[:1]
             candidates = []
             for batch in batches:
                 lowered = dict(levels)
                 for lub in batch:
-                    lowered[lub] = max(0, lowered[lub] - 1)
-                candidates.append((batch, lowered))
-            evs = self.round("descend", [self.settings(c) for _, c in candidates],
-                             f"{len(queue) + len(batches)} batches of reductions to try")
+                    lowered[lub] -= 1
+                candidates.append(lowered)
+            evs = self.round("descend", [self.settings(c) for c in candidates],
+                             f"{len(order)} lubricators with room to lower")
             good = [
                 (self.grease_per_day(ev), k) for k, ev in enumerate(evs)
                 if self.acceptable(ev) and self.grease_per_day(ev) < self.grease_per_day(current)
             ]
-            taken = min(good)[1] if good else None
-            for k, (batch, _) in enumerate(candidates):
-                if k == taken:
-                    continue
-                if any(k == j for _, j in good):
-                    queue.insert(0, batch)  # also good: retry on top of the one taken
-                elif len(batch) > 1:
-                    half = len(batch) // 2
-                    queue += [batch[:half], batch[half:]]
-            if taken is not None:
-                batch, lowered = candidates[taken]
-                levels, current = lowered, evs[taken]
-                again = [lub for lub in batch if levels[lub] > 0]
-                if again:
-                    queue.append(again)
+            if good:
+                taken = min(good)[1]
+                levels, current, idle = candidates[taken], evs[taken], 0
+            else:
+                frozen.add(order[0])
+                idle += 1
         return levels
 
-    def alternate_batches(self, levels: dict[str, int]) -> list[list[str]]:
-        """Lubricators above their lowest rung: even then odd places along each rail."""
-        segment = self.line.lubricator_segment
-        chains: dict[tuple[str, str, str], list[str]] = {}
+    def margins(self, levels: dict[str, int], ev: Evaluation) -> list[str]:
+        """Lubricators above their lowest rung whose held targets all have room, most first.
+
+        A lubricator's room is the least, over the held targets it owns, of the share ``ev``
+        gives minus the share held; one that owns no held target has none (a repair raised it
+        for a target downstream).
+        """
+        room: dict[str, float] = {}
         for lub in self.top:
-            settings = self.today[lub]
-            chains.setdefault((settings.track, settings.rails[0], settings.kind), []).append(lub)
-        even: list[str] = []
-        odd: list[str] = []
-        for key in sorted(chains):
-            chain = sorted(chains[key], key=lambda k: (segment(self.today[k]), k))
-            for place, lub in enumerate(chain):
-                if levels[lub] > 0:
-                    (even if place % 2 == 0 else odd).append(lub)
-        return [even, odd]
+            owned = self.owned(lub)
+            if levels[lub] == 0 or not owned:
+                continue
+            least = min(ev.fractions[t.key] - self.required[t.key] for t in owned)
+            if least > 0.0:
+                room[lub] = least
+        return sorted(room, key=lambda k: (-room[k], k))
 
 
 def _start_handler(line: LineModel, state: StateCopy | None) -> TwinHandler:
