@@ -59,6 +59,7 @@ class SearchRecord:
     bound: dict[str, Lubricator]
     bound_eval: Evaluation
     searched: set[str]
+    capped: set[str]  # lubricators whose most was lowered to what their reservoir allows
     reservoir_g: dict[str, float]
     refill_days: dict[str, float]
     memo: dict[Fingerprint, tuple[dict[str, Lubricator], Evaluation]]
@@ -160,6 +161,10 @@ def _why(record: SearchRecord, target: Target) -> InfeasibleTarget:
             reason = (f"its lubricator {owner} at the most it may do ({most}) keeps {band} on "
                       f"only {best:.0%} of {where} (target {need}); allow more (optimise."
                       "settings) or add a lubricator")
+    if target.owner in record.capped:
+        reason += (f"; {target.owner}'s reservoir ({record.reservoir_g[target.owner] / 1000:.3g} "
+                   f"kg) allows no more until its refill in "
+                   f"{record.refill_days[target.owner]:g} days")
     if target.key in record.required:
         reason += (f"; the proposal keeps it at least at today's "
                    f"{record.required[target.key]:.0%}")

@@ -23,7 +23,8 @@ sized by the lubricator that owns it (``targets``) and the whole line is checked
    when the rounds run out (``max_rounds``).
 
 Every run is a whole horizon through the what-if engine. A set of settings is **acceptable**
-when it holds every target to its share and keeps the adhesion minimum (if the bound run does);
+when it holds every target to its share, keeps the adhesion minimum and lets every reservoir
+last to its refill (each where the bound run does);
 the proposal is the acceptable set with the least grease per day (flange grease plus
 top-of-rail product) of every set run, today's included: never more than today's where
 today's is acceptable.
@@ -61,6 +62,9 @@ PROBES = 2
 IDLE_ROUNDS = 3
 """Rounds of the descent without a reduction after which it stops."""
 
+MAX_CAP_ROUNDS = 8
+"""Bound runs re-run at most after lowering the units whose reservoir does not last."""
+
 
 @dataclass
 class _Search:
@@ -83,6 +87,8 @@ class _Search:
     feasible: set[str] = field(default_factory=set)
     required: dict[str, float] = field(default_factory=dict)
     adhesion_reachable: bool = True
+    reservoirs_reachable: bool = True
+    capped: set[str] = field(default_factory=set)
     bound: Evaluation | None = None
 
     # ----- plumbing -----------------------------------------------------------------------
@@ -115,10 +121,22 @@ class _Search:
         return need is None or ev.fractions[target.key] >= need
 
     def acceptable(self, ev: Evaluation) -> bool:
-        """Every held target held and the adhesion kept (where the bound run keeps it)."""
+        """Every held target held, the adhesion kept and every reservoir lasting to its refill.
+
+        The adhesion and the reservoirs count where the bound run keeps them.
+        """
         if self.adhesion_reachable and ev.adhesion_min_mu < self.adhesion_min_mu:
             return False
+        if self.reservoirs_reachable and not self.reservoirs_last(ev):
+            return False
         return all(self.holds(ev, t) for t in self.targets)
+
+    def reservoirs_last(self, ev: Evaluation) -> bool:
+        """Whether every lubricator's grease per day lets its reservoir last to its refill."""
+        return all(
+            grease / self.horizon.days * self.refill_days[lub] <= self.reservoir_g[lub]
+            for lub, grease in ev.grease_g.items()
+        )
 
     def failing(self, ev: Evaluation) -> list[Target]:
         """The held targets ``ev`` misses."""
@@ -134,14 +152,19 @@ class _Search:
         top = dict(self.top)
         today, bound = self.round("bounds", [self.today, self.settings(top)],
                               "today's settings and every lubricator at its most")
-        capped = self.cap_to_reservoirs(top, bound)
-        if capped != top:
+        first = dict(top)
+        for _ in range(MAX_CAP_ROUNDS):
+            capped = self.cap_to_reservoirs(top, bound)
+            if capped == top:
+                break
             top = capped
             (bound,) = self.round("bounds", [self.settings(top)],
                                   "every lubricator at the most its reservoir allows")
+        self.capped = {k for k in top if top[k] < first[k]}
         self.top = top
         self.bound = bound
         self.adhesion_reachable = bound.adhesion_min_mu >= self.adhesion_min_mu
+        self.reservoirs_reachable = self.reservoirs_last(bound)
         self.feasible = {
             t.key for t in self.targets if t.blocked is None and self.met(bound, t)
         }
@@ -156,12 +179,20 @@ class _Search:
         return top
 
     def cap_to_reservoirs(self, top: dict[str, int], bound: Evaluation) -> dict[str, int]:
-        """Top rungs lowered until each reservoir lasts to its refill (grease scaled by rate)."""
+        """Top rungs lowered until each reservoir lasts to its refill, as far as ``bound`` shows.
+
+        The grease of a lower rung is estimated by the rate (grease per train) from what the
+        bound run fired; a lubricator the bound run still shows short goes down one rung at
+        least (its reservoir may have run dry in the run, which hides part of its rate).
+        """
         capped = dict(top)
         for lub, level in top.items():
             per_day = bound.grease_g.get(lub, 0.0) / self.horizon.days
-            rate = grease_per_train(self.rungs[lub][level])
             budget = self.reservoir_g[lub] / self.refill_days[lub]
+            if per_day <= budget or level == 0:
+                continue
+            rate = grease_per_train(self.rungs[lub][level])
+            capped[lub] = level - 1
             while capped[lub] > 0 and rate > 0 and per_day * grease_per_train(
                 self.rungs[lub][capped[lub]]) / rate > budget:
                 capped[lub] -= 1
@@ -441,7 +472,7 @@ def optimise(
             today=today, today_eval=runner.evaluate([today])[0],
             proposed=proposed, proposed_eval=proposed_eval,
             bound=search.settings(search.top), bound_eval=search.bound_eval,
-            searched=set(searched), reservoir_g=search.reservoir_g,
+            searched=set(searched), capped=search.capped, reservoir_g=search.reservoir_g,
             refill_days=search.refill_days, memo=runner.memo, runs=runner.runs,
             rounds=search.rounds,
         )

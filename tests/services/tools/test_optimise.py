@@ -342,3 +342,20 @@ def test_a_long_curve_sizes_every_unit_standing_in_it() -> None:
     assert share["T1/C1"] == pytest.approx(curve.proposed_fraction, abs=1e-6)
     assert sum(grease.values()) == pytest.approx(result.proposed.grease_g_per_day)
     assert result.proposed.grease_g_per_day < result.today.grease_g_per_day
+
+
+def test_the_proposal_lets_every_reservoir_last_to_its_refill() -> None:
+    raw = make_config().model_dump(mode="json", exclude_none=True)
+    raw["lubricators"][0]["reservoir"] = {"capacity_kg": 25.0, "initial_kg": 0.3}  # L1
+    config = LineConfig.model_validate(raw)
+    result = optimise(problem(config), jobs=1)
+    lub = {lub.id: lub for lub in result.lubricators}["L1"]
+    assert lub.reservoir_kg == pytest.approx(0.3)
+    # today's 3x1 (272 g/day) empties it in about a day; 14 days allow 21.4 g/day, less
+    # than its least setting on (1x4, 22.7 g/day): off is all it may do
+    assert lub.today_reservoir_life_days is not None and lub.today_reservoir_life_days < 14.0
+    assert not result.today.reservoirs_last and result.proposed.reservoirs_last
+    assert lub.proposed_grease_g_per_day * 14.0 <= 300.0 and not lub.proposed.enabled
+    why = {i.target: i for i in result.infeasible}["T1/C1"]
+    assert why.code == "max_setting_short"
+    assert "L1's reservoir (0.3 kg) allows no more until its refill in 14 days" in why.reason
