@@ -48,7 +48,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     parser.add_argument(
         "--max-rounds", type=int, default=16, metavar="N",
-        help="rounds of what-if runs, two runs a round (default 16)",
+        help="round after which the descent stops, two what-if runs a round (default 16; "
+        "the bounds, bisection and repair always finish)",
     )
     parser.add_argument("--no-figure", action="store_true", help="write no front.png")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

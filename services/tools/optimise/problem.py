@@ -38,8 +38,9 @@ class OptimiseProblem:
     of traffic from the line's pattern (from the state's watermark, or the next service day
     of an empty twin, as a what-if does), or ``passages`` (e.g. a recorded day's, which then
     take precedence). ``horizon_days``: the divisor of the per-day figures (default hours / 24,
-    or 1 for given passages: a day file is one service day). ``max_rounds``: rounds of what-if
-    runs the search may take (two runs a round; the search stops early when it is done).
+    or 1 for given passages: a day file is one service day). ``max_rounds``: the round after
+    which the descent stops (two runs a round; the bounds, the bisection and the repair
+    always finish, and the descent stops earlier when it finds nothing more).
     ``targets``: replaces the config's ``optimise:`` block (e.g. a request's own targets).
     """
 
