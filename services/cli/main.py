@@ -16,6 +16,7 @@ from schemas.loading import ConfigError
 from services.api.service import package_version
 from services.cli import (
     api,
+    calibrate,
     daemon,
     demo,
     gateway,
@@ -34,7 +35,7 @@ from twin.model import TwinError
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     demo.add_parser, simulate.add_parser, daemon.add_parser, api.add_parser,
     traffic.add_parser, record.add_parser, replay.add_parser, state.add_parser,
-    gateway.add_parser, log.add_parser, secure.add_parser,
+    gateway.add_parser, log.add_parser, secure.add_parser, calibrate.add_parser,
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 

@@ -1,0 +1,144 @@
+"""What a calibration predicts: the readings, replayed through the one handler with parameters theta.
+
+``Problem.predict(values)`` is the twin's prediction of every reading under the line config
+with those parameter values: per day file, a fresh ``TwinHandler`` on that config, started
+from the file's start state (``services.tools.replay.day.start_handler``), is fed the file's
+inputs in their order with the day's readings merged in (each before the first input whose
+event time is later). The handler places a reading in event time on its track and takes its
+prediction from the state as of that time (``twin.observation``), exactly as the daemon
+does for a reading that arrives on the bus: calibration and the live twin agree by
+construction. A function of ``values`` alone: the same bits in any process.
+
+**Restricted to what the readings need.** Inputs of a day after its last reading's event time
+cannot change any prediction (a reading meets the state as of its time), so they are not fed.
+Tracks are not split: a train's wheels carry grease from one track to the next
+(``parameters.wheels.memory``; the demo's trains circulate over T1 and T2).
+
+**Days.** A reading belongs to the last day file whose first input is not later than it
+(within ``MAX_AFTER_DAY_S`` of that file's last input); each day starts from its own recorded
+start state, which the fitted parameters do not change (a day file recorded by a live twin
+starts from that twin's state: start campaigns from a day whose state the readings do not
+depend on much, or from an empty twin as the bundled day does). Every day runs on one config:
+``--config``, else the first file's.
+"""
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.line import LineConfig
+from schemas.measurements import FrictionReading
+from services.core.inputs import Event, InputError, parse_event
+from services.log.reader import DayLog
+from services.tools.calibrate.fit import CalibrationError
+from services.tools.calibrate.space import with_values
+from services.tools.replay.day import open_day, start_handler
+from services.tools.replay.offline import INPUT_KINDS
+from twin.line_model import LineModel
+from twin.observation import predict
+
+FloatArray = npt.NDArray[np.float64]
+NS = 1_000_000_000
+MAX_AFTER_DAY_S = 86_400.0
+"""A reading up to this long after a day file's last input still belongs to it (s)."""
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProblemSpec:
+    """What a worker process needs to build the problem (picklable)."""
+
+    days: tuple[Path, ...]
+    config: LineConfig
+    readings: tuple[FrictionReading, ...]
+
+
+@dataclass
+class _Day:
+    log: DayLog
+    inputs: list[Event | int]
+    """The day's inputs in file order up to its last reading, readings (as indices) merged in."""
+
+
+def assign_days(
+    days: Sequence[DayLog], readings: Sequence[FrictionReading],
+) -> list[list[int]]:
+    """Per day (in the order given), the indices of its readings (module docs, Days)."""
+    spans = []
+    for day in days:
+        times = [record.event_time_ns for record in day.inputs()]
+        if not times:
+            raise CalibrationError(f"day file {day.path} holds no inputs to replay")
+        spans.append((min(times), max(times)))
+    owned: list[list[int]] = [[] for _ in days]
+    for index, reading in enumerate(readings):
+        candidates = [k for k, (first, _) in enumerate(spans) if first <= reading.time_ns]
+        if not candidates:
+            raise CalibrationError(
+                f"reading {reading.event_id} at {_iso(reading.time_ns)} is before every day "
+                f"file (the first starts at {_iso(min(s[0] for s in spans))}); give the day "
+                "file it was taken on"
+            )
+        k = max(candidates, key=lambda c: spans[c][0])
+        if reading.time_ns > spans[k][1] + MAX_AFTER_DAY_S * NS:
+            raise CalibrationError(
+                f"reading {reading.event_id} at {_iso(reading.time_ns)} is more than a day after "
+                f"the last input of {days[k].path} ({_iso(spans[k][1])}); give the day file it "
+                "was taken on"
+            )
+        owned[k].append(index)
+    return owned
+
+
+def _iso(time_ns: int) -> str:
+    import datetime as dt
+
+    return dt.datetime.fromtimestamp(time_ns / NS, tz=dt.UTC).isoformat(timespec="seconds")
+
+
+class Problem:
+    """The readings and the days they were taken on, ready to predict (module docs)."""
+
+    def __init__(self, spec: ProblemSpec) -> None:
+        self.spec = spec
+        self.readings = spec.readings
+        logs = [open_day(path) for path in spec.days]
+        owned = assign_days(logs, spec.readings)
+        self.days = [self._day(day, indices) for day, indices in zip(logs, owned, strict=True) if indices]
+
+    def _day(self, day: DayLog, indices: list[int]) -> _Day:
+        readings = sorted(indices, key=lambda i: (self.readings[i].time_ns, i))
+        end_ns = max(self.readings[i].time_ns for i in readings)
+        merged: list[Event | int] = []
+        pending = list(readings)
+        for record in day.inputs():
+            if record.event_time_ns > end_ns:
+                continue
+            while pending and self.readings[pending[0]].time_ns < record.event_time_ns:
+                merged.append(pending.pop(0))
+            if record.kind not in INPUT_KINDS:
+                continue
+            try:
+                merged.append(parse_event(record.kind, record.payload))
+            except InputError:
+                continue  # the handler refuses it in a replay too: it changes nothing
+        merged.extend(pending)
+        return _Day(day, merged)
+
+    def predict(self, values: Mapping[str, float]) -> FloatArray:
+        """The prediction of every reading (in order) with these parameter values."""
+        line = LineModel(with_values(self.spec.config, values))
+        predicted = np.full(len(self.readings), np.nan)
+        for day in self.days:
+            handler = start_handler(day.log, line)
+            for item in day.inputs:
+                if isinstance(item, int):
+                    predicted[item] = predict(handler.model, self.readings[item])
+                else:
+                    handler.handle(item)
+        return predicted
