@@ -101,6 +101,20 @@ def _iso(time_ns: int) -> str:
     return dt.datetime.fromtimestamp(time_ns / NS, tz=dt.UTC).isoformat(timespec="seconds")
 
 
+class _FittedLine(LineModel):
+    """A line under trial parameters that shares the base line's cache of contact conditions.
+
+    Contact conditions (``twin.contact.estimate_contact``: q_max, the tread's work, contact
+    areas) depend on the geometry, the consists and ``parameters.contact`` plus the top of
+    rail's rolling-radius difference and creep coefficient, none of which a calibration fits
+    (``space.FITTABLE``): every trial point would compute the same arrays again.
+    """
+
+    def __init__(self, config: LineConfig, shared: "LineModel") -> None:
+        super().__init__(config)
+        self._contact = shared._contact
+
+
 class Problem:
     """The readings and the days they were taken on, ready to predict (module docs)."""
 
@@ -110,6 +124,7 @@ class Problem:
         logs = [open_day(path) for path in spec.days]
         owned = assign_days(logs, spec.readings)
         self.days = [self._day(day, indices) for day, indices in zip(logs, owned, strict=True) if indices]
+        self.base_line = LineModel(spec.config)
 
     def _day(self, day: DayLog, indices: list[int]) -> _Day:
         readings = sorted(indices, key=lambda i: (self.readings[i].time_ns, i))
@@ -132,7 +147,7 @@ class Problem:
 
     def predict(self, values: Mapping[str, float]) -> FloatArray:
         """The prediction of every reading (in order) with these parameter values."""
-        line = LineModel(with_values(self.spec.config, values))
+        line = _FittedLine(with_values(self.spec.config, values), self.base_line)
         predicted = np.full(len(self.readings), np.nan)
         for day in self.days:
             handler = start_handler(day.log, line)

@@ -125,8 +125,7 @@ def test_the_calibration_predicts_each_reading_as_the_field_at_its_time(tmp_path
     campaign = synthetic_campaign(tmp_path, truth, [(5, 10), (5, 50)], 6, 1e-9, seed=3)
     readings = read_readings(campaign.csv_path, LineModel(campaign.config))
     problem = Problem(ProblemSpec((DEMO_DAY,), campaign.config, tuple(readings)))
-    predicted = problem.predict(truth)
-    assert predicted.tolist() == campaign.true_mu
-    assert len(set(campaign.true_mu)) > 3  # not all dry or saturated: the check means something
-    # other parameters give other predictions (the prediction follows the parameters)
+    # other parameters first: they give other predictions, and fill the shared contact cache
     assert problem.predict({"transport.s_wheel": 0.75}).tolist() != campaign.true_mu
+    assert problem.predict(truth).tolist() == campaign.true_mu
+    assert len(set(campaign.true_mu)) > 3  # not all dry or saturated: the check means something

@@ -1,0 +1,103 @@
+"""``lubtwin calibrate`` on the demo line: one day, 50 readings, wall time on 1 and 2 workers.
+
+Makes 50 synthetic gauge-face readings on the lubricators' walks of the bundled day from a
+twin run with k_consume x 1.5 and s_wheel x 0.8 (``tests/services/tools/
+test_calibrate_synthetic.py``, sigma 0.01, seed 1), then runs ``lubtwin calibrate`` in a fresh
+process with the default parameter set for gauge-face readings (the five ``transport.*``)
+from the line's defaults, with ``--jobs 2`` and ``--jobs 1``, and prints per campaign the
+wall time from process start to exit, the model runs, the optimiser's steps, the 1/2-job
+ratio, and whether both wrote the same ``calibration.json``.
+
+Two campaigns: ``morning`` (readings 05:10-06:30, as a field team walks the curves before
+the peak: each model run replays the day only up to the last reading) and ``day`` (readings
+06:00-21:00, each run replays 16 h of the day). Target (issue 13): <= 60 s on this 2-core
+machine with 2 workers. Exits non-zero if the two runs' ``calibration.json`` differ.
+
+Run: ``.venv/bin/python benchmarks/calibrate.py [--campaign morning|day|both]``.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.services.tools.test_calibrate_synthetic import (  # noqa: E402
+    DEMO_DAY,
+    synthetic_campaign,
+)
+
+TRUTH = {"transport.k_consume_mg_per_j": 0.003 * 1.5, "transport.s_wheel": 0.75 * 0.8}
+CAMPAIGNS = {
+    "morning": [(5, 10), (5, 30), (5, 50), (6, 10), (6, 30)],
+    "day": [(6, 0), (9, 0), (12, 0), (15, 0), (18, 0), (21, 0)],
+}
+TARGET_S = 60.0
+
+
+def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int) -> float:
+    """Wall time of one ``lubtwin calibrate`` process, start to exit (s)."""
+    started = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", "calibrate", str(DEMO_DAY), "--measurements",
+         str(csv_path), "--out", str(out), "--config", str(config_path), "--jobs", str(jobs)],
+        cwd=ROOT, capture_output=True, text=True, check=False,
+    )
+    wall = time.perf_counter() - started
+    if done.returncode != 0:
+        sys.exit(f"calibrate failed ({done.returncode}): {done.stderr}")
+    return wall
+
+
+def bench(name: str, work: Path) -> bool:
+    """One campaign on 2 and 1 workers; prints its figures; True if both wrote the same JSON."""
+    times = CAMPAIGNS[name]
+    per_time = -(-50 // len(times))
+    campaign = synthetic_campaign(work, TRUTH, times, per_time, 0.01, seed=1)
+    walls = {jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs)
+             for jobs in (2, 1)}
+    texts = {jobs: (work / f"out{jobs}" / "calibration.json").read_text() for jobs in walls}
+    document = json.loads(texts[2])
+    meta = document["meta"]
+    load = os.getloadavg()[0]
+    print(f"campaign {name}: {meta['readings']} readings at {len(times)} times, "
+          f"{len(document['parameters'])} parameters (load average {load:.1f} on "
+          f"{os.cpu_count()} cores: other work shares them)")
+    print(f"  wall, 2 workers: {walls[2]:.1f} s (target <= {TARGET_S:.0f} s: "
+          f"{'met' if walls[2] <= TARGET_S else 'NOT met'})")
+    print(f"  wall, 1 worker:  {walls[1]:.1f} s; ratio 1/2 workers {walls[1] / walls[2]:.2f}")
+    print(f"  model runs {meta['optimiser']['model_runs']}, optimiser nfev "
+          f"{meta['optimiser']['nfev']}, njev {meta['optimiser']['njev']}: "
+          f"{meta['optimiser']['message']}")
+    for label in ("before", "after"):
+        r = document["residuals"][label]
+        print(f"  RMS {label}: {r['rms']:.4f} (normalised {r['rms_normalised']:.2f})")
+    for pname, p in document["parameters"].items():
+        std = "not identifiable" if p["std"] is None else f"± {p['std']:.3g}"
+        print(f"  {pname}: {p['value']:.5g} {std} (truth {TRUTH.get(pname, 'default')})")
+    same = texts[1] == texts[2]
+    print(f"  calibration.json identical for 1 and 2 workers: {same}")
+    return same
+
+
+def main() -> int:
+    """Run the chosen campaigns; exit 1 if a 1-worker run differs from its 2-worker run."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--campaign", choices=(*CAMPAIGNS, "both"), default="both")
+    args = parser.parse_args()
+    names = list(CAMPAIGNS) if args.campaign == "both" else [args.campaign]
+    ok = True
+    for name in names:
+        with tempfile.TemporaryDirectory(prefix=f"calibrate-{name}-") as work:
+            ok = bench(name, Path(work)) and ok
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
