@@ -35,7 +35,7 @@ INTERFACE_TITLES = {"gauge_face": "gauge face (flange)", "top_of_rail": "top of 
 
 def calibration_json(
     fit: FitResult, start: dict[str, float], before: dict[str, Any], after: dict[str, Any],
-    days: list[str], readings: int,
+    days: list[str], readings: int, other_rows: int,
 ) -> dict[str, Any]:
     """The document of ``calibration.json`` (module docs)."""
     return {
@@ -65,6 +65,7 @@ def calibration_json(
             },
             "days": days,
             "readings": readings,
+            "rows_left_out": other_rows,
         },
     }
 

@@ -39,7 +39,6 @@ from services.tools.calibrate.space import with_values
 from services.tools.replay.day import open_day, start_handler
 from services.tools.replay.offline import INPUT_KINDS
 from twin.line_model import LineModel
-from twin.observation import predict
 
 FloatArray = npt.NDArray[np.float64]
 NS = 1_000_000_000
@@ -62,7 +61,8 @@ class ProblemSpec:
 class _Day:
     log: DayLog
     inputs: list[Event | int]
-    """The day's inputs in file order up to its last reading, readings (as indices) merged in."""
+    """The day's inputs in file order up to its last reading, readings (as indices) merged in:
+    each before the first input with a later event time."""
 
 
 def assign_days(
@@ -115,16 +115,34 @@ class _FittedLine(LineModel):
         self._contact = shared._contact
 
 
+def open_loop(config: LineConfig) -> LineConfig:
+    """``config`` with any ensemble off: readings then correct nothing while the fit runs.
+
+    A calibration compares the open-loop model with the readings; with assimilation on, each
+    reading would pull the state towards itself and the fit would credit the parameters with
+    the correction (``parameters.ensemble``, issue 13 item 4, where the line has it).
+    """
+    ensemble = getattr(config.parameters, "ensemble", None)
+    if ensemble is None or not getattr(ensemble, "members", 0):
+        return config
+    data = config.parameters.model_dump()
+    data["ensemble"]["members"] = 0
+    parameters = type(config.parameters).model_validate(data)
+    return config.model_copy(update={"parameters": parameters})
+
+
 class Problem:
     """The readings and the days they were taken on, ready to predict (module docs)."""
 
     def __init__(self, spec: ProblemSpec) -> None:
+        spec = ProblemSpec(spec.days, open_loop(spec.config), spec.readings)
         self.spec = spec
         self.readings = spec.readings
         logs = [open_day(path) for path in spec.days]
         owned = assign_days(logs, spec.readings)
         self.days = [self._day(day, indices) for day, indices in zip(logs, owned, strict=True) if indices]
         self.base_line = LineModel(spec.config)
+        self.index = {reading.event_id: k for k, reading in enumerate(self.readings)}
 
     def _day(self, day: DayLog, indices: list[int]) -> _Day:
         readings = sorted(indices, key=lambda i: (self.readings[i].time_ns, i))
@@ -146,14 +164,32 @@ class Problem:
         return _Day(day, merged)
 
     def predict(self, values: Mapping[str, float]) -> FloatArray:
-        """The prediction of every reading (in order) with these parameter values."""
+        """The prediction of every reading (in order) with these parameter values.
+
+        Each reading is handled as the measurement event it is; its prediction is that of
+        the newest residual the handler gives for it (a roll-back that re-applies a reading
+        gives it again, re-computed). ``CalibrationError`` if the handler refuses a reading.
+        """
         line = _FittedLine(with_values(self.spec.config, values), self.base_line)
         predicted = np.full(len(self.readings), np.nan)
         for day in self.days:
             handler = start_handler(day.log, line)
             for item in day.inputs:
                 if isinstance(item, int):
-                    predicted[item] = predict(handler.model, self.readings[item])
+                    reading = self.readings[item]
+                    out = handler.handle(reading)
+                    if not out.accepted:
+                        reason = out.errors[0].reason if out.errors else "a duplicate id"
+                        raise CalibrationError(
+                            f"the twin refuses reading {reading.event_id}: {reason}"
+                        )
                 else:
-                    handler.handle(item)
+                    out = handler.handle(item)
+                for residual in out.residuals:  # new, or re-computed by a roll-back
+                    predicted[self.index[residual.event_id]] = residual.predicted
+        missing = np.flatnonzero(np.isnan(predicted))
+        if len(missing):
+            raise CalibrationError(
+                f"reading {self.readings[int(missing[0])].event_id} got no prediction from the twin"
+            )
         return predicted

@@ -51,7 +51,8 @@ def calibrate(
     logs = [open_day(Path(path)) for path in days]
     base = config if config is not None else logs[0].config()
     line = LineModel(base)
-    readings = read_readings(measurements, line)
+    found = read_readings(measurements, line)
+    readings = found.friction
     assign_days(logs, readings)  # a reading no day covers fails here, before any worker starts
     names = parse_names(params, {r.interface for r in readings})
     space = ParameterSpace.of(base, names)
@@ -67,7 +68,7 @@ def calibrate(
         result, start,
         residual_stats(readings, curves, result.predicted_before),
         residual_stats(readings, curves, result.predicted_after),
-        [Path(p).name for p in days], len(readings),
+        [Path(p).name for p in days], len(readings), found.other,
     )
     paths = write_outputs(Path(out), document, readings, result)
     return CalibrationRun(document, paths, result, time.perf_counter() - started)

@@ -1,7 +1,9 @@
 """A bad readings file (or option) stops ``lubtwin calibrate`` with one clear line, exit 2.
 
-The line names the file, the row and the column, what was wrong and what was expected; no
-traceback, and nothing is written.
+The line names the file, the row (as a spreadsheet numbers it: the header is row 1) and the
+column, what was wrong and what was expected; no traceback, and nothing is written. The file
+is read by the campaign importer (``services.tools.measurements_file``, tested on its own);
+these tests hold what ``calibrate`` makes of it.
 """
 
 import subprocess
@@ -13,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from services.cli.main import main
-from services.tools.calibrate.readings import read_readings
+from services.tools.calibrate.readings import ReadingsError, read_readings
 from services.tools.replay.day import open_day
 from tests.services.tools.test_calibrate_synthetic import DEMO_DAY, ROOT
 from twin.line_model import LineModel
@@ -42,8 +44,7 @@ def test_a_missing_column_fails_without_a_traceback(tmp_path: Path) -> None:
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     assert done.stderr.startswith("lubtwin calibrate: error: ")
-    assert "missing column 'instrument'" in done.stderr
-    assert HEADER in done.stderr  # what was expected
+    assert "row 2, column instrument: missing: a friction reading needs it" in done.stderr
     assert not (tmp_path / "out").exists()
 
 
@@ -51,23 +52,21 @@ def test_a_missing_column_fails_without_a_traceback(tmp_path: Path) -> None:
     ("row", "expected"),
     [
         ("2026-12-14T06:10:00,T1,right,700.5,gauge_face,0.2,0.02,hand_tribometer",
-         "row 2 (line 3), column 'time': '2026-12-14T06:10:00' has no UTC offset; expected ISO 8601"),
+         "row 3, column time: '2026-12-14T06:10:00' has no UTC offset; expected one"),
         ("14/12/2026 06:10,T1,right,700.5,gauge_face,0.2,0.02,hand_tribometer",
-         "row 2 (line 3), column 'time': '14/12/2026 06:10' is not a date-time"),
+         "row 3, column time: '14/12/2026 06:10' is not an ISO 8601 time; expected e.g."),
         ("2026-12-14T06:10:00-05:00,T9,right,700.5,gauge_face,0.2,0.02,hand_tribometer",
-         "row 2 (line 3), column 'track': unknown track 'T9'; expected one of ['T1', 'T2']"),
+         "row 3, column track: 'T9' is not a track of line demo; expected one of T1, T2"),
         ("2026-12-14T06:10:00-05:00,T1,right,700.5,gauge_face,low,0.02,hand_tribometer",
-         "row 2 (line 3), column 'mu': 'low' is not a number"),
+         "row 3, column mu: 'low' is not a number; expected e.g. 0.25"),
         ("2026-12-14T06:10:00-05:00,T1,right,9000,gauge_face,0.2,0.02,hand_tribometer",
-         "row 2 (line 3), column 'chainage_m': 9000.0 m is beyond the end of track T1 (5600 m)"),
+         "row 3, column chainage_m: 9000 m lies beyond the end of track T1 (5600 m)"),
         ("2026-12-14T06:10:00-05:00,T1,middle,700.5,gauge_face,0.2,0.02,hand_tribometer",
-         "row 2 (line 3), column 'rail': Input should be 'left' or 'right'"),
+         "row 3, column rail: 'middle': Input should be 'left' or 'right'"),
         ("2026-12-14T06:10:00-05:00,T1,right,700.5,gauge_face,0.2,0,hand_tribometer",
-         "row 2 (line 3), column 'sigma': Input should be greater than 0"),
+         "row 3, column sigma: 0.0: Input should be greater than 0"),
         ("2026-12-14T06:10:00-05:00,T1,right,700.5,gauge_face,0.2,0.02,",
-         "row 2 (line 3), column 'instrument': empty; a value is required"),
-        ("2026-12-14T06:10:00-05:00,T1,right,700.5,gauge_face,0.2",
-         "row 2 (line 3): 6 cells; expected 8"),
+         "row 3, column instrument: missing: a friction reading needs it"),
     ],
 )
 def test_a_bad_row_names_its_row_and_column(
@@ -76,8 +75,9 @@ def test_a_bad_row_names_its_row_and_column(
     path = _write(tmp_path, GOOD, row)
     assert main(_calibrate(path, tmp_path / "out")) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"lubtwin calibrate: error: {path}: ")
+    assert err.startswith(f"lubtwin calibrate: error: {path} ")
     assert expected in err, err
+    assert err.count("\n") == 1  # one line
     assert not (tmp_path / "out").exists()
 
 
@@ -106,10 +106,21 @@ def test_parquet_and_csv_read_the_same_readings(tmp_path: Path) -> None:
     })
     parquet_path = tmp_path / "readings.parquet"
     pq.write_table(table, parquet_path)
-    from_csv = read_readings(csv_path, line)
-    from_parquet = read_readings(parquet_path, line)
+    from_csv = read_readings(csv_path, line).friction
+    from_parquet = read_readings(parquet_path, line).friction
     assert [r.model_dump(exclude={"event_id"}) for r in from_csv] == [
         r.model_dump(exclude={"event_id"}) for r in from_parquet
     ]
-    assert [r.event_id for r in from_csv] == ["readings-row1", "readings-row2"]
     assert from_csv[0].time_ns == 1_797_246_600 * 10**9  # 2026-12-14 11:10 UTC, by hand
+
+
+def test_inspections_are_left_out_and_a_file_of_none_but_them_is_refused(tmp_path: Path) -> None:
+    line = LineModel(open_day(DEMO_DAY).config())
+    header = HEADER + ",kind,lubricant_seen"
+    inspection = "2026-12-14T06:10:00-05:00,T1,right,700.5,gauge_face,,,,inspection,yes"
+    mixed = _write(tmp_path, GOOD + ",friction,", inspection, header=header)
+    found = read_readings(mixed, line)
+    assert len(found.friction) == 1 and found.other == 1
+    only = _write(tmp_path, inspection, header=header)
+    with pytest.raises(ReadingsError, match="no friction readings among its 1 rows"):
+        read_readings(only, line)

@@ -123,7 +123,7 @@ def synthetic_campaign(
 def test_the_calibration_predicts_each_reading_as_the_field_at_its_time(tmp_path: Path) -> None:
     truth = {"transport.k_consume_mg_per_j": 0.0045, "transport.s_wheel": 0.6}
     campaign = synthetic_campaign(tmp_path, truth, [(5, 10), (5, 50)], 6, 1e-9, seed=3)
-    readings = read_readings(campaign.csv_path, LineModel(campaign.config))
+    readings = read_readings(campaign.csv_path, LineModel(campaign.config)).friction
     problem = Problem(ProblemSpec((DEMO_DAY,), campaign.config, tuple(readings)))
     # other parameters first: they give other predictions, and fill the shared contact cache
     assert problem.predict({"transport.s_wheel": 0.75}).tolist() != campaign.true_mu
