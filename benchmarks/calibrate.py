@@ -10,10 +10,12 @@ ratio, and whether both wrote the same ``calibration.json``.
 
 Two campaigns: ``morning`` (readings 05:10-06:30, as a field team walks the curves before
 the peak: each model run replays the day only up to the last reading) and ``day`` (readings
-06:00-21:00, each run replays 16 h of the day). Target (issue 13): <= 60 s on this 2-core
-machine with 2 workers. Exits non-zero if the two runs' ``calibration.json`` differ.
+06:00-20:00, each run replays 15.5 h of the day). ``--params NAME,...`` fits those instead
+of the default set (e.g. the two the truth moves,
+``transport.k_consume_mg_per_j,transport.s_wheel``). Target (issue 13): <= 60 s on this
+2-core machine with 2 workers. Exits non-zero if the two runs' ``calibration.json`` differ.
 
-Run: ``.venv/bin/python benchmarks/calibrate.py [--campaign morning|day|both]``.
+Run: ``.venv/bin/python benchmarks/calibrate.py [--campaign morning|day|both] [--params ...]``.
 """
 
 import argparse
@@ -36,17 +38,19 @@ from tests.services.tools.test_calibrate_synthetic import (  # noqa: E402
 TRUTH = {"transport.k_consume_mg_per_j": 0.003 * 1.5, "transport.s_wheel": 0.75 * 0.8}
 CAMPAIGNS = {
     "morning": [(5, 10), (5, 30), (5, 50), (6, 10), (6, 30)],
-    "day": [(6, 0), (9, 0), (12, 0), (15, 0), (18, 0), (21, 0)],
+    "day": [(6, 0), (9, 30), (13, 0), (16, 30), (20, 0)],
 }
 TARGET_S = 60.0
 
 
-def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int) -> float:
+def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int, params: str | None) -> float:
     """Wall time of one ``lubtwin calibrate`` process, start to exit (s)."""
     started = time.perf_counter()
+    extra = [] if params is None else ["--params", params]
     done = subprocess.run(
         [sys.executable, "-m", "services.cli", "calibrate", str(DEMO_DAY), "--measurements",
-         str(csv_path), "--out", str(out), "--config", str(config_path), "--jobs", str(jobs)],
+         str(csv_path), "--out", str(out), "--config", str(config_path), "--jobs", str(jobs),
+         *extra],
         cwd=ROOT, capture_output=True, text=True, check=False,
     )
     wall = time.perf_counter() - started
@@ -55,13 +59,15 @@ def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int) -> float:
     return wall
 
 
-def bench(name: str, work: Path) -> bool:
+def bench(name: str, work: Path, params: str | None) -> bool:
     """One campaign on 2 and 1 workers; prints its figures; True if both wrote the same JSON."""
     times = CAMPAIGNS[name]
-    per_time = -(-50 // len(times))
+    per_time = 50 // len(times)
     campaign = synthetic_campaign(work, TRUTH, times, per_time, 0.01, seed=1)
-    walls = {jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs)
-             for jobs in (2, 1)}
+    walls = {
+        jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs, params)
+        for jobs in (2, 1)
+    }
     texts = {jobs: (work / f"out{jobs}" / "calibration.json").read_text() for jobs in walls}
     document = json.loads(texts[2])
     meta = document["meta"]
@@ -90,12 +96,13 @@ def main() -> int:
     """Run the chosen campaigns; exit 1 if a 1-worker run differs from its 2-worker run."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--campaign", choices=(*CAMPAIGNS, "both"), default="both")
+    parser.add_argument("--params", default=None, help="NAME,... to fit (default: the default set)")
     args = parser.parse_args()
     names = list(CAMPAIGNS) if args.campaign == "both" else [args.campaign]
     ok = True
     for name in names:
         with tempfile.TemporaryDirectory(prefix=f"calibrate-{name}-") as work:
-            ok = bench(name, Path(work)) and ok
+            ok = bench(name, Path(work), args.params) and ok
     return 0 if ok else 1
 
 

@@ -18,6 +18,9 @@ from services.tools.calibrate.run import calibrate
 from services.tools.calibrate.space import FITTABLE, ParameterError
 from services.tools.replay.day import ReplayError
 
+POOR_FIT = 3.0
+"""RMS of the normalised residuals after the fit above which the report warns (-)."""
+
 
 def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Register ``calibrate``."""
@@ -93,3 +96,8 @@ def _report(document: dict[str, Any], elapsed_s: float) -> None:
         r = document["residuals"][label]
         print(f"  residuals {label:6s}: count {r['count']}, bias {r['bias']:+.4f}, RMS "
               f"{r['rms']:.4f}, RMS/sigma {r['rms_normalised']:.3f}")
+    after = document["residuals"]["after"]["rms_normalised"]
+    if after > POOR_FIT:
+        print(f"  warning: after the fit the readings are still {after:.1f} sigma off (RMS): "
+              "a local minimum, or readings the model cannot match; try fewer --params, or "
+              "start values nearer the readings (--config)")

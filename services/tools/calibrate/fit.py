@@ -1,11 +1,17 @@
-"""The fit: robust least squares in ``z = ln(value)`` and each parameter's uncertainty.
+"""The fit: robust least squares in ``z = ln(value / start)`` and each parameter's uncertainty.
 
 **Residuals** ``f_i = (measured_i - predicted_i(theta)) / sigma_i`` (-), one per reading.
 **Optimiser**: ``scipy.optimize.least_squares`` (trust-region reflective, the schema's bounds
-in ``z``, ``services.tools.calibrate.space``) with a robust loss on the normalised residuals,
-``f_scale = 1`` (a reading one sigma off is where the loss starts to bend): ``soft_l1``
+in ``z``, ``services.tools.calibrate.space``, a first trust region of ``INITIAL_RADIUS``; with
+the friction law's plateaus among the parameters, in two stages, ``PLATEAUS``; a trial point
+that breaks a cross-check of the schema is not run but given residuals of ten times the
+start's largest, so its cost is above the start's and the optimiser steps back) with a
+robust loss on the normalised residuals, ``f_scale = 1`` (a reading one sigma off is where
+the loss starts to bend): ``soft_l1``
 (default) ``rho(u) = 2 (sqrt(1 + u) - 1)``, ``huber`` ``rho(u) = u`` for ``u <= 1`` else
-``2 sqrt(u) - 1``, or ``linear`` ``rho(u) = u`` (plain least squares), ``u = f^2``.
+``2 sqrt(u) - 1``, or ``linear`` ``rho(u) = u`` (plain least squares), ``u = f^2``. The fit
+is local: from start values far from the readings it can end in a side valley (the report
+warns when the residuals stay large).
 **Jacobian** by forward differences in ``z`` (step ``FD_STEP * max(1, |z_j|)``, backwards at
 an upper bound): the base point and one point per parameter, evaluated as one batch by the
 evaluator (``services.tools.calibrate.pool``: in parallel over the worker processes). Every
@@ -20,7 +26,7 @@ mean(psi')^2``, ``psi`` the derivative of the loss in ``f`` (``m`` readings, ``n
 parameters). For ``linear`` it is the reduced chi-square ``sum f_i^2 / (m - n)``; for any
 loss it is about 1 when the readings scatter by their stated sigma (normal errors), and a
 few outliers do not inflate it. Per parameter ``std = value * std_z`` (delta method) and
-``[low, high] = exp(z -/+ 1.96 std_z)`` in the parameter's unit, clipped to its schema range.
+``[low, high] = value exp(-/+ 1.96 std_z)`` in the parameter's unit, clipped to its schema range.
 When ``J^T J`` is ill-conditioned (an eigenvalue below ``RCOND`` times the largest) the
 readings do not determine every parameter: the parameters carried by those eigenvectors are
 marked not identifiable (no std, no interval) and the rest use the pseudo-inverse.
@@ -30,7 +36,7 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -47,6 +53,19 @@ log = logging.getLogger(__name__)
 FD_STEP = 1e-6
 """Relative forward-difference step in ``z`` (-): well above the model's rounding (1e-16 of
 mu, so about 1e-10 of a column) and small against the parameters' curvature."""
+INITIAL_RADIUS = 3.0
+"""The optimiser's first trust region, in ``z`` (-): steps up to a factor e^3 = 20 at first.
+Fronts of grease make the cost many-valleyed (a reading flips from mu_dry to mu_lub as a front
+passes it); a first region of radius 1 (scipy's default at ``z = 0``) ended in a side valley
+of the identifiability campaign, 2 to 5 did not (docs/model.md §8)."""
+PLATEAUS = frozenset({
+    "transport.mu_dry", "transport.mu_lub", "top_of_rail.mu_dry", "top_of_rail.mu_fm",
+})
+"""The friction law's plateaus. With other parameters fitted too, a first stage holds them at
+their start values and fits the others (the fronts' positions), then all are fitted from
+there: readings on the wrong side of a front otherwise pull the plateaus together (mu_dry
+down to mu_lub, where mu no longer depends on grease and the fit is stuck), as the first try
+on a campaign over the whole demo day did."""
 RCOND = 1e-8
 """Eigenvalues of ``H`` below this share of the largest count as zero: an ill-conditioned fit."""
 NULL_SHARE = 0.5
@@ -86,6 +105,10 @@ class FitResult:
     njev: int
     evaluations: int
     """Model runs in all (residual points and Jacobian columns)."""
+    refused: int
+    stages: int
+    """Optimiser runs: 2 when the plateaus were held in a first stage (``PLATEAUS``)."""
+    """Trial points refused without a run: they broke a cross-check (``mu_lub < mu_dry``)."""
     cost_before: float
     cost_after: float
     s2: float
@@ -138,13 +161,22 @@ class _Residuals:
         self.cache: dict[bytes, FloatArray] = {}
         self.predicted: dict[bytes, FloatArray] = {}
         self.evaluations = 0
+        self.invalid = 0
+        self.penalty = math.inf
 
     def _batch(self, points: list[FloatArray]) -> list[FloatArray]:
         missing = [z for z in points if z.tobytes() not in self.cache]
-        if missing:
-            predictions = self.evaluate([self.space.values(z) for z in missing])
-            self.evaluations += len(missing)
-            for z, predicted in zip(missing, predictions, strict=True):
+        runnable = []
+        for z in missing:
+            if self.space.check(self.space.values(z)) is None:
+                runnable.append(z)
+            else:  # refused, not run: a cost above the start's, so the optimiser steps back
+                self.invalid += 1
+                self.cache[z.tobytes()] = np.full_like(self.measured, self.penalty)
+        if runnable:
+            predictions = self.evaluate([self.space.values(z) for z in runnable])
+            self.evaluations += len(runnable)
+            for z, predicted in zip(runnable, predictions, strict=True):
                 self.predicted[z.tobytes()] = predicted
                 self.cache[z.tobytes()] = (self.measured - predicted) / self.sigma
         return [self.cache[z.tobytes()] for z in points]
@@ -152,18 +184,40 @@ class _Residuals:
     def f(self, z: FloatArray) -> FloatArray:
         return self._batch([np.array(z, dtype=np.float64)])[0]
 
-    def jac(self, z: FloatArray) -> FloatArray:
+    def jac(self, z: FloatArray, free: Sequence[int] | None = None) -> FloatArray:
+        """Forward differences of ``f`` at ``z`` in the ``free`` coordinates (default all)."""
         z = np.array(z, dtype=np.float64)
-        steps = FD_STEP * np.maximum(1.0, np.abs(z))
-        steps = np.where(z + steps > self.upper, -steps, steps)
+        chosen = list(range(len(z))) if free is None else list(free)
         points = [z]
-        for j, step in enumerate(steps):
+        for j in chosen:
+            step = FD_STEP * max(1.0, abs(float(z[j])))
             moved = z.copy()
-            moved[j] = z[j] + step
+            moved[j] = z[j] + (-step if z[j] + step > self.upper[j] else step)
             points.append(moved)
         base, *shifted = self._batch(points)
-        columns = [(col - base) / (points[j + 1][j] - z[j]) for j, col in enumerate(shifted)]
+        columns = [
+            (col - base) / (points[k + 1][j] - z[j])
+            for k, (j, col) in enumerate(zip(chosen, shifted, strict=True))
+        ]
         return np.column_stack(columns)
+
+    def solve(
+        self, z_init: FloatArray, free: list[int], loss: Loss, max_nfev: int | None,
+    ) -> tuple[FloatArray, Any]:
+        """``least_squares`` over the ``free`` coordinates of ``z``, the others held."""
+        lower, upper = self.lower[free], self.upper[free]
+
+        def full(y: FloatArray) -> FloatArray:
+            z = z_init.copy()
+            z[free] = y
+            return z
+
+        solution = least_squares(
+            lambda y: self.f(full(y)), z_init[free], jac=lambda y: self.jac(full(y), free),
+            bounds=(lower, upper), method="trf", loss=loss, f_scale=1.0, max_nfev=max_nfev,
+            x_scale=INITIAL_RADIUS,
+        )
+        return full(np.asarray(solution.x, dtype=np.float64)), solution
 
 
 def fit(
@@ -185,14 +239,21 @@ def fit(
     residuals = _Residuals(space, measured, sigma, evaluate)
     z0 = space.z_start()
     f0 = residuals.f(z0)
+    residuals.penalty = 10.0 * (float(np.max(np.abs(f0))) + 1.0)
     before = residuals.predicted[z0.tobytes()]
-    solution = least_squares(
-        residuals.f, z0, jac=residuals.jac, bounds=space.z_bounds(), method="trf",
-        loss=loss, f_scale=1.0, max_nfev=max_nfev,
-    )
-    z = np.asarray(solution.x, dtype=np.float64)
+    everything = list(range(n))
+    fronts = [j for j, name in enumerate(space.names) if name not in PLATEAUS]
+    stages = [fronts, everything] if 0 < len(fronts) < n else [everything]
+    z, nfev, njev = z0, 0, 0
+    for free in stages:
+        z, solution = residuals.solve(z, free, loss, max_nfev)
+        nfev += int(solution.nfev)
+        njev += int(solution.njev or 0)
     jacobian = residuals.jac(z)
     f = residuals.f(z)
+    if residuals.invalid:
+        log.info("%d trial points broke a cross-check of the parameters and were refused",
+                 residuals.invalid)
     rho = loss_terms(loss, f)[0]
     hessian = jacobian.T @ jacobian
     s2 = robust_scale(loss, f, n)
@@ -209,9 +270,11 @@ def fit(
         predicted_after=residuals.predicted[z.tobytes()],
         status=int(solution.status),
         message=str(solution.message),
-        nfev=int(solution.nfev),
-        njev=int(solution.njev or 0),
+        nfev=nfev,
+        njev=njev,
         evaluations=residuals.evaluations,
+        refused=residuals.invalid,
+        stages=len(stages),
         cost_before=float(0.5 * np.sum(loss_terms(loss, f0)[0])),
         cost_after=float(0.5 * np.sum(rho)),
         s2=s2,
@@ -235,15 +298,16 @@ def _estimates(
     cov_z = s2 * (vectors * inverse) @ vectors.T
     null_share = np.sum(vectors[:, null] ** 2, axis=1)
     estimates = {}
+    values = space.values(z)
     for j, name in enumerate(space.names):
-        value = math.exp(float(z[j]))
+        value = values[name]
         if null_share[j] > NULL_SHARE:
             estimates[name] = Estimate(value, None, None, None, identifiable=False)
             continue
         std_z = math.sqrt(max(float(cov_z[j, j]), 0.0))
         bound = schema_bound(name)
-        low = math.exp(float(z[j]) - Z95 * std_z)
-        high = math.exp(float(z[j]) + Z95 * std_z)
+        low = value * math.exp(-Z95 * std_z)
+        high = value * math.exp(Z95 * std_z)
         if bound.low is not None:
             low = max(low, bound.low)
         if bound.high is not None:

@@ -54,14 +54,15 @@ def calibration_json(
                              "f = (measured - predicted) / sigma, psi the loss' derivative",
             "loss": fit.loss,
             "f_scale": 1.0,
-            "scale": "log: z = ln(value); std = value * std_z, [low, high] = "
-                     "exp(z -/+ 1.96 std_z) clipped to the schema's range",
+            "scale": "log: z = ln(value / start); std = value * std_z, [low, high] = "
+                     "value * exp(-/+ 1.96 std_z) clipped to the schema's range",
             "cost_before": fit.cost_before,
             "cost_after": fit.cost_after,
             "optimiser": {
                 "method": "scipy.optimize.least_squares trf",
                 "status": fit.status, "message": fit.message,
                 "nfev": fit.nfev, "njev": fit.njev, "model_runs": fit.evaluations,
+                "refused_points": fit.refused, "stages": fit.stages,
             },
             "days": days,
             "readings": readings,

@@ -2,11 +2,13 @@
 
 Names are the line config's own, dotted: ``transport.k_consume_mg_per_j`` is
 ``parameters.transport.k_consume_mg_per_j`` of ``schemas.line.LineConfig``. Every fittable
-parameter is positive, so the optimiser works on ``z = ln(value)``: a step in ``z`` is a
-relative change, the parameters' different magnitudes (0.003 mg/J beside 0.45) need no
-hand-set scales, and the fit can never leave the positive range. The bounds are the schema's
-own (``schemas.parameters``: ``ge``/``gt``/``le``/``lt``), in ``z``; a strict bound (``gt``,
-``lt``) is moved inside by ``STRICT_MARGIN`` so every point the optimiser tries validates.
+parameter is positive, so the optimiser works on ``z = ln(value / start)``: a step in ``z``
+is a relative change, the parameters' different magnitudes (0.003 mg/J beside 0.45) need no
+hand-set scales, the fit can never leave the positive range, and the start is ``z = 0`` (the
+trust region then starts at a radius of 1, a factor e, not at the size of ``ln(0.003)``).
+The bounds are the schema's own (``schemas.parameters``: ``ge``/``gt``/``le``/``lt``), in
+``z``; a strict bound (``gt``, ``lt``) is moved inside by ``STRICT_MARGIN``. A point that
+breaks a cross-check of the schema (``mu_lub < mu_dry``) is refused by ``check``.
 
 Only one parameter set per line exists in the config (``schemas.line.LineConfig.parameters``):
 there are no per-curve parameters to fit, so calibration is per line (docs/model.md,
@@ -134,10 +136,12 @@ def with_values(config: LineConfig, values: Mapping[str, float]) -> LineConfig:
 
 @dataclass(frozen=True)
 class ParameterSpace:
-    """The fitted parameters in order, and the map between their values and ``z = ln(value)``."""
+    """The fitted parameters in order, and the map between their values and ``z``."""
 
     names: tuple[str, ...]
     start: tuple[float, ...]
+    config: LineConfig
+    """The config the start values are taken from (``check`` validates points against it)."""
 
     @classmethod
     def of(cls, config: LineConfig, names: Sequence[str]) -> "ParameterSpace":
@@ -145,7 +149,7 @@ class ParameterSpace:
         start = []
         for name in names:
             value = config_value(config, name)
-            z_low, z_high = _z_bounds(schema_bound(name))
+            z_low, z_high = _log_bounds(schema_bound(name))
             if not value > 0.0 or not z_low <= math.log(value) <= z_high:
                 raise ParameterError(
                     f"{name} starts at {value}, outside the range a fit can take "
@@ -153,23 +157,35 @@ class ParameterSpace:
                     "start value inside it in the line config"
                 )
             start.append(value)
-        return cls(tuple(names), tuple(start))
+        return cls(tuple(names), tuple(start), config)
 
     def z_start(self) -> FloatArray:
-        """The start point in ``z``."""
-        return np.log(np.asarray(self.start, dtype=np.float64))
+        """The start point in ``z``: the origin."""
+        return np.zeros(len(self.names))
 
     def z_bounds(self) -> tuple[FloatArray, FloatArray]:
         """Lower and upper bounds in ``z`` (``-inf`` where the schema's low bound is 0)."""
-        pairs = [_z_bounds(schema_bound(name)) for name in self.names]
-        return (np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+        pairs = [_log_bounds(schema_bound(name)) for name in self.names]
+        shift = np.log(np.asarray(self.start, dtype=np.float64))
+        return (np.array([p[0] for p in pairs]) - shift, np.array([p[1] for p in pairs]) - shift)
 
     def values(self, z: FloatArray) -> dict[str, float]:
         """The parameter values of a point ``z``."""
-        return {name: float(math.exp(float(v))) for name, v in zip(self.names, z, strict=True)}
+        return {
+            name: float(start * math.exp(float(v)))
+            for name, start, v in zip(self.names, self.start, z, strict=True)
+        }
+
+    def check(self, values: Mapping[str, float]) -> str | None:
+        """Why a point is not a valid parameter set of the config (None if it is)."""
+        try:
+            with_values(self.config, values)
+        except ParameterError as exc:
+            return str(exc)
+        return None
 
 
-def _z_bounds(bound: Bound) -> tuple[float, float]:
+def _log_bounds(bound: Bound) -> tuple[float, float]:
     low = -math.inf if bound.low is None or bound.low <= 0.0 else math.log(bound.low)
     high = math.inf if bound.high is None else math.log(bound.high)
     if bound.strict_low and math.isfinite(low):

@@ -125,9 +125,12 @@ def test_parameter_names_default_per_interface_and_unknown_ones_are_refused() ->
 
 def test_the_scaled_space_keeps_the_schema_bounds(config: LineConfig) -> None:
     space = ParameterSpace.of(config, ("transport.s_wheel", "transport.k_consume_mg_per_j"))
-    low, high = space.z_bounds()
-    assert high[0] < 0.0 and math.exp(high[0]) < 1.0  # s_wheel < 1 (lt): strictly inside
-    assert low[1] == -math.inf and high[1] == 0.0  # k_consume in [0, 1]: log of 0 is -inf
+    low, high = space.z_bounds()  # z = ln(value / start)
+    assert space.values(high)["transport.s_wheel"] < 1.0  # s_wheel < 1 (lt): strictly inside
+    assert high[0] == pytest.approx(math.log(1.0 / 0.75), abs=1e-8)
+    assert low[1] == -math.inf  # k_consume in [0, 1]: the log of 0 is -inf
+    assert high[1] == pytest.approx(math.log(1.0 / 0.003), rel=1e-15)
+    assert space.z_start().tolist() == [0.0, 0.0]
     assert space.values(space.z_start()) == pytest.approx(
         {n: config_value(config, n) for n in space.names}, rel=1e-15
     )
@@ -136,3 +139,40 @@ def test_the_scaled_space_keeps_the_schema_bounds(config: LineConfig) -> None:
                           ("transport.k_consume_mg_per_j",))
     with pytest.raises(ParameterError, match="mu_lub .* must be below mu_dry"):
         with_values(config, {"transport.mu_lub": 0.5})
+
+
+def test_residual_figures_are_measured_minus_predicted_by_group() -> None:
+    from schemas.measurements import FrictionReading
+    from services.tools.calibrate.stats import residual_stats
+
+    def reading(k: int, track: str, interface: str, mu: float, sigma: float) -> FrictionReading:
+        return FrictionReading(kind="friction", event_id=f"r{k}", time_ns=k, track=track,
+                               rail="right", chainage_m=700.0, interface=interface,  # type: ignore[arg-type]
+                               mu=mu, sigma=sigma, instrument="hand_tribometer")
+
+    readings = [reading(0, "T1", "gauge_face", 0.20, 0.02), reading(1, "T1", "gauge_face", 0.30, 0.05),
+                reading(2, "T2", "top_of_rail", 0.40, 0.04)]
+    stats = residual_stats(readings, ["C4", "C4", "tangent"], np.array([0.15, 0.35, 0.40]))
+    # by hand: residuals 0.05, -0.05, 0; normalised 2.5, -1, 0
+    assert stats["count"] == 3
+    assert stats["bias"] == pytest.approx(0.0, abs=1e-15)
+    assert stats["rms"] == pytest.approx(math.sqrt((0.05**2 * 2) / 3))
+    assert stats["rms_normalised"] == pytest.approx(math.sqrt((2.5**2 + 1.0) / 3))
+    assert stats["per_curve"]["T1/C4"]["bias"] == pytest.approx(0.0, abs=1e-15)
+    assert stats["per_curve"]["T2/tangent"] == {"count": 1, "bias": 0.0, "rms": 0.0,
+                                                "rms_normalised": 0.0}
+    assert stats["per_interface"]["gauge_face"]["rms"] == pytest.approx(0.05)
+    one = residual_stats(readings[:1], ["C4"], np.array([0.15]))
+    assert one["bias"] == pytest.approx(0.05)  # measured above predicted: positive
+
+
+def test_a_step_across_mu_lub_below_mu_dry_is_refused_and_the_fit_goes_on(config: LineConfig) -> None:
+    # the unconstrained optimum has mu_lub (intercept 0.3) above mu_dry (slope 0.1): refused
+    x = np.linspace(0.0, 1.0, 20)
+    names = ("transport.mu_dry", "transport.mu_lub")
+    space = ParameterSpace.of(config, names)
+    result = fit(space, 0.1 * x + 0.3, np.full_like(x, 0.02), _linear(x, names), loss="linear")
+    assert result.refused > 0
+    values = {n: e.value for n, e in result.estimates.items()}
+    assert space.check(values) is None and values["transport.mu_lub"] < values["transport.mu_dry"]
+    assert result.cost_after < result.cost_before
