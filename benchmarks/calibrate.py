@@ -6,7 +6,9 @@ test_calibrate_synthetic.py``, sigma 0.01, seed 1), then runs ``lubtwin calibrat
 process with the default parameter set for gauge-face readings (the five ``transport.*``)
 from the line's defaults, with ``--jobs 2`` and ``--jobs 1``, and prints per campaign the
 wall time from process start to exit, the model runs, the optimiser's steps, the 1/2-job
-ratio, and whether both wrote the same ``calibration.json``.
+ratio, the CPU time of the process and its workers (on a machine other work shares, the
+wall times say little; the CPU time does not depend on it), and whether both wrote the same
+``calibration.json``.
 
 Two campaigns: ``morning`` (readings 05:10-06:30, as a field team walks the curves before
 the peak: each model run replays the day only up to the last reading) and ``day`` (readings
@@ -21,6 +23,7 @@ Run: ``.venv/bin/python benchmarks/calibrate.py [--campaign morning|day|both] [-
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -43,8 +46,16 @@ CAMPAIGNS = {
 TARGET_S = 60.0
 
 
-def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int, params: str | None) -> float:
-    """Wall time of one ``lubtwin calibrate`` process, start to exit (s)."""
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_cli(
+    csv_path: Path, config_path: Path, out: Path, jobs: int, params: str | None,
+) -> tuple[float, float]:
+    """Wall time and CPU time (its workers included) of one ``lubtwin calibrate`` process (s)."""
+    cpu_before = _children_cpu_s()
     started = time.perf_counter()
     extra = [] if params is None else ["--params", params]
     done = subprocess.run(
@@ -56,7 +67,7 @@ def run_cli(csv_path: Path, config_path: Path, out: Path, jobs: int, params: str
     wall = time.perf_counter() - started
     if done.returncode != 0:
         sys.exit(f"calibrate failed ({done.returncode}): {done.stderr}")
-    return wall
+    return wall, _children_cpu_s() - cpu_before
 
 
 def bench(name: str, work: Path, params: str | None) -> bool:
@@ -64,10 +75,12 @@ def bench(name: str, work: Path, params: str | None) -> bool:
     times = CAMPAIGNS[name]
     per_time = 50 // len(times)
     campaign = synthetic_campaign(work, TRUTH, times, per_time, 0.01, seed=1)
-    walls = {
+    runs = {
         jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs, params)
         for jobs in (2, 1)
     }
+    walls = {jobs: wall for jobs, (wall, _) in runs.items()}
+    cpus = {jobs: cpu for jobs, (_, cpu) in runs.items()}
     texts = {jobs: (work / f"out{jobs}" / "calibration.json").read_text() for jobs in walls}
     document = json.loads(texts[2])
     meta = document["meta"]
@@ -78,6 +91,9 @@ def bench(name: str, work: Path, params: str | None) -> bool:
     print(f"  wall, 2 workers: {walls[2]:.1f} s (target <= {TARGET_S:.0f} s: "
           f"{'met' if walls[2] <= TARGET_S else 'NOT met'})")
     print(f"  wall, 1 worker:  {walls[1]:.1f} s; ratio 1/2 workers {walls[1] / walls[2]:.2f}")
+    print(f"  CPU time (process and workers): {cpus[2]:.1f} s with 2 workers, {cpus[1]:.1f} s "
+          f"with 1; on 2 idle cores the 2-worker wall would be about "
+          f"{max(cpus[2] / 2, cpus[1] * 0.5):.0f}-{cpus[1]:.0f} s")
     print(f"  model runs {meta['optimiser']['model_runs']}, optimiser nfev "
           f"{meta['optimiser']['nfev']}, njev {meta['optimiser']['njev']}: "
           f"{meta['optimiser']['message']}")

@@ -29,7 +29,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         help="fit the line's model parameters to field readings over recorded days",
         description="Replay recorded day files through the twin with trial parameter sets and "
         "fit the parameters to the readings of --measurements (robust least squares on "
-        "(measured - predicted) / sigma), with a standard deviation and a 95 %% interval for "
+        "(measured - predicted) / sigma), with a standard deviation and a 95 % interval for "
         "each. Writes calibration.json, parameters.yaml (a fragment for the line config) and "
         "measured_vs_predicted.png to --out.",
     )

@@ -68,8 +68,13 @@ down to mu_lub, where mu no longer depends on grease and the fit is stuck), as t
 on a campaign over the whole demo day did."""
 RCOND = 1e-8
 """Eigenvalues of ``H`` below this share of the largest count as zero: an ill-conditioned fit."""
-NULL_SHARE = 0.5
-"""A parameter whose squared loadings on the null eigenvectors sum above this is not identifiable."""
+NULL_SHARE = 0.05
+"""A parameter whose squared loadings on the null eigenvectors sum above this share is marked
+not identifiable: the pseudo-inverse would leave out of its std the direction the readings do
+not see (a fit of all five gauge-face parameters over the demo day left c_per_mg undetermined
+and gave k_consume, which trades against it, a std 13 times too small)."""
+MAX_LOG_SPREAD = 700.0
+"""Largest ``1.96 std_z`` turned into an interval (``exp`` of more overflows a float)."""
 Z95 = 1.959963984540054
 """Two-sided 95 % quantile of the normal distribution."""
 
@@ -295,7 +300,9 @@ def _estimates(
     condition = math.inf if smallest <= 0.0 else largest / smallest
     inverse = np.zeros_like(eigenvalues)
     inverse[~null] = 1.0 / eigenvalues[~null]
-    cov_z = s2 * (vectors * inverse) @ vectors.T
+    scale = s2 if math.isfinite(s2) else math.nan  # no scale: no std (below)
+    with np.errstate(invalid="ignore"):
+        cov_z = scale * (vectors * inverse) @ vectors.T
     null_share = np.sum(vectors[:, null] ** 2, axis=1)
     estimates = {}
     values = space.values(z)
@@ -305,9 +312,13 @@ def _estimates(
             estimates[name] = Estimate(value, None, None, None, identifiable=False)
             continue
         std_z = math.sqrt(max(float(cov_z[j, j]), 0.0))
+        if not math.isfinite(std_z):  # no residual scale (every reading beyond the loss' reach)
+            estimates[name] = Estimate(value, None, None, None, identifiable=False)
+            continue
         bound = schema_bound(name)
-        low = value * math.exp(-Z95 * std_z)
-        high = value * math.exp(Z95 * std_z)
+        spread = min(Z95 * std_z, MAX_LOG_SPREAD)
+        low = value * math.exp(-spread)
+        high = value * math.exp(spread)
         if bound.low is not None:
             low = max(low, bound.low)
         if bound.high is not None:

@@ -49,7 +49,7 @@ def calibration_json(
             "identifiable": {name: e.identifiable for name, e in fit.estimates.items()},
             "ill_conditioned": fit.ill_conditioned,
             "condition_number": fit.condition if np.isfinite(fit.condition) else None,
-            "s2": fit.s2,
+            "s2": fit.s2 if np.isfinite(fit.s2) else None,
             "s2_definition": "Huber (1981) 7.6: K^2 [sum psi(f)^2 / (m - n)] / mean(psi'(f))^2, "
                              "f = (measured - predicted) / sigma, psi the loss' derivative",
             "loss": fit.loss,
