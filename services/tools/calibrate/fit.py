@@ -57,7 +57,10 @@ INITIAL_RADIUS = 3.0
 """The optimiser's first trust region, in ``z`` (-): steps up to a factor e^3 = 20 at first.
 Fronts of grease make the cost many-valleyed (a reading flips from mu_dry to mu_lub as a front
 passes it); a first region of radius 1 (scipy's default at ``z = 0``) ended in a side valley
-of the identifiability campaign, 2 to 5 did not (docs/model.md §8)."""
+of the identifiability campaign, 2 to 5 did not. Neither it nor a coarse start grid (tried:
+each front parameter at half, once and twice its start) found the truth of the all-day
+campaign of ``benchmarks/calibrate.py`` with two parameters: both ended on the plateau where
+every walk is saturated (docs/model.md §8)."""
 PLATEAUS = frozenset({
     "transport.mu_dry", "transport.mu_lub", "top_of_rail.mu_dry", "top_of_rail.mu_fm",
 })
@@ -169,7 +172,8 @@ class _Residuals:
         self.invalid = 0
         self.penalty = math.inf
 
-    def _batch(self, points: list[FloatArray]) -> list[FloatArray]:
+    def batch(self, points: list[FloatArray]) -> list[FloatArray]:
+        """``f`` at each point, the points not yet known run as one batch."""
         missing = [z for z in points if z.tobytes() not in self.cache]
         runnable = []
         for z in missing:
@@ -187,7 +191,7 @@ class _Residuals:
         return [self.cache[z.tobytes()] for z in points]
 
     def f(self, z: FloatArray) -> FloatArray:
-        return self._batch([np.array(z, dtype=np.float64)])[0]
+        return self.batch([np.array(z, dtype=np.float64)])[0]
 
     def jac(self, z: FloatArray, free: Sequence[int] | None = None) -> FloatArray:
         """Forward differences of ``f`` at ``z`` in the ``free`` coordinates (default all)."""
@@ -199,7 +203,7 @@ class _Residuals:
             moved = z.copy()
             moved[j] = z[j] + (-step if z[j] + step > self.upper[j] else step)
             points.append(moved)
-        base, *shifted = self._batch(points)
+        base, *shifted = self.batch(points)
         columns = [
             (col - base) / (points[k + 1][j] - z[j])
             for k, (j, col) in enumerate(zip(chosen, shifted, strict=True))
@@ -263,9 +267,9 @@ def fit(
     hessian = jacobian.T @ jacobian
     s2 = robust_scale(loss, f, n)
     estimates, condition, ill = _estimates(space, z, hessian, s2)
-    if ill:
-        log.warning(
-            "the readings do not determine every parameter (condition number of J^T W J "
+    if ill:  # said again by the command's report
+        log.info(
+            "the readings do not determine every parameter (condition number of J^T J "
             "%.3g): %s", condition,
             ", ".join(name for name, e in estimates.items() if not e.identifiable) or "none singly",
         )

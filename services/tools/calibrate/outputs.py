@@ -102,7 +102,7 @@ def write_outputs(
 def measured_vs_predicted_figure(readings: list[FrictionReading], fit: FitResult) -> Any:
     """Measured against predicted mu, before and after the fit, one row per interface."""
     interfaces = [i for i in INTERFACE_TITLES if any(r.interface == i for r in readings)]
-    fig, axes = plt.subplots(len(interfaces), 2, figsize=(10.0, 5.2 * len(interfaces)),
+    fig, axes = plt.subplots(len(interfaces), 2, figsize=(10.0, 5.6 * len(interfaces)),
                              squeeze=False)
     measured = np.array([r.mu for r in readings])
     sigma = np.array([r.sigma for r in readings])

@@ -181,10 +181,12 @@ def test_a_step_across_mu_lub_below_mu_dry_is_refused_and_the_fit_goes_on(config
 def test_a_fit_with_no_residual_scale_reports_no_interval_instead_of_failing(
     config: LineConfig,
 ) -> None:
+    from services.tools.calibrate.fit import _estimates
+
     # huber: every reading more than one sigma off has psi' = 0, so s^2 is unbounded
-    x = np.linspace(0.0, 1.0, 12)
-    measured = 0.3 * x + 0.6 + np.where(np.arange(12) % 2 == 0, 0.5, -0.5)
-    space = ParameterSpace.of(with_values(config, {A: 0.45, B: 0.5}), (A, B))
-    result = fit(space, measured, np.full_like(x, 0.02), _linear(x), loss="huber")
-    assert result.s2 == math.inf
-    assert all(not e.identifiable and e.std is None for e in result.estimates.values())
+    assert robust_scale("huber", np.array([2.0, -3.0, 5.0]), 1) == math.inf
+    space = ParameterSpace.of(config, (A, B))
+    estimates, _, _ = _estimates(space, np.zeros(2), np.eye(2), math.inf)
+    assert all(not e.identifiable and e.std is None for e in estimates.values())
+    huge, _, _ = _estimates(space, np.zeros(2), np.eye(2) * 1e-300, 1.0)  # std_z ~ 1e150
+    assert all(e.high is not None and e.high <= 1.0e3 for e in huge.values())  # clipped, no overflow
