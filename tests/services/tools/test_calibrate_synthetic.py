@@ -129,3 +129,24 @@ def test_the_calibration_predicts_each_reading_as_the_field_at_its_time(tmp_path
     assert problem.predict({"transport.s_wheel": 0.75}).tolist() != campaign.true_mu
     assert problem.predict(truth).tolist() == campaign.true_mu
     assert len(set(campaign.true_mu)) > 3  # not all dry or saturated: the check means something
+
+
+def test_a_day_cut_after_its_last_reading_predicts_as_the_whole_day(tmp_path: Path) -> None:
+    """The calibration stops a day at its last reading: the whole day, fed to a handler of its
+    own with the readings sent in their time order, gives the same residuals."""
+    from services.core.inputs import parse_event
+    from services.tools.replay.day import start_handler
+
+    truth = {"transport.k_consume_mg_per_j": 0.0045, "transport.s_wheel": 0.6}
+    campaign = synthetic_campaign(tmp_path, truth, [(5, 40), (6, 0)], 5, 0.01, seed=5)
+    readings = read_readings(campaign.csv_path, LineModel(campaign.config)).friction
+    problem = Problem(ProblemSpec((DEMO_DAY,), campaign.config, tuple(readings)))
+    day = open_day(DEMO_DAY)
+    handler = start_handler(day, LineModel(with_values(campaign.config, truth)))
+    waiting = sorted(readings, key=lambda r: r.time_ns)
+    for record in day.inputs():
+        while waiting and waiting[0].time_ns < record.event_time_ns:
+            handler.handle(waiting.pop(0))
+        handler.handle(parse_event(record.kind, record.payload))
+    kept = handler.residuals.residuals
+    assert [kept[r.event_id].predicted for r in readings] == problem.predict(truth).tolist()
