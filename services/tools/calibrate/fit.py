@@ -73,9 +73,9 @@ RCOND = 1e-8
 """Eigenvalues of ``H`` below this share of the largest count as zero: an ill-conditioned fit."""
 NULL_SHARE = 0.05
 """A parameter whose squared loadings on the null eigenvectors sum above this share is marked
-not identifiable: the pseudo-inverse would leave out of its std the direction the readings do
-not see (a fit of all five gauge-face parameters over the demo day left c_per_mg undetermined
-and gave k_consume, which trades against it, a std 13 times too small)."""
+not identifiable: the pseudo-inverse leaves that direction out of its std. Assumption (a
+threshold, no source). It does not catch a parameter that trades against an undetermined one
+along a curved valley: docs/model.md §8 gives the case (k_consume beside c_per_mg)."""
 MAX_LOG_SPREAD = 700.0
 """Largest ``1.96 std_z`` turned into an interval (``exp`` of more overflows a float)."""
 Z95 = 1.959963984540054

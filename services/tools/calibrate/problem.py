@@ -9,6 +9,9 @@ prediction from the state as of that time (``twin.observation``), exactly as the
 does for a reading that arrives on the bus: calibration and the live twin agree by
 construction. A function of ``values`` alone: the same bits in any process.
 
+A day file's own recorded readings (``events/measurement`` in a daemon's log) are not fed;
+the readings are those of the readings file.
+
 **Restricted to what the readings need.** Inputs of a day after its last reading's event time
 cannot change any prediction (a reading meets the state as of its time), so they are not fed.
 Tracks are not split: a train's wheels carry grease from one track to the next
@@ -42,6 +45,9 @@ from twin.line_model import LineModel
 
 FloatArray = npt.NDArray[np.float64]
 NS = 1_000_000_000
+RECORDED_READINGS = "measurement"
+"""Inputs of this kind in a day file (readings a daemon logged) are not fed: the readings a
+calibration fits are those of its readings file (open loop they change no state anyway)."""
 MAX_AFTER_DAY_S = 86_400.0
 """A reading up to this long after a day file's last input still belongs to it (s)."""
 
@@ -154,7 +160,7 @@ class Problem:
                 continue
             while pending and self.readings[pending[0]].time_ns < record.event_time_ns:
                 merged.append(pending.pop(0))
-            if record.kind not in INPUT_KINDS:
+            if record.kind not in INPUT_KINDS or record.kind == RECORDED_READINGS:
                 continue
             try:
                 merged.append(parse_event(record.kind, record.payload))
