@@ -150,3 +150,28 @@ def test_a_day_cut_after_its_last_reading_predicts_as_the_whole_day(tmp_path: Pa
         handler.handle(parse_event(record.kind, record.payload))
     kept = handler.residuals.residuals
     assert [kept[r.event_id].predicted for r in readings] == problem.predict(truth).tolist()
+
+
+def test_a_day_files_own_recorded_readings_are_not_fed(tmp_path: Path) -> None:
+    """A daemon's log holds the readings it took (events/measurement): the calibration fits
+    those of its readings file only, so a recorded copy of one is not a duplicate of it."""
+    from services.log.day_file import write_day_file
+    from services.log.records import InputRecord
+
+    truth = {"transport.s_wheel": 0.6}
+    campaign = synthetic_campaign(tmp_path, truth, [(5, 40)], 4, 0.01, seed=9)
+    readings = read_readings(campaign.csv_path, LineModel(campaign.config)).friction
+    day = open_day(DEMO_DAY)
+    recorded = readings[0]
+    records = [r for r in day.inputs() if r.event_time_ns < recorded.time_ns + 600 * 10**9]
+    at = next(k for k, r in enumerate(records) if r.event_time_ns > recorded.time_ns)
+    records.insert(at, InputRecord(
+        "measurement", "lubtwin/demo/events/measurement", recorded.model_dump_json().encode(),
+        recorded.time_ns, recorded.time_ns,
+    ))
+    logged = tmp_path / "logged.mcap"
+    write_day_file(logged, day.config(), records, snapshot=day.snapshot)
+    assert sum(r.kind == "measurement" for r in open_day(logged).inputs()) == 1
+    from_log = Problem(ProblemSpec((logged,), campaign.config, tuple(readings)))
+    bundled = Problem(ProblemSpec((DEMO_DAY,), campaign.config, tuple(readings)))
+    assert from_log.predict(truth).tolist() == bundled.predict(truth).tolist()
