@@ -15,7 +15,11 @@ the readings are those of the readings file.
 **Restricted to what the readings need.** Inputs of a day after its last reading's event time
 cannot change any prediction (a reading meets the state as of its time), so they are not fed.
 Tracks are not split: a train's wheels carry grease from one track to the next
-(``parameters.wheels.memory``; the demo's trains circulate over T1 and T2).
+(``parameters.wheels.memory``; the demo's trains circulate over T1 and T2). Without wheel
+memory the tracks' states are independent, but the handler's event-time windows (reorder,
+dispense wait, dedupe) run on the line's one watermark, which every track's events move: a
+run of one track's events could place a late event otherwise than the daemon did, so even
+then every track is fed.
 
 **Days.** A reading belongs to the last day file whose first input is not later than it
 (within ``MAX_AFTER_DAY_S`` of that file's last input); each day starts from its own recorded
