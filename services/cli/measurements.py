@@ -17,8 +17,10 @@ from pathlib import Path
 import zenoh
 
 from schemas.loading import ConfigError, load_line
+from services.bus.keys import KeyChunkError, check_chunk
 from services.cli.exits import EXIT_NOT_ALL_ACCEPTED, fail
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
+from services.core.handler import HandlerSettings
 from services.tools.measurements_file import (
     MAX_ROWS,
     FileReading,
@@ -73,6 +75,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
                      "(default 30 s; twice, then they are reported unanswered)")
     imp.add_argument("--daemon-wait-s", type=float, default=60.0, metavar="S",
                      help="--publish: how long to wait for a twin that went away (default 60)")
+    imp.add_argument("--reorder-window", type=float, default=None, metavar="S",
+                     help="--publish: the daemon's reorder window, if not the default "
+                     f"{HandlerSettings().reorder_window_s:g} s: readings older than it behind "
+                     "the twin's newest event are predicted from its newest state (warned)")
     imp.add_argument("--residual-wait", type=float, default=2.0, metavar="S",
                      help="--publish: how long to wait for the residuals after the acks "
                      "(default 2 s)")
@@ -99,6 +105,7 @@ def _line_model(args: argparse.Namespace) -> LineModel | None:
 def command(args: argparse.Namespace) -> int:
     """``lubtwin measurements import``."""
     try:
+        _check_options(args)
         if args.journal is not None:
             return _journal(args)
         line = _line_model(args)
@@ -114,11 +121,25 @@ def command(args: argparse.Namespace) -> int:
                 session, args.line, readings, max_in_flight=args.max_in_flight,
                 answer_timeout_s=args.answer_timeout, daemon_wait_s=args.daemon_wait_s,
                 residual_wait_s=args.residual_wait,
+                reorder_window_s=(HandlerSettings().reorder_window_s if args.reorder_window is None
+                                  else args.reorder_window),
                 notify=lambda text: print(f"lubtwin {COMMAND}: {text}", file=sys.stderr, flush=True),
             )
         return _print(report)
-    except (MeasurementFileError, PublishError, JournalImportError, OSError) as exc:
+    except (MeasurementFileError, PublishError, JournalImportError, KeyChunkError, OSError) as exc:
         return fail(COMMAND, exc)
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse a line id that cannot be a bus key chunk and out-of-range numbers, before any I/O."""
+    if args.line is not None:
+        check_chunk(args.line, "line id (--line)")
+    if args.max_in_flight < 1:
+        raise PublishError(f"--max-in-flight must be at least 1, got {args.max_in_flight}")
+    for option, value in (("--answer-timeout", args.answer_timeout), ("--daemon-wait-s", args.daemon_wait_s),
+                          ("--residual-wait", args.residual_wait), ("--reorder-window", args.reorder_window)):
+        if value is not None and not 0 <= value <= 86_400:
+            raise PublishError(f"{option} must be seconds from 0 to 86400, got {value:g}")
 
 
 def _journal(args: argparse.Namespace) -> int:

@@ -23,9 +23,10 @@ import zenoh
 from pydantic import ValidationError
 
 from schemas.measurements import Residual
-from services.bus.client import DaemonPresence, TwinClient
+from services.bus.client import BusClientError, DaemonPresence, TwinClient
 from services.bus.codec import ENCODING_JSON, decode_ack, decode_error_report
 from services.bus.keys import LineKeys
+from services.core.handler import HandlerSettings
 from services.tools.measurements_file import FileReading
 
 PRESENCE_TIMEOUT_S = 2.0
@@ -125,6 +126,9 @@ class PublishReport:
     residuals: list[Residual]
     resent: int = 0
     outages: int = 0
+    resent_rows: set[int] = field(default_factory=set)
+    """Indices (in file order) of the readings sent more than once."""
+    warnings: list[str] = field(default_factory=list)
     verb: str = "sent"
     destination: str | None = None
     """Where the readings went (default the line's measurement topic)."""
@@ -153,11 +157,18 @@ class PublishReport:
         """The report printed at the end."""
         root = LineKeys(self.line).root
         where = self.destination or f"{root}/events/measurement"
-        out = [f"{self.verb} {len(self.outcomes)} readings to {where}: "
+        out = [f"warning: {text}" for text in self.warnings]
+        out += [f"{self.verb} {len(self.outcomes)} readings to {where}: "
                f"{self.count('applied')} applied, {self.count('duplicate')} duplicates (held "
                f"already), {self.count('rejected')} rejected, {self.count('unanswered')} unanswered"]
         if self.outages or self.resent:
             out.append(f"the twin went away {self.outages} time(s); {self.resent} readings re-sent")
+            again = [self.outcomes[i] for i in sorted(self.resent_rows) if i < len(self.outcomes)]
+            held = [o.row for o in again if o.status == "duplicate"]
+            if held:
+                out.append(f"  {len(held)} re-sent readings (rows {', '.join(map(str, held[:10]))}"
+                           f"{' ...' if len(held) > 10 else ''}) were answered as duplicates: "
+                           "most likely their first copy was applied and its ack lost")
         for o in self.outcomes:
             if o.status == "rejected":
                 out.append(f"  row {o.row} ({o.event_id}): rejected: {o.reason}")
@@ -186,6 +197,7 @@ def publish_readings(
     answer_timeout_s: float = 30.0,
     daemon_wait_s: float = 60.0,
     residual_wait_s: float = 2.0,
+    reorder_window_s: float = HandlerSettings().reorder_window_s,
     notify: Callable[[str], None] | None = None,
 ) -> PublishReport:
     """Send every reading to ``line``'s twin and wait for its answers (module docs)."""
@@ -200,10 +212,11 @@ def publish_readings(
             "the line, check --connect, or validate the file alone with --check"
         )
     answers = _Answers(frozenset(r.event.event_id for r in readings))
+    warnings = late_warnings(client, readings, reorder_window_s)
     payloads = [r.event.model_dump_json(exclude_none=True).encode() for r in readings]
     declared: list[Any] = []
     presence = DaemonPresence(session, line)
-    report = PublishReport(line, [], [])
+    report = PublishReport(line, [], [], warnings=warnings)
     try:
         declared.append(session.declare_subscriber(keys.acks, answers.on_ack))
         declared.append(session.declare_subscriber(keys.errors, answers.on_error))
@@ -216,15 +229,18 @@ def publish_readings(
         time.sleep(SETTLE_S)
         presence.present.wait(PRESENCE_TIMEOUT_S)
 
-        def open_ids(upto: int) -> list[int]:
-            return [i for i in range(upto) if not answers.answered(readings[i].event.event_id)]
+        pending: list[int] = []  # sent and not answered yet: at most max_in_flight while sending
 
-        def wait_until(at_most: int, upto: int) -> None:
+        def open_ids() -> list[int]:
+            pending[:] = [i for i in pending if not answers.answered(readings[i].event.event_id)]
+            return list(pending)
+
+        def wait_until(at_most: int, *, final: bool = False) -> None:
             resends = 0
             last_change, last_count = time.monotonic(), -1
             with answers.cond:
                 while True:
-                    waiting = open_ids(upto)
+                    waiting = open_ids()
                     if len(waiting) <= at_most:
                         return
                     if not presence.present.is_set():
@@ -242,13 +258,21 @@ def publish_readings(
                                 "readings it holds are answered as duplicates (same ids)"
                             )
                         resends, last_change = 0, time.monotonic()
-                        _resend(publisher, payloads, open_ids(upto), report)
+                        _resend(publisher, payloads, open_ids(), report)
                         continue
                     if len(waiting) != last_count:
                         last_change, last_count = time.monotonic(), len(waiting)
                     elif time.monotonic() - last_change >= answer_timeout_s:
                         if resends >= RESENDS:
-                            return  # the rest is reported unanswered
+                            if final:
+                                return  # the rest is reported unanswered
+                            raise PublishError(
+                                f"the twin on {keys.root} stopped answering: {len(waiting)} readings "
+                                f"without an ack or error after {RESENDS + 1} sends, "
+                                f"{answer_timeout_s:g} s apart; {len(answers.acks)} were "
+                                "acknowledged. Run the same import again: the readings it holds "
+                                "are answered as duplicates (same ids)"
+                            )
                         resends += 1
                         tell(f"{len(waiting)} readings without an answer for "
                              f"{answer_timeout_s:g} s: sending them again")
@@ -257,9 +281,11 @@ def publish_readings(
                     answers.cond.wait(timeout=0.2)
 
         for index, payload in enumerate(payloads):
-            wait_until(max_in_flight - 1, index)
+            wait_until(max_in_flight - 1)
             publisher.put(payload)
-        wait_until(0, len(payloads))
+            with answers.cond:
+                pending.append(index)
+        wait_until(0, final=True)
         applied = _outcomes(readings, answers, report)
         deadline = time.monotonic() + residual_wait_s
         with answers.cond:
@@ -271,6 +297,32 @@ def publish_readings(
         for entity in reversed(declared):
             entity.undeclare()
     return report
+
+
+def late_warnings(
+    client: TwinClient, readings: Sequence[FileReading], reorder_window_s: float,
+) -> list[str]:
+    """A warning if readings are older than the twin's roll-back window (else none).
+
+    The twin places a reading in event time only within its reorder window behind its
+    newest event time (``services.core.ordering``); an older one is predicted from the
+    twin's newest state, so its residual compares it with the rail as it is now.
+    """
+    try:
+        watermark = int(client.summary().get("event_time_ns", 0))
+    except (BusClientError, TypeError, ValueError):
+        return []
+    oldest = watermark - int(reorder_window_s * 1e9)
+    late = [r for r in readings if r.event.time_ns < oldest]
+    if not late:
+        return []
+    rows = ", ".join(str(r.row) for r in late[:10]) + (" ..." if len(late) > 10 else "")
+    return [
+        f"{len(late)} readings (rows {rows}) are older than the twin's roll-back window "
+        f"({reorder_window_s:g} s behind its newest event, the daemon's --reorder-window): it "
+        "predicts them from its newest state, not from the state at their own time, so their "
+        "residuals compare them with the rail as it is now"
+    ]
 
 
 def _await_return(
@@ -291,6 +343,7 @@ def _resend(publisher: zenoh.Publisher, payloads: list[bytes], indices: list[int
     for i in indices:
         publisher.put(payloads[i])
     report.resent += len(indices)
+    report.resent_rows.update(indices)
 
 
 def _outcomes(readings: Sequence[FileReading], answers: _Answers, report: PublishReport) -> set[str]:
