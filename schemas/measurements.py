@@ -231,6 +231,16 @@ class Residual(BaseModel):
     residual: float
     normalised: float
     seq: int = Field(ge=0)
+    as_of: Literal["event_time", "arrival"] = Field(
+        "event_time",
+        description="The state predicted from: as of the reading's event time, or (a reading "
+        "older than the reading horizon, services.core.reading_horizon) the newest at arrival.",
+    )
+    age_s: float | None = Field(
+        None, ge=0.0,
+        description="For as_of 'arrival': how far the reading's time lay behind the watermark "
+        "when it came (s).",
+    )
 
 
 class CurveResiduals(BaseModel):

@@ -76,6 +76,12 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "re-applies up to K - 1 items more; the result is the same for every K",
     )
     parser.add_argument(
+        "--reading-horizon-h", type=float, default=None, metavar="H",
+        help="event time behind the watermark within which a late field reading is predicted "
+        "from the state as of its time (default 48 h; LUBTWIN_READING_HORIZON_S in s); older "
+        "ones from the newest state, marked as_of arrival; 0: none",
+    )
+    parser.add_argument(
         "--confirm-timeout", type=float, default=None, metavar="S",
         help="event time a desired lubricator setting may wait for its unit's report before "
         "it is flagged unconfirmed (default 900 s)",
@@ -173,6 +179,8 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["reorder_window_s"] = args.reorder_window
     if args.dispense_wait is not None:
         changes["dispense_wait_s"] = args.dispense_wait
+    if args.reading_horizon_h is not None:
+        changes["reading_horizon_s"] = args.reading_horizon_h * 3600.0
     if args.from_mcap is not None:
         changes["from_mcap"] = args.from_mcap
     options = {

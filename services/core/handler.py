@@ -52,6 +52,7 @@ from services.core.inputs import (
 )
 from services.core.ordering import EventTimeline
 from services.core.outputs import Counters, FieldUpdate, Outputs, track_fields
+from services.core.reading_horizon import READING_HORIZON_S, ReadingHorizon
 from services.core.residuals import MAX_RESIDUALS, ResidualStore
 from twin.energy_attribution import attribute_energy
 from twin.model import PassageResult, TwinError, TwinModel
@@ -71,6 +72,7 @@ class HandlerSettings:
     health_tolerance: float = 0.25
     confirm_timeout_s: float = CONFIRM_TIMEOUT_S
     checkpoint_every: int = CHECKPOINT_EVERY  # items between kept pre-states (roll-back)
+    reading_horizon_s: float = READING_HORIZON_S  # late readings at event time (0: none)
 
 
 def event_time_ns(event: Event) -> int:
@@ -99,6 +101,10 @@ class TwinHandler:
             checkpoint_every=self.settings.checkpoint_every,
             replay=self._replay,
         )
+        # readings older than the roll-back window: the state as of their time, rebuilt
+        self.horizon = ReadingHorizon(model.line, int(self.settings.reading_horizon_s * NS))
+        self.timeline.forget = self._forget_items
+        self.timeline.late_reading = self._on_late_reading
         self.health = LineHealth(
             model.settings, self.settings.health_window_trains, self.settings.health_tolerance
         )
@@ -174,6 +180,7 @@ class TwinHandler:
             self.counters.orphan_dispenses += 1
             out.changed_tracks.add(self.model.line.lubricators[orphan.lubricator].track)
         self.timeline.prune()
+        self.horizon.trim(self.watermark_ns)
         self.seen_ids.expire(self.watermark_ns - self.dedupe_horizon_ns)
         self.seq += 1
         for track in sorted(out.changed_tracks):
@@ -226,10 +233,54 @@ class TwinHandler:
         out.changed_tracks.update(tracks)
 
     def _on_measurement(self, reading: Measurement) -> None:
-        """A field reading in its event-time place on its track; it changes no field."""
-        if not self.timeline.place_measurement(reading):
-            log.info("measurement %s came too late for its place: predicted from the newest "
-                     "state", reading.event_id)
+        """A field reading in its event-time place on its track; it changes no field.
+
+        Older than the roll-back window, it is predicted from the reading horizon
+        (``_on_late_reading``).
+        """
+        self.timeline.place_measurement(reading)
+
+    def _forget_items(self, track: str, items: list[AppliedItem]) -> None:
+        """Items leaving the roll-back history go to the reading horizon."""
+        self.horizon.take(
+            track, items, self.model, keep_readings=self.timeline.readings_change_state
+        )
+
+    def _on_late_reading(self, track: str, item: AppliedItem) -> None:
+        """A reading too old for its place in the roll-back history.
+
+        Predicted from the state as of its event time rebuilt by the reading horizon (a copy;
+        the live model is not touched); beyond the horizon (older than ``reading_horizon_s``
+        or its byte cap), from the newest state, marked ``as_of="arrival"`` with its age, and
+        counted. The reading is not kept in the history: a later roll-back does not re-apply
+        it (its state is older than any roll-back reaches).
+        """
+        reading = item.measurement
+        assert reading is not None
+        scratch = self.horizon.state_at(track, item.key, self.watermark_ns)
+        if scratch is not None:
+            self.counters.readings_from_horizon += 1
+            residual = self._record_reading(track, reading, scratch)
+        else:
+            self.counters.readings_as_of_arrival += 1
+            age_s = (self.watermark_ns - reading.time_ns) / NS
+            log.warning(
+                "measurement %s is %.0f s behind the watermark, beyond the reading horizon "
+                "(%.0f s, or its byte cap): predicted from the newest state (as_of arrival)",
+                reading.event_id, age_s, self.settings.reading_horizon_s,
+            )
+            residual = self._record_reading(track, reading, self.model, age_s=age_s)
+        if self.timeline.readings_change_state:
+            self._correct_at_arrival(track, reading, residual)
+
+    def _correct_at_arrival(self, track: str, reading: Measurement, residual: Residual | None) -> None:
+        """Assimilation of a reading older than the roll-back window (the one place for it).
+
+        A documented approximation: the correction is applied to the newest state, at
+        arrival, with the residual of the event-time prediction (``residual``; None for an
+        energy reading). Open loop (the default) changes nothing; the ensemble's assimilation
+        (``readings_change_state``) hooks in here.
+        """
 
     def _on_measurement_applied(self, track: str, item: AppliedItem) -> None:
         """A reading meets the track's state as of its event time: its residual, kept.
@@ -242,25 +293,37 @@ class TwinHandler:
         reading = item.measurement
         if reading is None:
             return
+        self._record_reading(track, reading, self.model)
+
+    def _record_reading(
+        self, track: str, reading: Measurement, model: TwinModel, *, age_s: float | None = None
+    ) -> Residual | None:
+        """The residual of a reading predicted from ``model``'s state of ``track``, kept.
+
+        ``age_s``: the reading meets the newest state, this far behind the watermark (s):
+        marked ``as_of="arrival"``. An energy reading is attributed instead (None).
+        """
         if isinstance(reading, EnergyReading):
-            self._attribute_energy(track, reading)
-            return
+            self._attribute_energy(track, reading, model)
+            return None
         seen = observe(reading)
-        predicted = predict(self.model, reading)
+        predicted = predict(model, reading)
         residual = seen.measured - predicted
         entry = Residual(
             line=self.line_id, event_id=reading.event_id, time_ns=reading.time_ns, track=track,
             rail=reading.rail, chainage_m=reading.chainage_m, from_m=reading.from_m,
             to_m=reading.to_m, interface=reading.interface,
-            curve=reading_curve(self.model, reading), quantity=seen.quantity,
+            curve=reading_curve(model, reading), quantity=seen.quantity,
             measured=seen.measured, sigma=seen.sigma, predicted=predicted, residual=residual,
             normalised=residual / seen.sigma, seq=self.seq + 1,  # the state after this event
+            **({} if age_s is None else {"as_of": "arrival", "age_s": age_s}),
         )
         if self.residuals.record(entry):
             self._new_residuals = [r for r in self._new_residuals if r.event_id != entry.event_id]
             self._new_residuals.append(entry)
+        return entry
 
-    def _attribute_energy(self, track: str, reading: EnergyReading) -> None:
+    def _attribute_energy(self, track: str, reading: EnergyReading, model: TwinModel) -> None:
         """``P_rest`` of an energy reading attributed at the state it meets (kept, bounded).
 
         The consist and direction are those of the train's newest passage on the track in
@@ -285,7 +348,7 @@ class TwinHandler:
             return
         try:
             found = attribute_energy(
-                self.model.line, self.model, reading, consist=consist, direction=direction,
+                model.line, model, reading, consist=consist, direction=direction,
             )
         except ValueError as exc:  # a speed far from the consist's profile, say
             log.info("energy reading %s not attributed: %s", reading.event_id, exc)

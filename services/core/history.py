@@ -262,6 +262,7 @@ class History:
     def prune(
         self, window_start_ns: int, forget_before_ns: int,
         ensure_pre: Callable[[str, int], None] | None = None,
+        forget: Callable[[str, list[AppliedItem]], None] | None = None,
     ) -> None:
         """Drop items older than the window (the newest of a track stays) and old trains.
 
@@ -269,7 +270,9 @@ class History:
         drops its oldest items too; what sorts before them is late from then on (``cut_keys``).
         The first item kept must hold its pre-state: ``ensure_pre(track, index)`` gives it one
         (re-applying from the checkpoint before it) when it is not a checkpoint (without it, as
-        for a bare history of inputs, the items are only dropped).
+        for a bare history of inputs, the items are only dropped). ``forget(track, items)`` is
+        given the items dropped, oldest first, before they go (the reading horizon keeps them,
+        ``services.core.reading_horizon``).
         """
         for track, history in self.tracks.items():
             cut = 0
@@ -286,6 +289,8 @@ class History:
             if cut:
                 if history[cut].pre is None and ensure_pre is not None:
                     ensure_pre(track, cut)
+                if forget is not None:
+                    forget(track, history[:cut])
                 for item in history[:cut]:
                     if item.passage is not None:
                         train = item.passage.train_id

@@ -97,6 +97,10 @@ class EventTimeline:
         self.checkpoint_every = checkpoint_every
         self.readings_change_state = readings_change_state
         self.watermark_ns = 0
+        # hooks of the reading horizon (services.core.reading_horizon), set by the handler:
+        # the items the history forgets, and a reading too old for its place in the history
+        self.forget: Callable[[str, list[AppliedItem]], None] | None = None
+        self.late_reading: Callable[[str, AppliedItem], None] | None = None
 
     def advance(self, time_ns: int) -> None:
         """Move the watermark to ``time_ns`` if that is later (ns)."""
@@ -167,7 +171,9 @@ class EventTimeline:
 
         It changes nothing; the handler takes its prediction from the state it meets there
         (when applied, and again whenever a roll-back re-applies it). False if it came too
-        late for its place: then it meets the newest state.
+        late for its place: then ``late_reading`` takes it if set (the reading horizon: the
+        state as of its time rebuilt on a copy; it is not kept in the history), else it meets
+        the newest state.
 
         A reading does not move the watermark: it observes the rail and says nothing of the
         trains, so the windows (reorder, dispense wait) and with them every bit of the state
@@ -177,15 +183,21 @@ class EventTimeline:
         """
         track = measurement.track
         item = self.history.new_item(measurement.time_ns, None, [], measurement=measurement)
-        if self.readings_change_state:
-            return self.place(track, item)
         items = self.history.tracks[track]
         position = bisect.bisect_right(items, item.key, key=_key)
         cut_key = self.history.cut_keys.get(track)
+        late = position < len(items) and (
+            item.time_ns < self.window_start_ns() or (cut_key is not None and item.key < cut_key)
+        )
+        if late and self.late_reading is not None:
+            self.late_reading(track, item)
+            return False
+        if self.readings_change_state:
+            return self.place(track, item)
         if position == len(items):
             self._apply_now(track, item)
             return True
-        if item.time_ns < self.window_start_ns() or (cut_key is not None and item.key < cut_key):
+        if late:
             self.apply_late(track, item)
             return False
         # it changes nothing, so nothing after it is re-applied (as ``place`` would): the
@@ -225,7 +237,8 @@ class EventTimeline:
         ``FORGET_AFTER_TAU`` time constants (their lubricant booked as expired).
         """
         self.history.prune(
-            self.window_start_ns(), self.watermark_ns - PAST_TRAINS_NS, self._ensure_pre
+            self.window_start_ns(), self.watermark_ns - PAST_TRAINS_NS, self._ensure_pre,
+            self.forget,
         )
         # the first kept item of a change: a reading changes nothing, so the wheels kept do not
         # depend on readings (a run with them keeps the bits of one without)

@@ -77,3 +77,7 @@ class Counters:
     late_dispenses: int = 0
     orphan_dispenses: int = 0
     late_passages: int = 0
+    # field readings older than the roll-back window: predicted at their event time from the
+    # reading horizon, or beyond it from the newest state (as_of "arrival")
+    readings_from_horizon: int = 0
+    readings_as_of_arrival: int = 0

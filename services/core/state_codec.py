@@ -39,12 +39,21 @@ from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
+from services.core.reading_horizon import HorizonItem, HorizonSegment, ReadingHorizon
 from services.core.residuals import ResidualStore
 from twin.climate import TrackClimate
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.line_model import LineModel
-from twin.model import Ledger, TrackState, TwinError, TwinModel, TwinSnapshot
+from twin.model import (
+    Ledger,
+    TrackState,
+    TwinError,
+    TwinModel,
+    TwinSnapshot,
+    wheels_from_meta,
+    wheels_to_meta,
+)
 from twin.model_version import MODEL_HISTORY, MODEL_VERSION
 
 _NOT_A_STATE = (
@@ -94,7 +103,8 @@ EXPANSION_SLACK = 64 * 1024
 MAX_MEMBERS = 1_000_000
 """Most members of a state archive (the roll-back pre-states, two rails each)."""
 
-_PRE = re.compile(r"^pre/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
+_PRE = re.compile(r"^(?:pre|horizon)/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
+"""A roll-back pre-state's array (``pre/``) or a reading horizon's (``horizon/``)."""
 _RAIL = re.compile(r"^(?:rail|tor)_(\d{1,6})\.npy$")
 TOR_PREFIX = "tor_"
 """A pre-state's top-of-rail array of rail ``r`` is ``pre/<track>/<k>/tor_<r>`` (format 4)."""
@@ -303,15 +313,7 @@ def encode_handler(handler: TwinHandler) -> bytes:
                 # a field reading's item only (states without readings keep their bytes)
                 **({"measurement": item.measurement.model_dump(mode="json")}
                    if item.measurement is not None else {}),
-                "pre": None if item.pre is None else {
-                    "key": pre_key,
-                    "trains_seen": item.pre.trains_seen,
-                    "reservoir_g": {lub: v.hex() for lub, v in item.pre.reservoir_g.items()},
-                    "passages": item.pre.passages,
-                    "ledger": item.pre.ledger.to_meta(),
-                    "climate": item.pre.climate.to_json(),
-                    "tor_ledger": item.pre.tor_ledger.to_meta(),
-                },
+                "pre": None if item.pre is None or pre_key is None else _pre_meta(item.pre, pre_key),
             })
         history[track] = rows
     meta = {
@@ -340,6 +342,9 @@ def encode_handler(handler: TwinHandler) -> bytes:
         **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
         **({"energy": [r.model_dump(mode="json") for r in handler.energy.values()]}
            if handler.energy else {}),
+        # the reading horizon, once it keeps something (services.core.reading_horizon)
+        **({"horizon": _horizon_meta(handler.horizon, arrays)}
+           if any(h.segments for h in handler.horizon.tracks.values()) else {}),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -359,6 +364,7 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
             if track not in memory.tracks:
                 raise KeyError(f"history of track {track!r}, which the line does not have")
             memory.tracks[track] = [_item(track, row, npz) for row in rows]
+        _restore_horizon(handler, meta, npz)
     handler.seq = meta["seq"]
     handler.timeline.watermark_ns = meta["watermark_ns"]
     handler.seen_ids = SeenIds(
@@ -388,32 +394,95 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
     return handler
 
 
+def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) -> dict[str, Any]:
+    """The horizon's JSON form; its pre-states' arrays go into ``arrays`` (``horizon/...``)."""
+    out: dict[str, Any] = {}
+    for track, held in horizon.tracks.items():
+        if not held.segments:
+            continue
+        segments = []
+        for k, segment in enumerate(held.segments):
+            key = f"horizon/{track}/{k}"
+            for rail, array in segment.pre.rail_mg.items():
+                arrays[f"{key}/{rail}"] = array
+            for rail, array in segment.pre.tor_mg.items():
+                arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
+            segments.append({"pre": _pre_meta(segment.pre, key), "items": [
+                {
+                    "key": list(item.key),
+                    "passage": None if item.passage is None else asdict(item.passage),
+                    "dispenses": [asdict(d) for d in item.dispenses],
+                    "weather": None if item.weather is None else asdict(item.weather),
+                    "wheels_in": None if item.wheels_in is None
+                    else wheels_to_meta({"": [item.wheels_in]})[""][0],
+                    **({"measurement": item.measurement.model_dump(mode="json")}
+                       if item.measurement is not None else {}),
+                }
+                for item in segment.items
+            ]})
+        out[track] = {
+            "floor_key": None if held.floor_key is None else list(held.floor_key),
+            "segments": segments,
+        }
+    return out
+
+
+def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any) -> None:
+    """The horizon of ``_horizon_meta``; a state without one has a horizon from its history on.
+
+    Such a state (saved before the horizon, or with none kept yet while items were already
+    forgotten) cannot rebuild what it forgot: a reading before its first history item is
+    beyond the horizon (``floor_key``).
+    """
+    horizon = handler.horizon
+    meta = state_meta.get("horizon")
+    if meta is None:
+        if state_meta["seq"]:
+            for track, held in horizon.tracks.items():
+                items = handler.history.tracks[track]
+                first = items[0].key if items else (int(state_meta["watermark_ns"]), 0)
+                held.floor_key = (first[0], first[1] - 1)
+        return
+    for track, row in meta.items():
+        if track not in horizon.tracks:
+            raise KeyError(f"reading horizon of track {track!r}, which the line does not have")
+        held = horizon.tracks[track]
+        floor = row["floor_key"]
+        held.floor_key = None if floor is None else (int(floor[0]), int(floor[1]))
+        for segment_row in row["segments"]:
+            segment = HorizonSegment(_pre_state(track, segment_row["pre"], npz))
+            for item in segment_row["items"]:
+                wheels = item["wheels_in"]
+                segment.items.append(HorizonItem(
+                    (int(item["key"][0]), int(item["key"][1])),
+                    None if item["passage"] is None else Passage(**item["passage"]),
+                    tuple(_dispense(d) for d in item["dispenses"]),
+                    None if item["weather"] is None else Weather(**item["weather"]),
+                    None if wheels is None else wheels_from_meta({"": [wheels]})[""][0],
+                    None if item.get("measurement") is None
+                    else MeasurementEvent.model_validate(item["measurement"]).root,
+                ))
+            if not segment.items:
+                raise ValueError(f"reading horizon of {track}: a segment without items")
+            held.segments.append(segment)
+            held.held_bytes += segment.bytes()
+
+
+def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:
+    """A pre-state's JSON form, its arrays stored under ``key`` (exact floats)."""
+    return {
+        "key": key,
+        "trains_seen": pre.trains_seen,
+        "reservoir_g": {lub: v.hex() for lub, v in pre.reservoir_g.items()},
+        "passages": pre.passages,
+        "ledger": pre.ledger.to_meta(),
+        "climate": pre.climate.to_json(),
+        "tor_ledger": pre.tor_ledger.to_meta(),
+    }
+
+
 def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
-    pre = None
-    if row["pre"] is not None:
-        key = row["pre"]["key"]
-        pre = TrackState(
-            track=track,
-            rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
-            trains_seen=row["pre"]["trains_seen"],
-            reservoir_g={lub: float.fromhex(v) for lub, v in row["pre"]["reservoir_g"].items()},
-            passages=row["pre"]["passages"],
-            ledger=Ledger(),
-            climate=TrackClimate.from_json(row["pre"].get("climate")),
-            # before format 4: no top-of-rail arrays, a clean top of rail (twin.model)
-            tor_mg={
-                rail: np.array(npz[f"{key}/{TOR_PREFIX}{rail}"]) for rail in RAILS
-                if f"{key}/{TOR_PREFIX}{rail}" in npz.files
-            },
-            tor_ledger=(
-                Ledger.from_meta(row["pre"]["tor_ledger"]) if "tor_ledger" in row["pre"] else Ledger()
-            ),
-        )
-        # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
-        pre.ledger = (
-            Ledger.from_meta(row["pre"]["ledger"]) if "ledger" in row["pre"]
-            else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
-        )
+    pre = None if row["pre"] is None else _pre_state(track, row["pre"], npz)
     return AppliedItem(
         row["time_ns"], row["order"],
         None if row["passage"] is None else Passage(**row["passage"]),
@@ -423,6 +492,32 @@ def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
         None if row.get("measurement") is None
         else MeasurementEvent.model_validate(row["measurement"]).root,
     )
+
+
+def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
+    """The pre-state of ``_pre_meta``, its arrays read from ``npz``."""
+    key = meta["key"]
+    pre = TrackState(
+        track=track,
+        rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
+        trains_seen=meta["trains_seen"],
+        reservoir_g={lub: float.fromhex(v) for lub, v in meta["reservoir_g"].items()},
+        passages=meta["passages"],
+        ledger=Ledger(),
+        climate=TrackClimate.from_json(meta.get("climate")),
+        # before format 4: no top-of-rail arrays, a clean top of rail (twin.model)
+        tor_mg={
+            rail: np.array(npz[f"{key}/{TOR_PREFIX}{rail}"]) for rail in RAILS
+            if f"{key}/{TOR_PREFIX}{rail}" in npz.files
+        },
+        tor_ledger=Ledger.from_meta(meta["tor_ledger"]) if "tor_ledger" in meta else Ledger(),
+    )
+    # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
+    pre.ledger = (
+        Ledger.from_meta(meta["ledger"]) if "ledger" in meta
+        else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
+    )
+    return pre
 
 
 def _dispense(data: dict[str, Any]) -> Dispense:

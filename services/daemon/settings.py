@@ -16,6 +16,7 @@ from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
 from services.core.device import CONFIRM_TIMEOUT_S
 from services.core.history import CHECKPOINT_EVERY, DEDUPE_HORIZON_S, MAX_CHECKPOINT_EVERY
+from services.core.reading_horizon import READING_HORIZON_S
 from services.daemon.journal import COMPACT_MAX_ROWS
 
 
@@ -48,6 +49,13 @@ class DaemonSettings(BaseSettings):
         "(an engineering choice, services.core.history.CHECKPOINT_EVERY): the history's memory "
         "is about 1/K of a pre-state per item, a late event re-applies at most K - 1 items "
         "more. Every value gives the same result; 1 keeps a state on every item.",
+    )
+    reading_horizon_s: float = Field(
+        READING_HORIZON_S, ge=0.0, le=30 * 86_400.0,
+        description="Event time behind the watermark within which a late field reading is "
+        "predicted from the state as of its time (s; services.core.reading_horizon). Default "
+        "48 h: a campaign imported the same day or the next. Older: from the newest state, "
+        "marked as_of 'arrival' and counted. 0 keeps no horizon.",
     )
     confirm_timeout_s: float = Field(
         CONFIRM_TIMEOUT_S, ge=1.0, le=7 * 86_400.0,

@@ -50,6 +50,7 @@ def handler_settings(settings: DaemonSettings) -> HandlerSettings:
         dedupe_horizon_s=settings.dedupe_horizon_s,
         confirm_timeout_s=settings.confirm_timeout_s,
         checkpoint_every=settings.checkpoint_every,
+        reading_horizon_s=settings.reading_horizon_s,
     )
 
 

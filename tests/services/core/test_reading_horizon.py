@@ -1,0 +1,223 @@
+"""Readings older than the roll-back window: predicted from the state as of their event time.
+
+The reference is a run where the reading arrives in its event-time order (the in-window
+path, ``services.core.ordering``), and, independently, a run of only the inputs timed at or
+before the reading (its newest state is the state as of the reading). The demo day (both
+tracks, the same nine trains on both: their wheels carry grease from one track to the
+other) with the demo line's own physics (ageing, wash-off), and the default 120 s window.
+"""
+
+import io
+import json
+from functools import cache
+from typing import Any
+
+import numpy as np
+import pytest
+
+from schemas.measurements import FrictionReading
+from services.core.handler import HandlerSettings, TwinHandler
+from services.core.inputs import dispense_event, passage_event
+from services.core.reading_horizon import HORIZON_CHECKPOINT_S
+from services.core.state_codec import restore_handler
+from tests.services.core.test_weather import event_time, feed
+from tests.services.demo_day import controlled_day, demo_line
+from twin.model import TwinModel
+from twin.observation import predict
+
+NS = 10**9
+LINE = demo_line()
+
+
+@cache
+def day() -> tuple[tuple[str, bytes], ...]:
+    """The demo day's passages with their shots, in the order a daemon gets them."""
+    groups, _ = controlled_day(10**6)
+    out: list[tuple[str, bytes]] = []
+    for passage, dispenses in groups:
+        out += [("dispense", dispense_event(d).model_dump_json().encode()) for d in dispenses]
+        out.append(("passage", passage_event(passage).model_dump_json().encode()))
+    return tuple(out)
+
+
+def handler(**settings: Any) -> TwinHandler:
+    return TwinHandler(TwinModel(LINE), HandlerSettings(**settings))
+
+
+def friction(at_ns: int, chainage_m: float, event_id: str = "tribo-late") -> bytes:
+    return json.dumps({
+        "kind": "friction", "event_id": event_id, "time_ns": at_ns, "track": "T1",
+        "rail": "right", "chainage_m": chainage_m, "interface": "gauge_face", "mu": 0.2,
+        "sigma": 0.02, "instrument": "hand_tribometer",
+    }).encode()
+
+
+def hours_back(hours: float) -> int:
+    """A time ``hours`` before the day's last exit, half-way between two T1 exits."""
+    end = max(event_time(p) for _, p in day())
+    t1 = sorted(event_time(p) for k, p in day() if k == "passage" and b'"T1"' in p)
+    after = next(t for t in t1 if t > end - int(hours * 3600 * NS))
+    before = max(t for t in t1 if t < after)
+    return (before + after) // 2
+
+
+def in_order(reading: bytes, **settings: Any) -> TwinHandler:
+    """The day with ``reading`` sent in its event-time order."""
+    at = json.loads(reading)["time_ns"]
+    inputs = list(day())
+    index = next(i for i, (_, p) in enumerate(inputs) if event_time(p) > at)
+    h = handler(**settings)
+    feed(h, [*inputs[:index], ("measurement", reading), *inputs[index:]])
+    return h
+
+
+@cache
+def full_day() -> bytes:
+    """The state after the whole day, without any reading."""
+    h = handler()
+    feed(h, list(day()))
+    return h.snapshot()
+
+
+def late(reading: bytes) -> tuple[TwinHandler, Any]:
+    """The day first, then ``reading`` (arrives hours after its time); (handler, residual)."""
+    h = restore_handler(LINE, full_day())
+    out = h.handle_raw("measurement", reading)
+    assert out.accepted, out.errors
+    [residual] = out.residuals
+    return h, residual
+
+
+def chainage_that_changed(at: int) -> float:
+    """Where on T1 right mu at ``at`` differs most from mu at the end of the day."""
+    then = handler()
+    feed(then, [x for x in day() if event_time(x[1]) <= at])
+    end = restore_handler(LINE, full_day())
+    i = int(np.argmax(np.abs(end.model.mu_field("T1", "right") - then.model.mu_field("T1", "right"))))
+    return (i + 0.5) * LINE.dx_m
+
+
+def test_a_reading_six_hours_late_gets_the_prediction_of_in_order_delivery() -> None:
+    at = hours_back(6.0)
+    reading = friction(at, chainage_that_changed(at))
+    reference = in_order(reading).residuals.residuals["tribo-late"]
+    h, residual = late(reading)
+    assert h.watermark_ns - at > 5 * 3600 * NS  # far outside the 120 s window
+    assert (residual.predicted, residual.residual, residual.normalised) == (
+        reference.predicted, reference.residual, reference.normalised
+    )
+    assert residual.as_of == "event_time" and residual.age_s is None
+    assert h.counters.readings_from_horizon == 1 and h.counters.readings_as_of_arrival == 0
+    # independently: the newest state of a run that got only the inputs up to its time
+    only_before = handler()
+    feed(only_before, [x for x in day() if event_time(x[1]) <= at])
+    assert residual.predicted == predict(only_before.model, FrictionReading.model_validate_json(reading))
+    # and not what the newest state says (the test can tell the two apart)
+    assert residual.predicted != predict(h.model, FrictionReading.model_validate_json(reading))
+
+
+@pytest.mark.parametrize("hours", [0.5, 2.0, 11.0, 17.5])
+def test_readings_at_many_ages_match_in_order_delivery(hours: float) -> None:
+    at = hours_back(hours)
+    for k, chainage in enumerate((300.0, 1234.5)):
+        reading = friction(at + k * 7 * NS, chainage, event_id=f"r{k}")
+        reference = in_order(reading).residuals.residuals[f"r{k}"]
+        _, residual = late(reading)
+        assert residual.predicted == reference.predicted, (hours, chainage)
+
+
+def test_a_late_reading_leaves_the_state_as_a_run_without_it() -> None:
+    at = hours_back(6.0)
+    h, _ = late(friction(at, chainage_that_changed(at)))
+    with_it, without = _state(h.snapshot()), _state(full_day())
+    for key in ("seen_ids", "counters", "residuals", "last_event_id", "seq"):
+        with_it[0].pop(key, None)
+        without[0].pop(key, None)
+    assert with_it[0] == without[0]  # history, horizon, trains, health ... the same
+    assert with_it[1].keys() == without[1].keys()
+    for name, array in with_it[1].items():
+        assert array.tobytes() == without[1][name].tobytes(), name  # model and pre-states
+
+
+def _state(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        meta = json.loads(npz["meta"].tobytes().decode())
+        arrays = {name: np.array(npz[name]) for name in npz.files if name != "meta"}
+    return meta, arrays
+
+
+def test_a_restored_handler_predicts_a_late_reading_as_the_live_one() -> None:
+    at = hours_back(6.0)
+    reading = friction(at, chainage_that_changed(at))
+    live = handler()
+    feed(live, list(day()))
+    assert any(held.segments for held in live.horizon.tracks.values())
+    restored = restore_handler(LINE, live.snapshot())
+    [a] = live.handle_raw("measurement", reading).residuals
+    [b] = restored.handle_raw("measurement", reading).residuals
+    assert a == b and a.as_of == "event_time"
+    assert a.predicted == in_order(reading).residuals.residuals["tribo-late"].predicted
+
+
+def test_a_reading_beyond_the_horizon_is_marked_arrival_and_counted() -> None:
+    at = hours_back(6.0)
+    reading = friction(at, chainage_that_changed(at))
+    h = handler(reading_horizon_s=3600.0)
+    feed(h, list(day()))
+    out = h.handle_raw("measurement", reading)
+    [residual] = out.residuals
+    newest = predict(h.model, FrictionReading.model_validate_json(reading))
+    assert residual.as_of == "arrival" and residual.predicted == newest
+    assert residual.age_s == (h.watermark_ns - at) / NS
+    assert h.counters.readings_as_of_arrival == 1 and h.counters.readings_from_horizon == 0
+    # inside the shorter horizon (half an hour back) it is still at its event time
+    near = friction(hours_back(0.5), 500.0, event_id="near")
+    [inside] = h.handle_raw("measurement", near).residuals
+    assert inside.as_of == "event_time"
+    assert inside.predicted == in_order(near).residuals.residuals["near"].predicted
+
+
+def test_no_horizon_keeps_nothing_and_every_late_reading_is_as_of_arrival() -> None:
+    h = handler(reading_horizon_s=0.0)
+    feed(h, list(day())[:400])
+    assert not any(held.segments for held in h.horizon.tracks.values())
+    at = event_time(list(day())[100][1])
+    [residual] = h.handle_raw("measurement", friction(at, 800.0)).residuals
+    assert residual.as_of == "arrival" and h.counters.readings_as_of_arrival == 1
+
+
+def test_the_horizon_stays_within_its_byte_cap() -> None:
+    """A flood of the day into a small cap: after every event each track holds at most it."""
+    h = handler()
+    cap = 1 << 20
+    h.horizon.max_track_bytes = cap
+    for kind, payload in day():
+        assert h.handle_raw(kind, payload).accepted
+        for track, held in h.horizon.tracks.items():
+            assert held.held_bytes == sum(s.bytes() for s in held.segments), track
+            assert held.held_bytes <= cap, track
+    oldest = h.horizon.oldest_ns("T1")
+    assert oldest is not None and oldest > event_time(day()[0][1]) + 3600 * NS  # some went
+    # a reading before the newest change forgotten: from the newest state, said so
+    floor = h.horizon.tracks["T1"].floor_key
+    assert floor is not None
+    [gone] = h.handle_raw("measurement", friction(floor[0] - NS, 700.0, "gone")).residuals
+    assert gone.as_of == "arrival"
+    # one between it and the oldest kept pre-state meets that pre-state: in order
+    between = friction((floor[0] + oldest) // 2, 700.0, "between")
+    [after_floor] = h.handle_raw("measurement", between).residuals
+    assert after_floor.as_of == "event_time"
+    assert after_floor.predicted == in_order(between).residuals.residuals["between"].predicted
+    # one inside what is kept: the in-order prediction
+    [kept] = h.handle_raw("measurement", friction(oldest + 600 * NS, 700.0, "kept")).residuals
+    reference = in_order(friction(oldest + 600 * NS, 700.0, "kept"))
+    assert kept.as_of == "event_time" and kept.predicted == reference.residuals.residuals["kept"].predicted
+
+
+def test_the_default_horizon_keeps_pre_states_about_hourly() -> None:
+    h = restore_handler(LINE, full_day())
+    for held in h.horizon.tracks.values():
+        starts = [s.start_key[0] for s in held.segments]
+        assert len(starts) >= 15  # an 18 h day
+        gaps = np.diff(starts) / NS
+        assert (gaps >= HORIZON_CHECKPOINT_S).all() and (gaps < 2 * HORIZON_CHECKPOINT_S).all()
