@@ -116,6 +116,52 @@ def test_a_reading_six_hours_late_gets_the_prediction_of_in_order_delivery() -> 
     assert residual.predicted != predict(h.model, FrictionReading.model_validate_json(reading))
 
 
+def campaign(at: int) -> list[bytes]:
+    """A field campaign at ``at`` on T1: both rails every 100 m (friction and film), and a
+    span over the whole track, each a reading of its own."""
+    out = []
+    for rail in ("left", "right"):
+        for k, chainage in enumerate(np.arange(10.5, 5600.0, 100.0)):
+            common = {"time_ns": at + k * NS, "track": "T1", "rail": rail,
+                      "interface": "gauge_face", "chainage_m": float(chainage)}
+            out.append(json.dumps({**common, "kind": "friction", "event_id": f"f-{rail}-{k}",
+                                   "mu": 0.2, "sigma": 0.02,
+                                   "instrument": "hand_tribometer"}).encode())
+            out.append(json.dumps({**common, "kind": "inspection", "event_id": f"i-{rail}-{k}",
+                                   "film_g_per_m": 0.5, "sigma_g_per_m": 0.2}).encode())
+        out.append(json.dumps({
+            "kind": "friction", "event_id": f"span-{rail}", "time_ns": at, "track": "T1",
+            "rail": rail, "from_m": 0.0, "to_m": 5600.0, "interface": "gauge_face",
+            "mu": 0.2, "sigma": 0.02, "instrument": "hand_tribometer",
+        }).encode())
+    return out
+
+
+def test_a_campaign_six_hours_late_matches_in_order_delivery_everywhere() -> None:
+    """Every place on both rails: where the wheels brought grease from T2 too."""
+    at = hours_back(6.0)
+    readings = campaign(at)
+    inputs = list(day())
+    index = next(i for i, (_, p) in enumerate(inputs) if event_time(p) > at + 60 * NS)
+    reference = handler()
+    feed(reference, [*inputs[:index], *(("measurement", r) for r in readings), *inputs[index:]])
+    h = restore_handler(LINE, full_day())
+    feed(h, [("measurement", r) for r in readings])
+    assert h.counters.readings_from_horizon == len(readings)
+    late_ones, in_order_ones = h.residuals.residuals, reference.residuals.residuals
+    assert late_ones.keys() == in_order_ones.keys() and len(late_ones) == len(readings)
+    for event_id, residual in late_ones.items():
+        assert residual.as_of == "event_time"
+        assert residual.predicted == in_order_ones[event_id].predicted, event_id
+    # the newest state differs in many of these places: the test tells the states apart
+    newest = h.model.mu_field("T1", "right")
+    differ = sum(
+        late_ones[f"f-right-{k}"].predicted != newest[int(c // LINE.dx_m)]
+        for k, c in enumerate(np.arange(10.5, 5600.0, 100.0))
+    )
+    assert differ >= 5
+
+
 @pytest.mark.parametrize("hours", [0.5, 2.0, 11.0, 17.5])
 def test_readings_at_many_ages_match_in_order_delivery(hours: float) -> None:
     at = hours_back(hours)
