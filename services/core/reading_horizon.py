@@ -45,15 +45,17 @@ team's readings are imported the same day or the next (a campaign over a night s
 before a weekend); two days cover both with margin."""
 HORIZON_CHECKPOINT_S = 3600.0
 """Event time between the horizon's kept pre-states (s). An engineering choice: a pre-state
-is a copy of the track (some 90 kB on the demo line), so 48 of them over two days; a late
-reading re-applies at most an hour of the track's changes (some tens of passages)."""
+is a copy of the track (about 0.25 MB on the demo line, ``state_bytes``), so 48 of them over
+two days; a late reading re-applies at most an hour of the track's changes (some ten passages
+on the demo line: p50 29 ms, p95 50 ms, benchmarks/measurements.py)."""
 HORIZON_CHECKPOINT_ITEMS = 256
 """Most changes between two kept pre-states, whatever their time (a busy track): bounds a
 late reading's re-applied changes."""
 MAX_HORIZON_TRACK_BYTES = 64 << 20
 """Most bytes the horizon keeps per track, estimated (``item_bytes``, ``state_bytes``). Two
-days of the demo line's T1 are about 5 MB (benchmarks/measurements.py); 64 MiB leaves room for
-some ten times its traffic. Over it, the oldest hour goes first (readings in it: as of arrival)."""
+days of the demo line's T1 are about 12.5 MB (benchmarks/measurements.py: 4.8 MB over its
+18 h day); 64 MiB leaves room for some five times its traffic or a longer track. Over it, the
+oldest hour goes first (readings in it: as of arrival, counted)."""
 
 ReapplyReading = Callable[[TwinModel, str, Measurement], None]
 """Re-apply a reading's change of the state on a scratch model (assimilation only)."""
