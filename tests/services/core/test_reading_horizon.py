@@ -267,3 +267,35 @@ def test_the_default_horizon_keeps_pre_states_about_hourly() -> None:
         assert len(starts) >= 15  # an 18 h day
         gaps = np.diff(starts) / NS
         assert (gaps >= HORIZON_CHECKPOINT_S).all() and (gaps < 2 * HORIZON_CHECKPOINT_S).all()
+
+
+def test_recovery_from_an_earlier_snapshot_and_the_rest_of_the_events_predicts_the_same() -> None:
+    """The daemon's path after a crash: snapshot mid-day, then the journal's events re-applied."""
+    inputs = list(day())
+    h = handler()
+    feed(h, inputs[: len(inputs) // 2])
+    recovered = restore_handler(LINE, h.snapshot())
+    feed(h, inputs[len(inputs) // 2:])
+    feed(recovered, inputs[len(inputs) // 2:])
+    assert recovered.snapshot() == h.snapshot()  # the horizon too, bit for bit
+    at = hours_back(6.0)
+    reading = friction(at, chainage_that_changed(at))
+    [a] = h.handle_raw("measurement", reading).residuals
+    [b] = recovered.handle_raw("measurement", reading).residuals
+    assert a == b and a.as_of == "event_time"
+
+
+@pytest.mark.parametrize("spacing", [{"checkpoint_every": 1}, {"checkpoint_every": 64}])
+def test_the_prediction_does_not_depend_on_checkpoint_spacings(spacing: dict[str, int]) -> None:
+    """Roll-back checkpoints every item or every 64, horizon pre-states every 3 changes."""
+    at = hours_back(6.0)
+    readings = campaign(at)[::7]
+    h = handler(**spacing)
+    h.horizon.checkpoint_items = 3
+    feed(h, list(day()))
+    assert len(h.horizon.tracks["T1"].segments) > 50  # many more pre-states than hourly
+    feed(h, [("measurement", r) for r in readings])
+    reference = restore_handler(LINE, full_day())
+    feed(reference, [("measurement", r) for r in readings])
+    for event_id, residual in h.residuals.residuals.items():
+        assert residual.predicted == reference.residuals.residuals[event_id].predicted, event_id
