@@ -6,9 +6,10 @@ sequence number, watermark, seen ids with their event times (the dedupe horizon 
 them), counters, pending dispenses, the roll-back history, the trains applied and past,
 lubricator health, desired and reported settings (``services.core.device``), the residuals
 of field readings (``services.core.residuals``, once there is one; a history item of a reading
-carries it as ``measurement``); and
-``model_version`` (``twin.model_version``). The model part carries the fleet's wheels and each
-track's grease ledger with its zones' ledgers, every pre-state its track's ledger (snapshot
+carries it as ``measurement``), the reading horizon (``services.core.reading_horizon``, its
+pre-states' arrays under ``horizon/<track>/<k>/<rail>``); and ``model_version``
+(``twin.model_version``). The model part carries the fleet's wheels and each track's grease
+ledger with its zones' ledgers, every pre-state its track's ledger (snapshot
 format 4, ``twin.model.SNAPSHOT_FORMAT``, with the top of rail: its arrays ``tor_<i>`` in the
 model, ``pre/<track>/<k>/tor_<rail>`` in the pre-states; a format-1 snapshot is migrated with
 clean wheels, formats 1 and 2 with zones opening on their rails, formats 1-3 with a clean top
@@ -342,9 +343,9 @@ def encode_handler(handler: TwinHandler) -> bytes:
         **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
         **({"energy": [r.model_dump(mode="json") for r in handler.energy.values()]}
            if handler.energy else {}),
-        # the reading horizon, once it keeps something (services.core.reading_horizon)
-        **({"horizon": _horizon_meta(handler.horizon, arrays)}
-           if any(h.segments for h in handler.horizon.tracks.values()) else {}),
+        # the reading horizon (services.core.reading_horizon); always written, so a state
+        # without one is known to be older than the horizon (its forgotten changes are gone)
+        "horizon": _horizon_meta(handler.horizon, arrays),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -398,7 +399,7 @@ def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) 
     """The horizon's JSON form; its pre-states' arrays go into ``arrays`` (``horizon/...``)."""
     out: dict[str, Any] = {}
     for track, held in horizon.tracks.items():
-        if not held.segments:
+        if not held.segments and held.floor_key is None:
             continue
         segments = []
         for k, segment in enumerate(held.segments):
@@ -430,9 +431,8 @@ def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) 
 def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any) -> None:
     """The horizon of ``_horizon_meta``; a state without one has a horizon from its history on.
 
-    Such a state (saved before the horizon, or with none kept yet while items were already
-    forgotten) cannot rebuild what it forgot: a reading before its first history item is
-    beyond the horizon (``floor_key``).
+    Such a state (saved before the horizon existed) cannot rebuild what it forgot: a reading
+    before its first history item is beyond the horizon (``floor_key``).
     """
     horizon = handler.horizon
     meta = state_meta.get("horizon")
