@@ -99,7 +99,8 @@ def six_hours_late(line: LineModel, readings: int) -> None:
     for track, held in handler.horizon.tracks.items():
         items = sum(len(s.items) for s in held.segments)
         print(f"horizon {track}: {held.held_bytes / 1e6:.2f} MB estimated over {hours:.1f} h "
-              f"({len(held.segments)} pre-states, {items} changes); "
+              f"({len(held.segments)} pre-states, {items} changes: "
+              f"{held.item_bytes / 1e6:.2f} MB of them); "
               f"{held.held_bytes / 1e6 * 48 / hours:.2f} MB for 48 h at this traffic")
 
 

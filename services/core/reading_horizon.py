@@ -53,9 +53,14 @@ HORIZON_CHECKPOINT_ITEMS = 256
 late reading's re-applied changes."""
 MAX_HORIZON_TRACK_BYTES = 64 << 20
 """Most bytes the horizon keeps per track, estimated (``item_bytes``, ``state_bytes``). Two
-days of the demo line's T1 are about 12.5 MB (benchmarks/measurements.py: 4.8 MB over its
-18 h day); 64 MiB leaves room for some five times its traffic or a longer track. Over it, the
+days of the demo line's T1 are about 14 MB (benchmarks/measurements.py: 5.3 MB over its
+18 h day); 64 MiB leaves room for some four times its traffic or a longer track. Over it, the
 oldest hour goes first (readings in it: as of arrival, counted)."""
+MAX_HORIZON_LINE_ITEM_BYTES = 16 << 20
+"""Most bytes of kept changes (``item_bytes``) over every track of a line: they go into the
+handler snapshot's JSON header, which a restore accepts up to ``state_codec.MAX_META_BYTES``
+(64 MiB); a quarter of it leaves the rest of the header its room. Over it, the oldest hour of
+any track goes first."""
 
 ReapplyReading = Callable[[TwinModel, str, Measurement], None]
 """Re-apply a reading's change of the state on a scratch model (assimilation only)."""
@@ -78,12 +83,13 @@ class HorizonItem:
 
 
 def item_bytes(item: HorizonItem) -> int:
-    """Bytes an item holds, estimated: 512, plus 128 per shot and per wheel of its version.
+    """Bytes an item holds, estimated: 1024, plus 512 per shot and 128 per wheel of its version.
 
-    A deterministic figure: the cap does not depend on Python's object sizes.
+    A deterministic figure (the cap does not depend on Python's object sizes), above the
+    item's JSON in the handler snapshot (about 400 bytes a passage or shot, 45 a wheel).
     """
     wheels = 0 if item.wheels_in is None else len(item.wheels_in.mg) + len(item.wheels_in.tor_mg)
-    return 512 + 128 * (len(item.dispenses) + wheels)
+    return 1024 + 512 * len(item.dispenses) + 128 * wheels
 
 
 @dataclass
@@ -115,6 +121,14 @@ class TrackHorizon:
     segments: list[HorizonSegment] = field(default_factory=list)
     floor_key: ItemKey | None = None
     held_bytes: int = 0
+    item_bytes: int = 0  # of the changes alone (the snapshot header's share)
+
+    def drop_oldest(self) -> None:
+        """Forget the oldest segment (another stays)."""
+        gone = self.segments.pop(0)
+        self.held_bytes -= gone.bytes()
+        self.item_bytes -= sum(item_bytes(i) for i in gone.items)
+        self.floor_key = gone.items[-1].key
 
 
 class ReadingHorizon:
@@ -128,6 +142,7 @@ class ReadingHorizon:
         checkpoint_ns: int = int(HORIZON_CHECKPOINT_S * NS),
         checkpoint_items: int = HORIZON_CHECKPOINT_ITEMS,
         max_track_bytes: int = MAX_HORIZON_TRACK_BYTES,
+        max_line_item_bytes: int = MAX_HORIZON_LINE_ITEM_BYTES,
     ) -> None:
         """A horizon of ``horizon_ns`` of event time (0: none kept) over ``line``'s tracks."""
         self.line = line
@@ -135,6 +150,7 @@ class ReadingHorizon:
         self.checkpoint_ns = checkpoint_ns
         self.checkpoint_items = checkpoint_items
         self.max_track_bytes = max_track_bytes
+        self.max_line_item_bytes = max_line_item_bytes
         self.tracks: dict[str, TrackHorizon] = {t: TrackHorizon() for t in line.geometry}
         self.reapply_reading: ReapplyReading | None = None
         self._scratch: TwinModel | None = None
@@ -173,6 +189,7 @@ class ReadingHorizon:
                 continue
             held.segments[-1].items.append(kept)
             held.held_bytes += item_bytes(kept)
+            held.item_bytes += item_bytes(kept)
 
     def _starts_segment(self, held: TrackHorizon, key: ItemKey) -> bool:
         if not held.segments:
@@ -188,7 +205,8 @@ class ReadingHorizon:
 
         A segment goes once the next one starts at or before the horizon's edge (a reading at
         the edge still finds a pre-state at or before it); over ``max_track_bytes``, the
-        oldest goes whatever its time. The newest always stays.
+        oldest goes whatever its time; over ``max_line_item_bytes`` (every track's changes),
+        the oldest of any track. A track's newest always stays.
         """
         edge_ns = watermark_ns - self.horizon_ns
         for held in self.tracks.values():
@@ -196,9 +214,13 @@ class ReadingHorizon:
             while len(segments) > 1 and (
                 segments[1].start_key[0] <= edge_ns or held.held_bytes > self.max_track_bytes
             ):
-                gone = segments.pop(0)
-                held.held_bytes -= gone.bytes()
-                held.floor_key = gone.items[-1].key
+                held.drop_oldest()
+        while sum(h.item_bytes for h in self.tracks.values()) > self.max_line_item_bytes:
+            droppable = [(h.segments[0].start_key, t) for t, h in self.tracks.items()
+                         if len(h.segments) > 1]
+            if not droppable:
+                break
+            self.tracks[min(droppable)[1]].drop_oldest()
 
     # ----- the state as of a reading --------------------------------------------------------
     def covers(self, track: str, key: ItemKey, watermark_ns: int) -> bool:

@@ -40,7 +40,12 @@ from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
-from services.core.reading_horizon import HorizonItem, HorizonSegment, ReadingHorizon
+from services.core.reading_horizon import (
+    HorizonItem,
+    HorizonSegment,
+    ReadingHorizon,
+    item_bytes,
+)
 from services.core.residuals import ResidualStore
 from twin.climate import TrackClimate
 from twin.events import Dispense, Passage, Weather
@@ -466,6 +471,7 @@ def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any)
                 raise ValueError(f"reading horizon of {track}: a segment without items")
             held.segments.append(segment)
             held.held_bytes += segment.bytes()
+            held.item_bytes += sum(item_bytes(i) for i in segment.items)
 
 
 def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:

@@ -18,7 +18,7 @@ import pytest
 from schemas.measurements import FrictionReading
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.inputs import dispense_event, passage_event
-from services.core.reading_horizon import HORIZON_CHECKPOINT_S
+from services.core.reading_horizon import HORIZON_CHECKPOINT_S, item_bytes
 from services.core.state_codec import restore_handler
 from tests.services.core.test_weather import event_time, feed
 from tests.services.demo_day import controlled_day, demo_line
@@ -299,3 +299,26 @@ def test_the_prediction_does_not_depend_on_checkpoint_spacings(spacing: dict[str
     feed(reference, [("measurement", r) for r in readings])
     for event_id, residual in h.residuals.residuals.items():
         assert residual.predicted == reference.residuals.residuals[event_id].predicted, event_id
+
+
+def test_the_changes_kept_stay_within_the_line_cap_and_their_estimate_covers_their_json() -> None:
+    h = handler()
+    cap = 400_000
+    h.horizon.max_line_item_bytes = cap
+    for kind, payload in day():
+        assert h.handle_raw(kind, payload).accepted
+        held = h.horizon.tracks.values()
+        assert sum(t.item_bytes for t in held) <= cap
+        for t in held:
+            assert t.item_bytes == sum(item_bytes(i) for s in t.segments for i in s.items)
+    # the estimate is above what the changes take in the snapshot's JSON header
+    meta, _ = _state(h.snapshot())
+    for track, row in meta["horizon"].items():
+        items = [i for s in row["segments"] for i in s["items"]]
+        assert len(json.dumps(items)) < h.horizon.tracks[track].item_bytes
+    # ... and after a restore the figures are the same
+    restored = restore_handler(LINE, h.snapshot())
+    for track, t in restored.horizon.tracks.items():
+        assert (t.item_bytes, t.held_bytes) == (
+            h.horizon.tracks[track].item_bytes, h.horizon.tracks[track].held_bytes
+        )
