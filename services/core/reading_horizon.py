@@ -16,15 +16,18 @@ bit as live because their inputs are those the live model applied: the passage, 
 the weather, and the wheel version the train's wheels started from (wheel memory: the live
 model forgets old wheel versions, ``TwinModel.forget_wheels_before``, so it is taken with
 the change when the history forgets it - still held then, as a roll-back may need it).
+Nothing else is needed: a passage's doses are its recorded shots, and ``apply_passage`` and
+``deposit`` read the line's lubricators, not the settings reported since (checked).
 
 Readings change nothing in open loop, so the horizon keeps none of them. With
 assimilation (``readings_change_state``) a reading's correction is a change of the track
 too: the horizon keeps it as an item and re-applies it through the ``reapply_reading`` hook.
 
-Bounds: ``reading_horizon_s`` of event time behind the watermark (default 48 h) and at most
-``MAX_HORIZON_TRACK_BYTES`` per track (estimated like the history's caps, so the bound does
-not depend on the run); beyond either, a reading is predicted from the newest state and its
-residual says so (``as_of: "arrival"``), counted (``Counters.readings_as_of_arrival``).
+Bounds: ``reading_horizon_s`` of event time behind the watermark (default 48 h), at most
+``MAX_HORIZON_TRACK_BYTES`` per track and ``MAX_HORIZON_LINE_ITEM_BYTES`` of changes per line
+(estimated like the history's caps, so the bounds do not depend on the run); beyond them,
+a reading is predicted from the newest state and its residual says so (``as_of:
+"arrival"``), counted (``Counters.readings_as_of_arrival``).
 """
 
 import bisect
