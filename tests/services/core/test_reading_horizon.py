@@ -322,3 +322,20 @@ def test_the_changes_kept_stay_within_the_line_cap_and_their_estimate_covers_the
         assert (t.item_bytes, t.held_bytes) == (
             h.horizon.tracks[track].item_bytes, h.horizon.tracks[track].held_bytes
         )
+
+
+def test_with_readings_changing_the_state_a_late_one_is_still_predicted_at_event_time() -> None:
+    """Assimilation's switch: the late reading goes through the one arrival hook, not place()."""
+    at = hours_back(6.0)
+    reading = friction(at, chainage_that_changed(at))
+    h = restore_handler(LINE, full_day())
+    h.timeline.readings_change_state = True
+    corrected: list[tuple[str, str, float]] = []
+    h._correct_at_arrival = lambda track, r, res: corrected.append(  # type: ignore[method-assign]
+        (track, r.event_id, res.residual if res is not None else float("nan"))
+    )
+    [residual] = h.handle_raw("measurement", reading).residuals
+    assert residual.as_of == "event_time"
+    assert residual.predicted == in_order(reading).residuals.residuals["tribo-late"].predicted
+    assert corrected == [("T1", "tribo-late", residual.residual)]
+    assert not any(i.measurement for i in h.history.tracks["T1"])  # not placed in the history
