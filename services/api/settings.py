@@ -6,10 +6,13 @@ In-process the API uses the daemon's key; an API process (``lubtwin api``) reads
 environment and must be given the same key as the daemon.
 """
 
+from pathlib import Path
+
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.events import KEY_ID
+from schemas.loading import CONFIG_DIR
 from services.bus.auth import CommandKey
 
 
@@ -42,6 +45,32 @@ class ApiSettings(BaseSettings):
     )
     whatif_cache_entries: int = Field(
         32, ge=1, le=10_000, description="Baselines (per state, horizon and track) kept.",
+    )
+    optimise_queue: int = Field(
+        2, ge=0, le=100,
+        description="Optimisations waiting per line beyond the one running; more get 429.",
+    )
+    optimise_keep_jobs: int = Field(
+        20, ge=1, le=10_000, description="Finished optimisation jobs kept per line.",
+    )
+    optimise_keep_s: float = Field(
+        3600.0, gt=0.0, le=604_800.0,
+        description="How long a finished optimisation job (and its result) is kept (s).",
+    )
+    optimise_max_hours: float = Field(
+        48.0, gt=0.0, le=336.0, description="Longest optimisation horizon (h of traffic).",
+    )
+    optimise_days_dir: Path = Field(
+        CONFIG_DIR / "days",
+        description="Where the recorded days an optimisation may name are (`<day>.mcap`).",
+    )
+    optimise_time_budget_s: float = Field(
+        900.0, gt=0.0, le=86_400.0,
+        description="Time one optimisation may run (s); past it, it is stopped and fails.",
+    )
+    optimise_processes: int = Field(
+        2, ge=1, le=64,
+        description="Worker processes one optimisation uses (the optimiser's jobs).",
     )
     max_body_bytes: int = Field(
         2_000_000, ge=1024, le=1_000_000_000, description="Largest request body accepted (bytes).",
