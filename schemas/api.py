@@ -7,6 +7,7 @@ unknown fields are errors, NaN and infinities are refused. Times are integer nan
 since the Unix epoch, UTC, as on the bus (``schemas.events``).
 """
 
+import datetime as dt
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -14,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from schemas.alarms import AlarmThresholds
 from schemas.events import EVENT_ID
 from schemas.lubricator import Controller, LubricatorChange, RailSide
+from schemas.optimise import OptimiseResult, OptimiseTargets
 from schemas.summary import (
     CurveSummary,
     GreaseBalanceReport,
@@ -551,3 +553,104 @@ class WhatIfResponse(ApiResponse):
     lubricators: list[LubricatorWhatIf]
     totals: WhatIfTotals
     fields: list[FieldWhatIf] | None = None
+
+
+# ----- optimisation jobs ------------------------------------------------------------------
+
+MAX_OPTIMISE_HOURS = 336.0
+"""Longest optimisation horizon a request may name (h); the server's own limit is lower."""
+DAY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+"""A recorded day's name: a file name of the server's day directory without ``.mcap``."""
+JOB_ID = r"^[0-9a-f]{32}$"
+"""An optimisation job's id (as POST returned it)."""
+
+
+class OptimiseHoursHorizon(ApiRequest):
+    """Every passage of the line's traffic pattern entering in the next ``hours``."""
+
+    type: Literal["hours"]
+    hours: float = Field(gt=0.0, le=MAX_OPTIMISE_HOURS, description="Hours of traffic (h).")
+
+
+class OptimiseDayHorizon(ApiRequest):
+    """The passages of a recorded traffic day the server holds (``configs/days/<day>.mcap``)."""
+
+    type: Literal["day"]
+    day: str = Field(
+        pattern=DAY_NAME,
+        description="Name of the recorded day: a file of the server's day directory without "
+        "`.mcap`, e.g. `demo-2026-12-14`.",
+    )
+
+
+OptimiseHorizon = Annotated[
+    OptimiseHoursHorizon | OptimiseDayHorizon, Field(discriminator="type")
+]
+
+
+class OptimiseRequest(ApiRequest):
+    """POST body of an optimisation: its horizon of traffic and optional target overrides."""
+
+    horizon: OptimiseHorizon
+    targets: OptimiseTargets | None = Field(
+        None,
+        description="Targets for this job only: each key given (flange, curves, top_of_rail, "
+        "adhesion_min_mu, refill_interval_days, settings, lubricators) replaces the line "
+        "config's `optimise:` key of that name; the others stay the line's.",
+    )
+
+
+class AppliedSetting(ApiResponse):
+    """What applying a proposal did for one lubricator."""
+
+    lubricator: str
+    outcome: Literal["sent", "unchanged"] = Field(
+        description="sent: a command with the proposed settings went to the unit as desired; "
+        "unchanged: its newest desired (else reported) settings are the proposal already.",
+    )
+    controller: Controller = Field(description="The proposed controller settings.")
+    enabled: bool = Field(description="The proposed on/off.")
+    command_id: str | None = Field(None, description="The command's id (sent only).")
+    seq: int | None = Field(
+        None, ge=0, description="Sequence number of the state after the command (sent only).",
+    )
+
+
+class OptimiseApplied(ApiResponse):
+    """The proposal of a job sent to the units as desired settings, per lubricator.
+
+    Each command goes through the daemon's command path like a PATCH of the lubricator: it is
+    stored and sent to the unit, and takes effect when the unit reports it applied it.
+    """
+
+    job: str = Field(pattern=JOB_ID)
+    line: str
+    applied_at: dt.datetime = Field(description="When it was applied (UTC).")
+    sent: int = Field(ge=0, description="Commands sent.")
+    lubricators: list[AppliedSetting]
+
+
+class OptimiseJobPublic(ApiResponse):
+    """An optimisation job: where it stands and, once done, its proposal."""
+
+    id: str = Field(pattern=JOB_ID, description="The job's id.")
+    line: str
+    status: Literal["queued", "running", "done", "failed", "cancelled"] = Field(
+        description="queued (waiting for the line's running job), running, done (result "
+        "below), failed (error says why), cancelled.",
+    )
+    progress: float = Field(ge=0.0, le=1.0, description="Fraction of the search done (-).")
+    message: str = Field(description="What the job is doing, or how it ended.")
+    queue_position: int | None = Field(
+        None, ge=1, description="Place in the line's queue while queued (1: next).",
+    )
+    cancel_requested: bool = Field(description="A cancel was asked for (DELETE).")
+    created_at: dt.datetime = Field(description="When it was submitted (UTC).")
+    started_at: dt.datetime | None = Field(None, description="When it started running (UTC).")
+    finished_at: dt.datetime | None = Field(None, description="When it ended (UTC).")
+    request: OptimiseRequest = Field(description="What was asked.")
+    error: str | None = Field(None, description="Why it failed (status failed).")
+    result: OptimiseResult | None = Field(None, description="The proposal (status done).")
+    applied: OptimiseApplied | None = Field(
+        None, description="What applying the proposal sent, once it was applied.",
+    )

@@ -35,6 +35,7 @@ from services.api.errors import (
     unreadable_body,
     validation_failed,
 )
+from services.api.optimising import OptimiseService
 from services.api.routers import (
     alarms,
     audit,
@@ -43,6 +44,7 @@ from services.api.routers import (
     live,
     lubricators,
     metrics,
+    optimise,
     state,
     whatif,
 )
@@ -67,6 +69,8 @@ Current state and what-if dosing queries of the lubtwin flange-lubrication twin.
 - **Lubricators**: list, one, and change a lubricator's settings (needs `X-API-Key`; goes
   through the daemon's command path, stored and applied in order like an event).
 - **What-if**: baseline and scenario over a horizon of traffic, on a copy of the state.
+- **Optimise**: a job searching the least grease that meets the line's targets (202, then
+  progress and the proposal); applying the proposal is a separate request with `X-API-Key`.
 - **Live**: the web page at `/` (plots along chainage, curve table, what-if form) and its
   server-sent event stream `/v1/lines/{line}/live`.
 
@@ -141,6 +145,7 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service = TwinService(source, settings)
         app.state.service = service
+        app.state.optimise = OptimiseService(service)
         app.state.live = LiveHub()
         opening = None
         if open_source:
@@ -148,6 +153,7 @@ def create_app(
             opening.start()
         yield
         app.state.live.close()  # end the live streams and leave the bus before the source
+        await anyio.to_thread.run_sync(app.state.optimise.close)  # cancel and join the jobs
         if opening is not None:
             # closing while a start or warm-up is still running would race with it
             await anyio.to_thread.run_sync(opening.join)
@@ -162,7 +168,9 @@ def create_app(
         redoc_url=None,
     )
     _add_docs(app)
-    for module in (health, metrics, lines, state, alarms, lubricators, audit, whatif, live):
+    for module in (
+        health, metrics, lines, state, alarms, lubricators, audit, whatif, optimise, live,
+    ):
         app.include_router(module.router)
     live.mount_page(app)
     _add_error_handlers(app)
