@@ -24,6 +24,13 @@ from schemas.events import (
     WeatherEvent,
 )
 from schemas.line import LineConfig
+from schemas.measurements import (
+    CurveResiduals,
+    EnergyAttributionReport,
+    MeasurementEvent,
+    Residual,
+    ResidualsState,
+)
 from schemas.optimise import OptimiseResult
 from schemas.summary import SummaryMessage
 
@@ -35,6 +42,11 @@ MODELS: dict[str, type[BaseModel]] = {
     "passage_event": PassageEvent,
     "dispense_event": DispenseEvent,
     "weather_event": WeatherEvent,
+    "measurement_event": MeasurementEvent,
+    "residual": Residual,
+    "curve_residuals": CurveResiduals,
+    "residuals_state": ResidualsState,
+    "energy_attribution": EnergyAttributionReport,
     "lubricator_command": LubricatorCommand,
     "signed_command": SignedCommand,
     "desired_settings": DesiredSettings,

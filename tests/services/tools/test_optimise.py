@@ -19,10 +19,12 @@ import threading
 from functools import cache
 from typing import Any
 
+import numpy as np
 import pytest
 
 from schemas.api import HoursHorizon, WhatIfRequest
 from schemas.line import LineConfig
+from schemas.loading import load_line
 from schemas.lubricator import Lubricator
 from schemas.optimise import OptimiseProgress, OptimiseResult, SettingsRange
 from services.core.handler import TwinHandler
@@ -99,34 +101,56 @@ def horizon_passages(line: LineModel, start_ns: int) -> list[Any]:
 def naive_replay(
     config: LineConfig, settings: dict[str, Lubricator], start_ns: int,
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """(coverage per gauge-face target, grease per lubricator (g)), independently counted."""
+    """(share per target, grease per lubricator (g)), independently counted.
+
+    Gauge face: curves below 1000 m, outer rail where a flange touches, mu <= the class's
+    mu_max after every passage on the track; top of rail: 210 m from each unit on its rails,
+    top-of-rail mu in [0.30, 0.40] (the defaults, written out here).
+    """
     line = LineModel(config)
     handler = TwinHandler(TwinModel(line))
     handler.model.settings.update(settings)
-    targets: dict[str, tuple[str, list[int], float]] = {}
-    for curve in line.curves("T1"):
-        if curve.radius_m >= 1000.0:
-            continue
-        spans = line.contact_spans("T1", curve.outer_rail)
-        segments = [i for i in range(curve.first_segment, curve.end_segment)
-                    if any(a <= i < b for a, b in spans)]
-        targets[f"T1/{curve.id}"] = (curve.outer_rail, segments, 0.2)
+    mu_max = config.optimise.flange[0].mu_max
+    targets: dict[str, tuple[str, str, list[tuple[str, list[int]]]]] = {}
+    for track in line.geometry:
+        for curve in line.curves(track):
+            if curve.radius_m >= 1000.0:
+                continue
+            spans = line.contact_spans(track, curve.outer_rail)
+            segments = [i for i in range(curve.first_segment, curve.end_segment)
+                        if any(a <= i < b for a, b in spans)]
+            if segments:
+                targets[f"{track}/{curve.id}"] = ("flange", track, [(curve.outer_rail, segments)])
+    for lub in line.lubricators.values():
+        if lub.kind == "top_of_rail":
+            first = line.lubricator_segment(lub)
+            stretch = list(range(first, min(first + 210, line.geometry[lub.track].n_segments)))
+            targets[f"{lub.track}/{lub.id}/top_of_rail"] = (
+                "tor", lub.track, [(rail, stretch) for rail in lub.rails])
     met = dict.fromkeys(targets, 0)
+    on_track: dict[str, int] = {}
     grease: dict[str, float] = {}
-    passages = horizon_passages(line, start_ns)
-    for passage in passages:
+    for passage in horizon_passages(line, start_ns):
         for dispense in controller_dispenses(handler.model, passage):
             assert handler.handle(dispense_event(dispense)).accepted
             grease[dispense.lubricator] = grease.get(dispense.lubricator, 0.0) + dispense.mass_g
         assert handler.handle(passage_event(passage)).accepted
-        for key, (rail, segments, mu_max) in targets.items():
-            mu = handler.model.mu_field("T1", rail)
-            met[key] += sum(1 for i in segments if float(mu[i]) <= mu_max)
-    coverage = {
-        key: met[key] / (len(passages) * len(segments)) if segments else 0.0
-        for key, (_, segments, _) in targets.items()
+        on_track[passage.track] = on_track.get(passage.track, 0) + 1
+        for key, (kind, track, where) in targets.items():
+            if track != passage.track:
+                continue
+            for rail, segments in where:
+                if kind == "flange":
+                    mu = handler.model.mu_field(track, rail).astype(np.float32)
+                    met[key] += sum(1 for i in segments if float(mu[i]) <= mu_max)
+                else:
+                    tor = handler.model.adhesion_field(track, rail).astype(np.float32)
+                    met[key] += sum(1 for i in segments if 0.30 <= float(tor[i]) <= 0.40)
+    share = {
+        key: met[key] / (on_track.get(track, 0) * sum(len(s) for _, s in where))
+        for key, (_, track, where) in targets.items()
     }
-    return coverage, grease
+    return share, grease
 
 
 def proposed_settings(result: OptimiseResult, config: LineConfig) -> dict[str, Lubricator]:
@@ -228,12 +252,19 @@ def test_a_fixed_lubricator_keeps_its_settings_and_bad_targets_are_refused() -> 
     fixed = optimise(problem(make_config(lubricators={"L2": {"fixed": True}})), jobs=1)
     lub = {lub.id: lub for lub in fixed.lubricators}["L2"]
     assert lub.fixed and lub.change is None and lub.proposed == lub.today
+    # a problem's own targets replace the line's block (the API's request body)
+    own = make_config(curves={"T1/C1": {"skip": True}}).optimise
+    skipped = optimise(problem(targets=own), jobs=1)
+    assert "T1/C1" not in {c.target for c in skipped.curves} and skipped.targets == own
     with pytest.raises(OptimiseError, match=r"unknown lubricators \['L9'\]"):
         optimise(problem(make_config(lubricators={"L9": {"fixed": True}})), jobs=1)
     with pytest.raises(OptimiseError, match="unknown curves"):
         optimise(problem(make_config(curves={"T1/C99": {"skip": True}})), jobs=1)
     with pytest.raises(OptimiseError, match="hours"):
         optimise(OptimiseProblem(make_config(), hours=0.0), jobs=1)
+    wide = {"settings": {"pulses_max": 50, "every_max": 1000}}
+    with pytest.raises(OptimiseError, match="50000 settings, more than 5000; narrow"):
+        optimise(problem(make_config(**wide)), jobs=1)
     with pytest.raises(OptimiseError, match="jobs"):
         optimise(problem(), jobs=0)
 
@@ -269,3 +300,45 @@ def test_the_change_of_every_rung_turns_today_into_that_rung() -> None:
         assert change is not None
         applied = apply_change(today, change)
         assert (applied.enabled, applied.controller) == (rung.enabled, rung.controller)
+
+
+@pytest.mark.slow
+def test_the_demo_lines_proposal_holds_in_an_independent_replay() -> None:
+    """The demo line, all 30 lubricators, 24 h: every feasible target met, less grease."""
+    config = load_line("demo")
+    result = optimise(problem(config), jobs=2)
+    start = result.horizon.start_time_ns
+    today_share, today_grease = naive_replay(config, dict(TwinModel(LineModel(config)).settings),
+                                             start)
+    share, grease = naive_replay(config, proposed_settings(result, config), start)
+    outcome = {c.target: c for c in result.curves}
+    assert set(outcome) == set(share)
+    for key, c in outcome.items():
+        assert share[key] == pytest.approx(c.proposed_fraction, abs=1e-6), key
+        assert today_share[key] == pytest.approx(c.today_fraction, abs=1e-6), key
+        if c.feasible:
+            assert share[key] >= c.min_fraction, key
+        elif c.required_fraction is not None:
+            assert share[key] >= today_share[key], key
+    assert sum(grease.values()) <= sum(today_grease.values())
+    assert result.proposed.targets_met == result.proposed.targets_feasible
+
+
+def test_a_long_curve_sizes_every_unit_standing_in_it() -> None:
+    raw = make_config().model_dump(mode="json", exclude_none=True)
+    raw["tracks"][0]["curves"] = [
+        {"id": "C1", "start_m": 200, "end_m": 1000, "radius_m": 300, "turns": "left",
+         "cant_mm": 100, "transition_m": 30},
+    ]
+    raw["lubricators"] = [greaser("A", 215.0), greaser("B", 600.0)]
+    config = LineConfig.model_validate(raw)
+    result = optimise(problem(config), jobs=1)
+    (curve,) = result.curves
+    assert curve.owners == ["A", "B"] and curve.owner == "A" and curve.feasible
+    assert {lub.id: lub.owns for lub in result.lubricators} == {"A": ["T1/C1"], "B": ["T1/C1"]}
+    share, grease = naive_replay(config, proposed_settings(result, config),
+                                 result.horizon.start_time_ns)
+    assert share["T1/C1"] >= 0.6
+    assert share["T1/C1"] == pytest.approx(curve.proposed_fraction, abs=1e-6)
+    assert sum(grease.values()) == pytest.approx(result.proposed.grease_g_per_day)
+    assert result.proposed.grease_g_per_day < result.today.grease_g_per_day
