@@ -38,6 +38,7 @@
     tableDirty: false,
     headerDirty: false,
     whatif: null, // the last WhatIfResponse
+    optimise: null, // {job: OptimiseJobPublic, applied: OptimiseApplied | null}
     stream: null,
     connection: "connecting",
   };
@@ -1023,6 +1024,270 @@
     $("#curves-sharp").addEventListener("change", renderCurves);
   }
 
+  // ----- optimise dosing: a job, its progress, the proposal beside today, apply ---------------
+  const OPT_POLL_MS = 700;
+  const optUrl = (suffix = "") => `v1/lines/${encodeURIComponent(state.line.id)}/optimise${suffix}`;
+
+  function settingText(s) {
+    if (!s) return "–";
+    if (!s.enabled) return "off";
+    const c = s.controller;
+    if (c.type === "per_wheel") return `${fmt(c.dose_g, 1)} g per wheel every ${c.every_n_trains} train${c.every_n_trains > 1 ? "s" : ""}`;
+    return controllerText(c);
+  }
+
+  function lifeText(days) {
+    return days === null || days === undefined ? "never empties" : `${fmt(days, 1)} d`;
+  }
+
+  async function startOptimisation(ev) {
+    ev.preventDefault();
+    const hours = Number($("#opt-hours").value);
+    $("#optimise-result").replaceChildren();
+    $("#optimise-applied").replaceChildren();
+    $("#opt-apply-form").hidden = true;
+    try {
+      const job = await getJSON(optUrl(), {
+        method: "POST", headers: { "Content-Type": "application/json" },
+        body: JSON.stringify({ horizon: { type: "hours", hours } }),
+      });
+      state.optimise = { job, applied: null };
+      showOptimisation(job);
+      pollOptimisation(job.id);
+    } catch (error) {
+      showOptimiseError(error);
+    }
+  }
+
+  function showOptimiseError(error) {
+    const fields = (error.body?.error?.fields || []).map((f) => `\n• ${f.loc.join(".")}: ${f.message}`).join("");
+    const retry = error.status === 429 ? " (another optimisation runs on this line)" : "";
+    $("#opt-status").textContent = "";
+    $("#optimise-result").replaceChildren(el("div", { class: "error", text: `${error.message}${retry}${fields}` }));
+  }
+
+  async function pollOptimisation(jobId) {
+    for (;;) {
+      await sleep(OPT_POLL_MS);
+      if (state.optimise?.job.id !== jobId) return; // a newer job replaced it
+      let job;
+      try {
+        job = await getJSON(optUrl(`/${jobId}`));
+      } catch (error) {
+        if (error.status === 404) { showOptimiseError(error); return; }
+        continue; // the server is busy or restarting: keep asking
+      }
+      state.optimise.job = job;
+      showOptimisation(job);
+      if (!["queued", "running"].includes(job.status)) return;
+    }
+  }
+
+  function showOptimisation(job) {
+    const running = job.status === "queued" || job.status === "running";
+    $("#opt-start").disabled = running;
+    $("#opt-cancel").hidden = !running;
+    const bar = $("#opt-progress");
+    bar.hidden = !running;
+    bar.value = job.progress;
+    const where = job.status === "queued" && job.queue_position ? ` (${job.queue_position} ahead)` : "";
+    const how = job.status === "done" && job.result
+      ? `${job.result.runs} what-if runs in ${fmt(job.result.elapsed_s, 1)} s; the proposal is below` : job.message;
+    $("#opt-status").textContent = `${job.status}${where}: ${how}` +
+      (running ? ` · ${fmt(job.progress * 100, 0)} %` : "");
+    $("#opt-status").dataset.status = job.status;
+    if (job.status === "done" && job.result && !$("#opt-lubricators")) renderProposal(job.result);
+    if (job.status === "failed") {
+      $("#optimise-result").replaceChildren(el("div", { class: "error", text: `the optimisation failed: ${job.error}` }));
+    }
+  }
+
+  async function cancelOptimisation() {
+    const job = state.optimise?.job;
+    if (!job) return;
+    try {
+      showOptimisation(await getJSON(optUrl(`/${job.id}`), { method: "DELETE" }));
+    } catch (error) {
+      showOptimiseError(error);
+    }
+  }
+
+  function renderProposal(result) {
+    const out = $("#optimise-result");
+    const h = result.horizon;
+    const children = [el("p", { class: "meta", text:
+      `On state #${result.seq}: ${h.passages} passages over ${fmt(h.days * 24, 1)} h (${h.source}) from ` +
+      `${formatEventTime(h.start_time_ns)}; ${result.runs} what-if runs in ${fmt(result.elapsed_s, 1)} s. ` +
+      `Per-day figures divide by ${fmt(h.days, 2)} days.` })];
+
+    // totals: today, proposed, difference
+    const metrics = [
+      ["grease (g/day)", (x) => x.grease_g_per_day, 1, false],
+      ["top-of-rail product (g/day)", (x) => x.tor_product_g_per_day, 1, false],
+      ["targets met", (x) => x.targets_met, 0, true],
+      ["coverage (%)", (x) => x.coverage * 100, 1, true],
+      ["adhesion margin (μ)", (x) => x.adhesion_margin_mu, 3, true],
+      ["shortest reservoir life (d)", (x) => x.min_reservoir_life_days ?? Infinity, 1, true],
+    ];
+    const cell = (v, d) => el("td", { text: Number.isFinite(v) ? fmt(v, d) : "never empties" });
+    children.push(el("h3", { text: "Totals" }), el("div", { class: "table-wrap" }, el("table", { class: "data", id: "opt-totals" },
+      el("thead", {}, el("tr", {}, el("th", { text: "" }), ...metrics.map(([name]) => el("th", { text: name })))),
+      el("tbody", {},
+        el("tr", { class: "baseline" }, el("td", { text: "today" }), ...metrics.map(([, f, d]) => cell(f(result.today), d))),
+        el("tr", { class: "scenario" }, el("td", { text: "proposed" }), ...metrics.map(([, f, d]) => cell(f(result.proposed), d))),
+        el("tr", { class: "delta" }, el("td", { text: "difference" }), ...metrics.map(([, f, d, up]) => {
+          const [a, b] = [f(result.today), f(result.proposed)];
+          return Number.isFinite(a) && Number.isFinite(b) ? deltaCell(a, b, d, up) : el("td", { text: "–" });
+        }))))));
+
+    const tables = [renderProposalLubricators(result), renderProposalCurves(result), renderInfeasible(result)];
+    const front = el("div", { class: "plot" }, el("canvas", { class: "front", id: "opt-front" }));
+    children.push(el("div", { class: "optimise-grid" }, ...tables,
+      el("div", { class: "front-box" }, el("h3", { text: "Grease per day against coverage" }),
+        el("span", { class: "legend" },
+          el("span", {}, el("i", { style: "background:#a3abb5;height:6px;width:6px;border-radius:3px" }), "evaluated"),
+          el("span", {}, el("i", { class: "left" }), "front"),
+          el("span", {}, el("i", { style: "background:#b3261e;height:8px;width:8px" }), "today"),
+          el("span", {}, el("i", { style: "background:#1b7f3b;height:8px;width:8px" }), "proposed")),
+        front)));
+    out.replaceChildren(...children);
+    front.redraw = () => drawFront($("canvas", front), result);
+    front.redraw();
+    $("#opt-apply-form").hidden = false;
+  }
+
+  function renderProposalLubricators(result) {
+    const rows = result.lubricators.slice().sort(byNatural((l) => l.id)).map((l) => el("tr", {
+      "data-lubricator": l.id, class: l.change ? "highlight" : "" },
+    el("td", { class: "text", text: l.id }),
+    el("td", { class: "text", text: l.kind }),
+    el("td", { class: "text", text: settingText(l.today) }),
+    el("td", { class: "text", text: l.fixed ? "fixed" : l.change ? settingText(l.proposed) : "unchanged" }),
+    el("td", { text: fmt(l.today_grease_g_per_day, 1) }),
+    deltaCell(l.today_grease_g_per_day, l.proposed_grease_g_per_day, 1, false),
+    el("td", { text: lifeText(l.today_reservoir_life_days) }),
+    el("td", { text: lifeText(l.proposed_reservoir_life_days) }),
+    el("td", { text: fmt(l.refill_interval_days, 0) })));
+    return el("div", {}, el("h3", { text: "Lubricators: today and proposed" }),
+      el("div", { class: "table-wrap" }, el("table", { class: "data", id: "opt-lubricators" },
+        el("thead", {}, el("tr", {}, ...["lubricator", "kind", "today", "proposed", "g/day today", "Δ g/day",
+          "reservoir today", "proposed", "refill (d)"].map((t, i) => el("th", { class: i < 4 ? "text" : "", text: t })))),
+        el("tbody", {}, ...rows))));
+  }
+
+  function renderProposalCurves(result) {
+    const met = (ok) => el("td", { class: ok ? "met" : "unmet", text: ok ? "met" : "not met" });
+    const rows = result.curves.slice().sort(byNatural((c) => c.target)).map((c) => el("tr", { "data-target": c.target },
+      el("td", { class: "text", text: c.target }),
+      el("td", { class: "text", text: c.kind === "gauge_face" ? "gauge face" : "top of rail" }),
+      el("td", { text: c.radius_m ? fmt(c.radius_m, 0) : "–" }),
+      el("td", { class: "text", text: c.mu_min !== null && c.mu_min !== undefined ? `${fmt(c.mu_min, 2)}–${fmt(c.mu_max, 2)}` : `≤ ${fmt(c.mu_max, 2)}` }),
+      el("td", { text: `${fmt(c.min_fraction * 100, 0)} %` }),
+      el("td", { text: `${fmt(c.today_fraction * 100, 1)} %` }), met(c.today_met),
+      el("td", { text: `${fmt(c.proposed_fraction * 100, 1)} %` }), met(c.proposed_met),
+      el("td", { class: "text", text: c.feasible ? (c.owners?.length ? c.owners.join(", ") : c.owner || "–") : "infeasible" })));
+    return el("div", {}, el("h3", { text: "Coverage per target: today and proposed" }),
+      el("div", { class: "table-wrap" }, el("table", { class: "data", id: "opt-curves" },
+        el("thead", {}, el("tr", {}, ...["target", "where", "R (m)", "μ band", "needed", "today", "", "proposed", "", "lubricator"]
+          .map((t, i) => el("th", { class: i < 2 || i === 9 ? "text" : "", text: t })))),
+        el("tbody", {}, ...rows))));
+  }
+
+  function renderInfeasible(result) {
+    if (!result.infeasible.length) return el("p", { class: "meta", text: "Every target can be met with the allowed settings." });
+    return el("div", {}, el("h3", { text: "Targets that cannot be met" }),
+      el("ul", { id: "opt-infeasible" }, ...result.infeasible.map((t) =>
+        el("li", { "data-target": t.target }, el("b", { text: `${t.target} (${t.code.replace(/_/g, " ")}): ` }), t.reason))));
+  }
+
+  // grease per day (x) against coverage (y): every evaluated set, the front, today, proposal
+  function drawFront(canvas, result) {
+    const dpr = window.devicePixelRatio || 1;
+    const width = canvas.clientWidth;
+    const height = canvas.clientHeight;
+    if (!width || !height) return;
+    canvas.width = Math.round(width * dpr);
+    canvas.height = Math.round(height * dpr);
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, width, height);
+    const box = { left: 58, right: 34, top: 12, bottom: 34 };
+    const points = [...result.evaluated, ...result.front];
+    // as the optimiser's front.png: the axis ends at 1.5 x today's or the proposal's grease
+    // (every unit at its most would squash the rest), sets beyond it drawn on the edge
+    const total = (t) => t.grease_g_per_day + t.tor_product_g_per_day;
+    const xMax = niceMax(Math.max(1, 1.5 * Math.max(total(result.today), total(result.proposed))));
+    const xOf = (g) => box.left + (Math.min(g, xMax) / xMax) * (width - box.left - box.right);
+    const yOf = (c) => height - box.bottom - c * (height - box.top - box.bottom);
+    ctx.strokeStyle = "#d9dde3";
+    ctx.fillStyle = "#5f6b7a";
+    ctx.font = "11px system-ui, sans-serif";
+    ctx.lineWidth = 1;
+    for (const c of [0, 0.25, 0.5, 0.75, 1]) {
+      ctx.beginPath(); ctx.moveTo(box.left, yOf(c)); ctx.lineTo(width - box.right, yOf(c)); ctx.stroke();
+      ctx.textAlign = "right"; ctx.fillText(`${c * 100} %`, box.left - 6, yOf(c) + 4);
+    }
+    const step = niceStep(xMax, 6);
+    for (let g = 0; g <= xMax + 1e-9; g += step) {
+      ctx.textAlign = "center"; ctx.fillText(fmt(g, Number.isInteger(step) ? 0 : 1), xOf(g), height - box.bottom + 14);
+    }
+    ctx.fillText("grease + top-of-rail product (g/day)", (box.left + width - box.right) / 2, height - 4);
+    ctx.save(); ctx.translate(12, (box.top + height - box.bottom) / 2); ctx.rotate(-Math.PI / 2);
+    ctx.fillText("coverage", 0, 0); ctx.restore();
+    ctx.fillStyle = "#a3abb5";
+    for (const p of result.evaluated) {
+      ctx.beginPath(); ctx.arc(xOf(p.grease_g_per_day), yOf(p.coverage), 2.5, 0, 2 * Math.PI); ctx.fill();
+    }
+    const front = result.front.slice().sort((a, b) => a.grease_g_per_day - b.grease_g_per_day);
+    ctx.strokeStyle = COLORS.left; ctx.lineWidth = 1.6;
+    ctx.beginPath();
+    front.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, xOf(p.grease_g_per_day), yOf(p.coverage)));
+    ctx.stroke();
+    const mark = (g, c, colour) => { ctx.fillStyle = colour; ctx.fillRect(xOf(g) - 4, yOf(c) - 4, 8, 8); };
+    mark(total(result.today), result.today.coverage, "#b3261e");
+    mark(total(result.proposed), result.proposed.coverage, "#1b7f3b");
+    canvas.dataset.points = String(points.length);
+  }
+
+  async function applyProposal(ev) {
+    ev.preventDefault();
+    const job = state.optimise?.job;
+    if (!job || job.status !== "done") return;
+    const button = $("#opt-apply");
+    button.disabled = true;
+    try {
+      const applied = await getJSON(optUrl(`/${job.id}/apply`), {
+        method: "POST", headers: { "X-API-Key": $("#opt-key").value },
+      });
+      state.optimise.applied = applied;
+      renderApplied(applied);
+      refreshLubricators();
+    } catch (error) {
+      $("#optimise-applied").replaceChildren(el("div", { class: "error", text: error.message }));
+    } finally {
+      button.disabled = false;
+    }
+  }
+
+  function renderApplied(applied) {
+    const rows = applied.lubricators.slice().sort(byNatural((r) => r.lubricator)).map((r) => el("tr", { "data-lubricator": r.lubricator, class: r.outcome },
+      el("td", { class: "text", text: r.lubricator }),
+      el("td", { class: "text", text: r.outcome }),
+      el("td", { class: "text", text: settingText(r) }),
+      el("td", { class: "text", text: r.command_id || "–" })));
+    $("#optimise-applied").replaceChildren(
+      el("h3", { text: `Applied: ${applied.sent} command${applied.sent === 1 ? "" : "s"} sent as desired settings` }),
+      el("table", { class: "data", id: "opt-applied" },
+        el("thead", {}, el("tr", {}, ...["lubricator", "outcome", "settings", "command"].map((t) => el("th", { class: "text", text: t })))),
+        el("tbody", {}, ...rows)));
+  }
+
+  function buildOptimisePanel() {
+    $("#optimise-form").addEventListener("submit", startOptimisation);
+    $("#opt-cancel").addEventListener("click", cancelOptimisation);
+    $("#opt-apply-form").addEventListener("submit", applyProposal);
+  }
+
   // ----- the frame loop --------------------------------------------------------------------
   let lastDraw = 0;
   let lastTable = 0;
@@ -1083,6 +1348,7 @@
     renderHeader();
     for (const track of state.line.tracks) buildTrack(track);
     buildWhatifForm();
+    buildOptimisePanel();
     renderCurves();
     renderLubricators();
     renderBalance();
@@ -1090,7 +1356,7 @@
     connect();
     window.addEventListener("resize", () => {
       for (const t of state.line.tracks) state.dirtyTracks.add(t.id);
-      for (const card of document.querySelectorAll("#whatif-result .plot")) card.redraw?.();
+      for (const card of document.querySelectorAll("#whatif-result .plot, #optimise-result .plot")) card.redraw?.();
     });
     setInterval(tickAge, 1000);
     setInterval(refreshLubricators, 15000);

@@ -4,7 +4,8 @@ The browser test drives Debian's chromium (``apt-get install chromium``; ``.ci/r
 it) with Playwright, never Playwright's own browser download: a daemon on real Zenoh on
 loopback, the API on a free port, the page opened while the twin still warms up; then a
 passage and its dispenses published from another Zenoh session must show up on the page, and
-a what-if must render baseline and scenario. The screenshot goes to the test's tmp dir and
+a what-if must render baseline and scenario, and an optimisation its proposal beside today's
+settings (then applied with the key). The screenshot goes to the test's tmp dir and
 to ``out/web/live-page.png``.
 """
 
@@ -356,6 +357,40 @@ def test_the_page_draws_the_field_follows_passages_and_runs_a_whatif(
                 "?.querySelector('td.desired')?.textContent === 'pending: disabled'",
                 timeout=10_000)
             assert daemon.lines["demo"].handler.model.settings["T1-C4-1"].enabled is True
+
+            # an optimisation: started from the panel, its progress shown, then the proposal
+            # beside today's settings, the front plotted, and applied with the key
+            page.fill("#opt-hours", "1")
+            page.click("#opt-start")
+            page.wait_for_selector("#opt-lubricators tbody tr", timeout=120_000)
+            job = page.evaluate("window.lubtwin.state.optimise.job")
+            assert job["status"] == "done" and page.inner_text("#opt-status").startswith("done")
+            served = httpx2.get(f"{server.url}/v1/lines/demo/optimise/{job['id']}", timeout=10).json()
+            result = served["result"]
+            rows = page.eval_on_selector_all(
+                "#opt-lubricators tbody tr", "rows => rows.map(r => r.dataset.lubricator)")
+            assert sorted(rows) == sorted(p["id"] for p in result["lubricators"])
+            assert page.locator("#opt-curves tbody tr").count() == len(result["curves"])
+            totals = page.locator("#opt-totals tbody tr")
+            assert [totals.nth(i).locator("td").first.inner_text() for i in range(3)] == [
+                "today", "proposed", "difference"]
+            grease = [float(totals.nth(i).locator("td").nth(1).inner_text().replace(",", ""))
+                      for i in range(2)]
+            assert grease == [pytest.approx(result[k]["grease_g_per_day"], abs=0.05)
+                              for k in ("today", "proposed")]
+            points = page.get_attribute("#opt-front", "data-points")
+            assert points == str(len(result["evaluated"]) + len(result["front"]))
+            page.fill("#opt-key", PAGE_KEY)
+            page.click("#opt-apply")
+            page.wait_for_selector("#opt-applied tbody tr", timeout=20_000)
+            applied = page.evaluate("window.lubtwin.state.optimise.applied")
+            assert page.locator("#opt-applied tbody tr").count() == len(result["lubricators"])
+            assert page.locator("#opt-applied tbody tr.sent").count() == applied["sent"]
+            for row in applied["lubricators"]:  # sent ones are desired now (no gateway runs)
+                if row["outcome"] == "sent":
+                    lub = httpx2.get(f"{server.url}/v1/lines/demo/lubricators/{row['lubricator']}",
+                                     timeout=10).json()
+                    assert lub["settings"]["desired"]["controller"] == row["controller"]
 
             page.wait_for_timeout(300)  # let the last frame paint
             shot = tmp_path / "live-page.png"
