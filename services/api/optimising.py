@@ -193,7 +193,10 @@ class OptimiseService:
     def _run(self, line: str, request: OptimiseRequest, context: JobContext) -> OptimiseResult:
         context.progress(0.0, "copying the live state")
         state = self.service.source.state_copy(line)
-        problem = self._problem(line, request, state)
+        try:
+            problem = self._problem(line, request, state)
+        except OptimiseError as exc:  # e.g. a day file that holds no passage of the line
+            raise JobFailed(exc.message) from None
 
         def progress(report: OptimiseProgress) -> None:
             planned = max(report.runs_planned, report.runs_done, 1)

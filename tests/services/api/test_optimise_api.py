@@ -181,6 +181,24 @@ def test_a_recorded_day_the_server_holds_is_a_horizon(served: Served) -> None:
         assert wait_status(http, job.id, {"cancelled", "done", "failed"}).status == "cancelled"
 
 
+def test_a_day_file_that_cannot_be_read_fails_the_job_saying_why(
+    served: Served, tmp_path: Path
+) -> None:
+    _, server, _ = served
+    days = tmp_path / "days"
+    days.mkdir()
+    (days / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"not a log" * 10)
+    server.app.state.service.settings.optimise_days_dir = days  # the server's day directory
+    with httpx2.Client(base_url=server.url, timeout=30.0) as http:
+        held = http.post(URL, json={"horizon": {"type": "day", "day": "demo-2026-12-14"}})
+        assert held.status_code == 422 and "expected one of ['broken']" in held.text
+        job = start(http, {"horizon": {"type": "day", "day": "broken"}})
+        ended = wait_status(http, job.id, {"done", "failed", "cancelled"}, timeout=60.0)
+        assert ended.status == "failed" and ended.error is not None
+        assert "broken.mcap" in ended.error and "cannot read" in ended.error, ended.error
+        assert not ended.error.startswith("OptimiseError")  # its words, not a traceback's
+
+
 @pytest.mark.parametrize("served", [{"optimise_time_budget_s": 1.0}], indirect=True)
 def test_a_job_past_its_time_budget_is_stopped_and_fails(served: Served) -> None:
     _, server, _ = served
