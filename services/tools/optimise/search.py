@@ -16,13 +16,15 @@ sized by the lubricator that owns it (``targets``) and the whole line is checked
 3. **repair**: the bisection's result is run as a whole; a feasible target it misses raises
    its owners one rung (or, at their top, the nearest lubricator upstream on its rail), the whole
    is run again, until every feasible target is met.
-4. **descend**: group testing of one-rung reductions: batches (alternate lubricators on each
-   rail first, halved when they fail) lowered together and run as a whole; a batch that
-   keeps every target met is taken, and tried again; a failing single lubricator stays.
-   Stops when no batch is left or the rounds run out (``max_rounds``).
+4. **descend**: one-rung reductions where the targets have room: each round lowers the half
+   of the lubricators whose owned targets have the most room over their share together, and
+   the one with the most room alone; an acceptable one with less grease is taken; a single
+   reduction that fails is not tried again. Stops after three rounds without a reduction, or
+   when the rounds run out (``max_rounds``).
 
 Every run is a whole horizon through the what-if engine. A set of settings is **acceptable**
-when it holds every target to its share and keeps the adhesion minimum (if the bound run does);
+when it holds every target to its share, keeps the adhesion minimum and lets every reservoir
+last to its refill (each where the bound run does);
 the proposal is the acceptable set with the least grease per day (flange grease plus
 top-of-rail product) of every set run, today's included: never more than today's where
 today's is acceptable.
@@ -57,6 +59,12 @@ log = logging.getLogger(__name__)
 PROBES = 2
 """Sets of settings per round: the two cores' worth (fixed, so that jobs never change a result)."""
 
+IDLE_ROUNDS = 3
+"""Rounds of the descent without a reduction after which it stops."""
+
+MAX_CAP_ROUNDS = 8
+"""Bound runs re-run at most after lowering the units whose reservoir does not last."""
+
 
 @dataclass
 class _Search:
@@ -79,6 +87,8 @@ class _Search:
     feasible: set[str] = field(default_factory=set)
     required: dict[str, float] = field(default_factory=dict)
     adhesion_reachable: bool = True
+    reservoirs_reachable: bool = True
+    capped: set[str] = field(default_factory=set)
     bound: Evaluation | None = None
 
     # ----- plumbing -----------------------------------------------------------------------
@@ -111,10 +121,22 @@ class _Search:
         return need is None or ev.fractions[target.key] >= need
 
     def acceptable(self, ev: Evaluation) -> bool:
-        """Every held target held and the adhesion kept (where the bound run keeps it)."""
+        """Every held target held, the adhesion kept and every reservoir lasting to its refill.
+
+        The adhesion and the reservoirs count where the bound run keeps them.
+        """
         if self.adhesion_reachable and ev.adhesion_min_mu < self.adhesion_min_mu:
             return False
+        if self.reservoirs_reachable and not self.reservoirs_last(ev):
+            return False
         return all(self.holds(ev, t) for t in self.targets)
+
+    def reservoirs_last(self, ev: Evaluation) -> bool:
+        """Whether every lubricator's grease per day lets its reservoir last to its refill."""
+        return all(
+            grease / self.horizon.days * self.refill_days[lub] <= self.reservoir_g[lub]
+            for lub, grease in ev.grease_g.items()
+        )
 
     def failing(self, ev: Evaluation) -> list[Target]:
         """The held targets ``ev`` misses."""
@@ -130,14 +152,19 @@ class _Search:
         top = dict(self.top)
         today, bound = self.round("bounds", [self.today, self.settings(top)],
                               "today's settings and every lubricator at its most")
-        capped = self.cap_to_reservoirs(top, bound)
-        if capped != top:
+        first = dict(top)
+        for _ in range(MAX_CAP_ROUNDS):
+            capped = self.cap_to_reservoirs(top, bound)
+            if capped == top:
+                break
             top = capped
             (bound,) = self.round("bounds", [self.settings(top)],
                                   "every lubricator at the most its reservoir allows")
+        self.capped = {k for k in top if top[k] < first[k]}
         self.top = top
         self.bound = bound
         self.adhesion_reachable = bound.adhesion_min_mu >= self.adhesion_min_mu
+        self.reservoirs_reachable = self.reservoirs_last(bound)
         self.feasible = {
             t.key for t in self.targets if t.blocked is None and self.met(bound, t)
         }
@@ -152,12 +179,20 @@ class _Search:
         return top
 
     def cap_to_reservoirs(self, top: dict[str, int], bound: Evaluation) -> dict[str, int]:
-        """Top rungs lowered until each reservoir lasts to its refill (grease scaled by rate)."""
+        """Top rungs lowered until each reservoir lasts to its refill, as far as ``bound`` shows.
+
+        The grease of a lower rung is estimated by the rate (grease per train) from what the
+        bound run fired; a lubricator the bound run still shows short goes down one rung at
+        least (its reservoir may have run dry in the run, which hides part of its rate).
+        """
         capped = dict(top)
         for lub, level in top.items():
             per_day = bound.grease_g.get(lub, 0.0) / self.horizon.days
-            rate = grease_per_train(self.rungs[lub][level])
             budget = self.reservoir_g[lub] / self.refill_days[lub]
+            if per_day <= budget or level == 0:
+                continue
+            rate = grease_per_train(self.rungs[lub][level])
+            capped[lub] = level - 1
             while capped[lub] > 0 and rate > 0 and per_day * grease_per_train(
                 self.rungs[lub][capped[lub]]) / rate > budget:
                 capped[lub] -= 1
@@ -271,56 +306,59 @@ class _Search:
         return levels
 
     def descend(self, levels: dict[str, int]) -> dict[str, int]:
-        """One-rung reductions by group testing while rounds are left (module docs)."""
+        """One-rung reductions where the targets have room, while rounds are left (module docs).
+
+        Each round tries two sets: the lubricators whose held targets have the most room
+        (``margins``), the first half of them lowered together, and the one with the most
+        room lowered alone. The acceptable one with less grease is taken; a single reduction
+        that fails is not tried again. Stops after ``IDLE_ROUNDS`` rounds without a reduction.
+        """
         (current,) = self.runner.evaluate([self.settings(levels)])
-        queue = [batch for batch in self.alternate_batches(levels) if batch]
-        while queue and self.rounds < self.max_rounds:
-            batches = queue[:PROBES]
-            del queue[:PROBES]
+        frozen: set[str] = set()
+        idle = 0
+        while self.rounds < self.max_rounds and idle < IDLE_ROUNDS:
+            order = [k for k in self.margins(levels, current) if k not in frozen]
+            if not order:
+                break
+            batches = [order[: max(1, len(order) // 2)], order[:1]]
+            if len(batches[0]) == 1:
+                batches = batches[:1]
             candidates = []
             for batch in batches:
                 lowered = dict(levels)
                 for lub in batch:
-                    lowered[lub] = max(0, lowered[lub] - 1)
-                candidates.append((batch, lowered))
-            evs = self.round("descend", [self.settings(c) for _, c in candidates],
-                             f"{len(queue) + len(batches)} batches of reductions to try")
+                    lowered[lub] -= 1
+                candidates.append(lowered)
+            evs = self.round("descend", [self.settings(c) for c in candidates],
+                             f"{len(order)} lubricators with room to lower")
             good = [
                 (self.grease_per_day(ev), k) for k, ev in enumerate(evs)
                 if self.acceptable(ev) and self.grease_per_day(ev) < self.grease_per_day(current)
             ]
-            taken = min(good)[1] if good else None
-            for k, (batch, _) in enumerate(candidates):
-                if k == taken:
-                    continue
-                if any(k == j for _, j in good):
-                    queue.insert(0, batch)  # also good: retry on top of the one taken
-                elif len(batch) > 1:
-                    half = len(batch) // 2
-                    queue += [batch[:half], batch[half:]]
-            if taken is not None:
-                batch, lowered = candidates[taken]
-                levels, current = lowered, evs[taken]
-                again = [lub for lub in batch if levels[lub] > 0]
-                if again:
-                    queue.append(again)
+            if good:
+                taken = min(good)[1]
+                levels, current, idle = candidates[taken], evs[taken], 0
+            else:
+                frozen.add(order[0])
+                idle += 1
         return levels
 
-    def alternate_batches(self, levels: dict[str, int]) -> list[list[str]]:
-        """Lubricators above their lowest rung: even then odd places along each rail."""
-        segment = self.line.lubricator_segment
-        chains: dict[tuple[str, str, str], list[str]] = {}
+    def margins(self, levels: dict[str, int], ev: Evaluation) -> list[str]:
+        """Lubricators above their lowest rung whose held targets all have room, most first.
+
+        A lubricator's room is the least, over the held targets it owns, of the share ``ev``
+        gives minus the share held; one that owns no held target has none (a repair raised it
+        for a target downstream).
+        """
+        room: dict[str, float] = {}
         for lub in self.top:
-            settings = self.today[lub]
-            chains.setdefault((settings.track, settings.rails[0], settings.kind), []).append(lub)
-        even: list[str] = []
-        odd: list[str] = []
-        for key in sorted(chains):
-            chain = sorted(chains[key], key=lambda k: (segment(self.today[k]), k))
-            for place, lub in enumerate(chain):
-                if levels[lub] > 0:
-                    (even if place % 2 == 0 else odd).append(lub)
-        return [even, odd]
+            owned = self.owned(lub)
+            if levels[lub] == 0 or not owned:
+                continue
+            least = min(ev.fractions[t.key] - self.required[t.key] for t in owned)
+            if least > 0.0:
+                room[lub] = least
+        return sorted(room, key=lambda k: (-room[k], k))
 
 
 def _start_handler(line: LineModel, state: StateCopy | None) -> TwinHandler:
@@ -434,7 +472,7 @@ def optimise(
             today=today, today_eval=runner.evaluate([today])[0],
             proposed=proposed, proposed_eval=proposed_eval,
             bound=search.settings(search.top), bound_eval=search.bound_eval,
-            searched=set(searched), reservoir_g=search.reservoir_g,
+            searched=set(searched), capped=search.capped, reservoir_g=search.reservoir_g,
             refill_days=search.refill_days, memo=runner.memo, runs=runner.runs,
             rounds=search.rounds,
         )
