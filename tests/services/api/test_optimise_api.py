@@ -380,8 +380,12 @@ def test_bad_requests_get_clear_errors_and_no_5xx(served: Served) -> None:
             got = http.post(URL, json=body)
             assert got.status_code == 422, (body, got.text)
             assert words in got.json()["error"]["message"], (body, got.json())
-        assert http.post(URL, content=b"{not json", headers={"content-type": "application/json"}
-                         ).status_code == 422
+        json_type = {"content-type": "application/json"}
+        assert http.post(URL, content=b"{not json", headers=json_type).status_code == 422
+        for number in (b"NaN", b"Infinity", b"-Infinity"):  # Python's JSON reads them: refused
+            body = b'{"horizon": {"type": "hours", "hours": ' + number + b"}}"
+            got = http.post(URL, content=body, headers=json_type)
+            assert got.status_code == 422 and "horizon.hours" in got.json()["error"]["message"]
         unknown = "0" * 32
         for method, path in (("GET", f"{URL}/{unknown}"), ("DELETE", f"{URL}/{unknown}"),
                              ("POST", f"{URL}/{unknown}/apply")):
@@ -398,7 +402,7 @@ def test_bad_requests_get_clear_errors_and_no_5xx(served: Served) -> None:
 
 
 JSON_VALUES = st.recursive(
-    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False)
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False, allow_infinity=False)
     | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=12), inner, max_size=4),
     max_leaves=12,
