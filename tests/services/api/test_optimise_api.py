@@ -45,6 +45,9 @@ from services.daemon.daemon import Daemon
 from services.daemon.settings import DaemonSettings
 from services.tools.gateway import SimulatedGateway
 from services.tools.optimise import OptimiseProblem, optimise
+from tests.services.api.test_api_e2e import start as start_cli
+from tests.services.api.test_api_e2e import stop as stop_cli
+from tests.services.api.test_api_e2e import url_from
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.controllers import controller_dispenses
 from twin.line_model import LineModel
@@ -345,6 +348,35 @@ def test_apply_sends_the_proposal_through_the_command_path(served: Served) -> No
             http.post(f"{URL}/{job.id}/apply", headers={"X-API-Key": KEY}).json())
         assert again.sent == 0 and {r.outcome for r in again.lubricators} == {"unchanged"}
 
+
+def test_an_api_process_over_zenoh_runs_and_applies_a_job(served: Served) -> None:
+    daemon, _, _ = served
+    port = daemon.settings.zenoh.listen[0].rsplit(":", 1)[1]
+    proc = start_cli(["api", "--connect", f"tcp/127.0.0.1:{port}", "--config", "demo",
+                      "--no-multicast", "--http", "127.0.0.1:0"],
+                     {"LUBTWIN_COMMAND_KEY": KEY, "LUBTWIN_API_OPTIMISE_PROCESSES": "1"})
+    try:
+        with httpx2.Client(base_url=url_from(proc, "serving"), timeout=30.0) as http:
+            wait_for(lambda: http.get("/ready").json()["ready"], what="the API process ready")
+            job = start(http, SHORT)  # the state copy and the commands go over Zenoh
+            done = wait_status(http, job.id, {"done", "failed", "cancelled"})
+            assert done.status == "done" and done.result is not None, done.error
+            assert done.result.seq == daemon.lines["demo"].handler.seq  # the live state's copy
+            got = http.post(f"{URL}/{job.id}/apply", headers={"X-API-Key": KEY})
+            assert got.status_code == 200, got.text
+            proposals = {p.id: p.proposed for p in done.result.lubricators}
+
+            def in_effect() -> bool:
+                settings = daemon.read("demo", lambda h: dict(h.model.settings))
+                return all((settings[k].controller, settings[k].enabled) ==
+                           (p.controller, p.enabled) for k, p in proposals.items())
+
+            wait_for(in_effect, timeout=20.0, what="the proposal in effect, sent over Zenoh")
+        assert "stopped" in stop_cli(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 BAD_BODIES: list[tuple[Any, str]] = [
     ({}, "horizon: required but missing"),
