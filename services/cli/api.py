@@ -13,7 +13,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from services.api import ApiServer, ApiServerError, ApiSettings, ZenohSource, create_app, parse_http
-from services.cli.daemon import configs_from_args
+from services.cli.daemon import add_fleet_arguments, configs_from_args
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
@@ -61,9 +61,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "changes is the daemon's command key, read from LUBTWIN_COMMAND_KEY.",
     )
     parser.add_argument(
-        "--config", action="append", required=True, metavar="LINE",
+        "--config", action="append", default=None, metavar="LINE",
         help="the line config the daemon serves (path or name in configs/lines/); repeatable",
     )
+    add_fleet_arguments(parser, serving=False)
     parser.add_argument(
         "--as-line", default=None, metavar="NAME",
         help="the name the daemon serves the (single) config under",

@@ -14,6 +14,7 @@ from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_endpoints, zenoh_settings
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import JournalError
+from services.daemon.multi import FleetDaemon, network_share, parse_share
 from services.daemon.settings import DaemonSettings
 from services.daemon.state_lock import StateDirLocked
 
@@ -27,9 +28,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "commands is read from the environment (LUBTWIN_COMMAND_KEY), never from arguments.",
     )
     parser.add_argument(
-        "--config", action="append", required=True, metavar="LINE",
-        help="line config (path or name in configs/lines/); repeat for several lines",
+        "--config", action="append", default=None, metavar="LINE",
+        help="line config (path or name in configs/lines/); repeat for several lines, which "
+        "then share one journal in --state-dir",
     )
+    add_fleet_arguments(parser)
     parser.add_argument(
         "--state-dir", type=Path, default=None, metavar="DIR",
         help="journal, snapshots and (unless --log-dir) MCAP logs (default ./state)",
@@ -207,8 +210,61 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
     return DaemonSettings.model_validate({**base.model_dump(), **changes})
 
 
+def add_fleet_arguments(parser: argparse.ArgumentParser, *, serving: bool = True) -> None:
+    """``--line``, ``--network``, ``--share``: the lines of a fleet (``services.daemon.multi``).
+
+    ``serving``: the daemon's wording (each line its own state directory); else the API's.
+    """
+    own = (" served with its own journal and state directory <state-dir>/<line id>"
+           if serving else " the API serves")
+    parser.add_argument(
+        "--line", action="append", default=None, metavar="LINE",
+        help=f"a line config (path or name in configs/lines/){own}; repeatable",
+    )
+    parser.add_argument(
+        "--network", type=Path, default=None, metavar="DIR",
+        help="the lines of a network directory (DIR/lines/*.yaml), all or --share K/N of them",
+    )
+    parser.add_argument(
+        "--share", default=None, metavar="K/N",
+        help="with --network: the K-th of N shares of its lines, balanced by track length "
+        "(every process computes the same split)",
+    )
+
+
+def fleet_configs(args: argparse.Namespace) -> list[LineConfig] | None:
+    """The configs of ``--line``/``--network [--share]``; None if neither is given."""
+    # getattr: a namespace built by hand (tests, other subcommands) may have only --config
+    lines = getattr(args, "line", None) or []
+    network, share = getattr(args, "network", None), getattr(args, "share", None)
+    if share is not None and network is None:
+        raise DaemonError("--share K/N splits the lines of --network DIR: give --network too")
+    if not lines and network is None:
+        return None
+    if args.config:
+        raise DaemonError(
+            "give the lines either with --config or with --line/--network, not both (a "
+            "daemon keeps --config lines in one journal, --line/--network lines each in its "
+            "own state directory)"
+        )
+    if args.as_line is not None:
+        raise DaemonError("--as-line renames the one line of a single --config")
+    try:
+        configs = [load_line(name) for name in lines]
+        if network is not None:
+            configs += network_share(network, parse_share(share or "1/1"))
+    except ValueError as exc:  # ConfigError and a bad --share are ValueErrors
+        raise DaemonError(str(exc)) from None
+    return configs
+
+
 def configs_from_args(args: argparse.Namespace) -> list[LineConfig]:
     """The line configs, renamed with ``--as-line`` where asked."""
+    fleet = fleet_configs(args)
+    if fleet is not None:
+        return fleet
+    if not args.config:
+        raise DaemonError("give the lines: --config LINE, --line LINE or --network DIR")
     configs = [load_line(name) for name in args.config]
     if args.as_line is not None:
         if len(configs) != 1:
@@ -262,7 +318,16 @@ def command(args: argparse.Namespace) -> int:
         settings = settings_from_args(args)
     except ValueError as exc:  # a setting out of its bounds: pydantic names it and why
         return fail("daemon", exc)
-    configs = configs_from_args(args)
+    try:
+        configs = configs_from_args(args)
+    except (DaemonError, ValueError) as exc:
+        return fail("daemon", exc)
+    if fleet_configs(args) is not None:
+        if args.http is not None:
+            return fail("daemon", "--http: a daemon of --line/--network lines serves no API "
+                        "in its process; run `lubtwin api --network DIR` (or --line ...) "
+                        "connected to the same routers")
+        return run_fleet(settings, configs)
     with stop_on_signals() as stop:
         try:
             daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
@@ -278,5 +343,24 @@ def command(args: argparse.Namespace) -> int:
             if server is not None:
                 server.stop()
             daemon.stop()
+    print("lubtwin daemon stopped, state saved", flush=True)
+    return 0
+
+
+def run_fleet(settings: DaemonSettings, configs: list[LineConfig]) -> int:
+    """Serve the lines each in its own state directory on one session, until a signal."""
+    with stop_on_signals() as stop:
+        try:
+            fleet = FleetDaemon(settings, configs)
+            fleet.start()
+        except START_ERRORS as exc:
+            return fail("daemon", exc)
+        print(f"lubtwin daemon ready: lines {', '.join(fleet.lines)}", flush=True)
+        print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}; each line's state in "
+              f"{settings.state_dir}/<line>", flush=True)
+        try:
+            wait_until(stop)
+        finally:
+            fleet.stop()
     print("lubtwin daemon stopped, state saved", flush=True)
     return 0

@@ -22,6 +22,7 @@ from services.cli import (
     log,
     record,
     replay,
+    router,
     secure,
     simulate,
     state,
@@ -34,7 +35,7 @@ from twin.model import TwinError
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     demo.add_parser, simulate.add_parser, daemon.add_parser, api.add_parser,
     traffic.add_parser, record.add_parser, replay.add_parser, state.add_parser,
-    gateway.add_parser, log.add_parser, secure.add_parser,
+    gateway.add_parser, log.add_parser, secure.add_parser, router.add_parser,
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 

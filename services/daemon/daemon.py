@@ -182,6 +182,7 @@ class Daemon:
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._declared: list[Any] = []
+        self._owns_session = True
         # one owner per state directory, before the journal or any MCAP file is touched
         self._state_lock: StateLock | None = StateLock.acquire(settings.state_dir)
         try:
@@ -203,12 +204,20 @@ class Daemon:
         return "; ".join(faults[k] for k in sorted(faults)) or None
 
     # ----- life cycle --------------------------------------------------------------------
-    def start(self) -> None:
-        """Open Zenoh, claim the lines, load state, warm up, subscribe; then ready."""
+    def start(self, session: zenoh.Session | None = None) -> None:
+        """Open Zenoh, claim the lines, load state, warm up, subscribe; then ready.
+
+        ``session``: a Zenoh session to serve on instead of opening one (several daemons of
+        one process share it, ``services.daemon.multi``); its owner opens it timestamped
+        and closes it after ``stop``.
+        """
+        self._owns_session = session is None
         # timestamped: the advanced publishers of the fields order their caches by it
-        self.session = zenoh.open(self.settings.zenoh.zenoh_config(
-            timestamping=True, max_message_bytes=DAEMON_MAX_MESSAGE_BYTES
-        ))
+        self.session = session if session is not None else zenoh.open(
+            self.settings.zenoh.zenoh_config(
+                timestamping=True, max_message_bytes=DAEMON_MAX_MESSAGE_BYTES
+            )
+        )
         try:
             for config in self.configs:
                 self._claim(config.id)
@@ -246,6 +255,15 @@ class Daemon:
         self._release_state_dir()
         log.info("lubtwin daemon stopped; state saved in %s", self.settings.state_dir)
 
+    def release(self) -> None:
+        """Close the journal and free the state directory of a daemon not running (idempotent).
+
+        For a daemon made but never started, or whose start failed; ``stop`` does it for a
+        running one.
+        """
+        self.journal.close()
+        self._release_state_dir()
+
     def _release_state_dir(self) -> None:
         if self._state_lock is not None:
             self._state_lock.release()
@@ -258,9 +276,9 @@ class Daemon:
             except Exception:  # noqa: BLE001 - closing anyway
                 log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
-        if self.session is not None:
+        if self.session is not None and self._owns_session:
             self.session.close()  # type: ignore[no-untyped-call]
-            self.session = None
+        self.session = None
 
     def _claim(self, name: str) -> None:
         """Refuse a line another session on the network holds a token of (split brain).
