@@ -107,41 +107,46 @@ def test_a_locked_line_refuses_the_fleet_and_frees_the_lines_it_had_taken(tmp_pa
     port = free_loopback_port()
     holder = FleetDaemon(settings(tmp_path, port), [config(1)])
     try:
-        with pytest.raises(StateDirLocked, match="L01"):
+        with pytest.raises(StateDirLocked, match="L01") as refused:
             FleetDaemon(settings(tmp_path, port), [config(2), config(1)])
-        FleetDaemon(settings(tmp_path, port), [config(2)]).daemons["L02"].release()  # L02 freed
+        # L02 freed at once, not when the half-made fleet is collected (the traceback kept
+        # here holds it)
+        FleetDaemon(settings(tmp_path, port), [config(2)]).daemons["L02"].release()
+        assert refused.traceback
     finally:
         holder.daemons["L01"].release()
 
 
 def test_a_line_served_elsewhere_stops_the_whole_start_and_frees_every_line(tmp_path: Path) -> None:
     port = free_loopback_port()
-    first = FleetDaemon(settings(tmp_path / "a", port), [config(1)])
+    first = FleetDaemon(settings(tmp_path / "a", port), [config(2)])
     first.start()
     try:
-        # a second process, on the first one's network, asked for L02 and L01 (held by the first)
+        # a second process, on the first one's network, asked for L01 and L02 (held by the
+        # first): L01 starts (lines start in name order), then L02 is refused
         joined = settings(tmp_path / "b", free_loopback_port()).model_copy(update={
             "zenoh": listen_settings(free_loopback_port()).model_copy(
                 update={"connect": (f"tcp/127.0.0.1:{port}",)})})
-        second = FleetDaemon(joined, [config(2), config(1)])
-        with pytest.raises(DaemonError, match="'L01' is already served"):
+        second = FleetDaemon(joined, [config(1), config(2)])
+        with pytest.raises(DaemonError, match="'L02' is already served"):
             second.start()
         with zenoh.open(client_config(port)) as viewer:
-            assert TwinClient(viewer, "L02", 1.0).holders() == []  # L02's token withdrawn
-        FleetDaemon(joined, [config(2)]).daemons["L02"].release()  # and its lock freed
+            assert TwinClient(viewer, "L01", 1.0).holders() == []  # L01's token withdrawn
+        FleetDaemon(joined, [config(1)]).daemons["L01"].release()  # and its lock freed
     finally:
         first.stop()
 
 
 def test_shares_are_balanced_by_track_metres_whatever_the_order() -> None:
-    km = {1: 5.0, 2: 4.0, 3: 3.0, 4: 3.0, 5: 2.0, 6: 1.0}
+    km = {1: 2.0, 2: 5.0, 3: 1.0, 4: 3.0, 5: 4.0, 6: 3.0}  # name order is not length order
     configs = [config(i, k) for i, k in km.items()]
     assert [line_metres(c) for c in configs] == [2000.0 * k for k in km.values()]  # two tracks
-    # by hand, longest first to the lighter share: 5->A, 4->B, 3->B (7), 3->A (8), 2->B (9),
-    # 1->A (9)
-    expected = [["L01", "L04", "L06"], ["L02", "L03", "L05"]]
+    # by hand, longest first to the lighter share (ties: lower name first, lower share):
+    # L02 5 -> A (5), L05 4 -> B (4), L04 3 -> B (7), L06 3 -> A (8), L01 2 -> B (9),
+    # L03 1 -> A (9)
+    expected = [["L02", "L03", "L06"], ["L01", "L04", "L05"]]
     for order in itertools.permutations(configs, 6):
-        if order[0].id not in ("L01", "L06"):
+        if order[0].id not in ("L01", "L03"):
             continue  # a sample of the orders is enough
         assert [[c.id for c in s] for s in split_shares(list(order), 2)] == expected
     three = split_shares(configs, 3)
