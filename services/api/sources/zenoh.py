@@ -73,7 +73,10 @@ class ZenohSource(TwinSource):
             if self.session is not None:
                 return
             lines = {c.id: LineModel(c) for c in self.configs}
-            for line in lines.values():
+            # the JIT is compiled once per process: one line warms it. The other lines'
+            # contact caches (about 0.8 MB per km of track) are built when first used, so an
+            # API of a whole network does not hold every line's before it is asked
+            for line in list(lines.values())[:1]:
                 warm_up(line)
             self.session = zenoh.open(self.zenoh_settings.zenoh_config())
             self._lines = lines
