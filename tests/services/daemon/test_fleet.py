@@ -126,6 +126,8 @@ def test_three_daemons_two_routers_one_api_serve_six_lines_like_offline_replays(
     for k, names in shares.items():
         journals = {p.parent.name for p in (tmp_path / f"daemon{k}").glob("*/journal.sqlite3")}
         assert journals == set(names)
+        for name in names:  # and each line's own MCAP day log in its own directory
+            assert list((tmp_path / f"daemon{k}" / name / "mcap").glob("**/*.mcap")), name
     counts = Counter(p.parent.name for p in tmp_path.glob("daemon*/*/journal.sqlite3"))
     assert counts == Counter(dict.fromkeys(offline, 1))
 

@@ -25,6 +25,7 @@ from services.daemon.multi import (
     FleetDaemon,
     Share,
     line_metres,
+    line_settings,
     network_share,
     parse_share,
     split_shares,
@@ -190,3 +191,13 @@ def test_fleet_options_refuse_what_they_cannot_do(
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err
     assert not (tmp_path / "state").exists()  # refused before any state directory is made
+
+
+def test_a_lines_settings_put_its_state_and_logs_below_the_given_directories(tmp_path: Path) -> None:
+    base = settings(tmp_path / "state", 7447).model_copy(update={"log_dir": tmp_path / "logs"})
+    own = line_settings(base, "L07")
+    assert (own.state_dir, own.log_dir, own.mcap_dir) == (
+        tmp_path / "state" / "L07", tmp_path / "logs" / "L07", tmp_path / "logs" / "L07")
+    assert line_settings(settings(tmp_path, 7447), "L07").mcap_dir == tmp_path / "L07" / "mcap"
+    assert own.model_dump(exclude={"state_dir", "log_dir"}) == base.model_dump(
+        exclude={"state_dir", "log_dir"})
