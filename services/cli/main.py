@@ -25,6 +25,7 @@ from services.cli import (
     optimise,
     record,
     replay,
+    router,
     secure,
     simulate,
     state,
@@ -38,7 +39,7 @@ SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     demo.add_parser, simulate.add_parser, daemon.add_parser, api.add_parser,
     traffic.add_parser, record.add_parser, replay.add_parser, state.add_parser,
     gateway.add_parser, log.add_parser, secure.add_parser, measurements.add_parser,
-    calibrate.add_parser, optimise.add_parser,
+    calibrate.add_parser, optimise.add_parser, router.add_parser,
 )
 """``add_parser`` of every subcommand, in the order ``--help`` lists them."""
 
