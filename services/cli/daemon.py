@@ -143,6 +143,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         help=f"serve the REST API here, in this process (port 0: a free port); default "
         f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
     )
+    parser.add_argument(
+        "--standby", action="store_true",
+        help="run as the hot standby of the line's daemon (README, Hot standby): follow it with "
+        "an own --state-dir, publish nothing, take over when its token goes (LUBTWIN_STANDBY)",
+    )
     parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
     parser.add_argument(
         "--alarm-traction-mu", type=float, default=None, metavar="MU",
@@ -204,6 +209,8 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["mcap_log"] = False
     if args.no_alarms:
         changes["alarms"] = False
+    if args.standby:
+        changes["standby"] = True
     return DaemonSettings.model_validate({**base.model_dump(), **changes})
 
 
@@ -268,7 +275,8 @@ def command(args: argparse.Namespace) -> int:
             daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
         except START_ERRORS as exc:
             return fail("daemon", exc)
-        print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+        role = "" if daemon.standby is None else f" (hot standby of {daemon.standby.leader})"
+        print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}{role}", flush=True)
         print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}", flush=True)
         if server is not None:
             print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)

@@ -25,6 +25,10 @@ Key expressions, for a line ``<line>`` (``lubtwin/<line>/...``; ``services.bus.k
   command), ``device/<lubricator>/reported`` in (``ReportedSettings``, an input like an event);
 - liveliness token ``daemon/<zid>`` (its session's id) while the line is served; clients take
   answers only from that session (``services.bus.client``).
+
+Role: a leader (the default) or, with ``settings.standby``, a hot standby follower
+(``services.daemon.standby``): it takes the inputs but declares no outputs, queryables or token
+until it takes over (``Daemon._become_leader``).
 """
 
 import logging
@@ -46,7 +50,7 @@ from schemas.events import MAX_PAYLOAD_BYTES, DesiredSettings, LubricatorCommand
 from schemas.line import LineConfig
 from schemas.measurements import MAX_RESIDUALS_ANSWER
 from services.bus.auth import CommandRefused, CommandVerifier, Keyring, redact_api_keys
-from services.bus.client import TwinClient
+from services.bus.client import DaemonPresence, TwinClient
 from services.bus.codec import (
     ENCODING_FIELD,
     ENCODING_JSON,
@@ -76,6 +80,7 @@ from services.core.summaries import line_summary, residuals_state, track_summary
 from services.daemon.journal import Journal, StorageFull
 from services.daemon.retention import retain
 from services.daemon.settings import DaemonSettings
+from services.daemon.standby import Standby, StandbyError
 from services.daemon.startup import StartError, load_line_state
 from services.daemon.state_lock import StateLock
 from services.log.layout import event_time_of
@@ -195,6 +200,13 @@ class Daemon:
         self._storage_faults: dict[str, str] = {}
         # called by the worker for every message handled (the API's /metrics registers here)
         self.timing_observers: list[Callable[[EventTiming], None]] = []
+        # the role: None = leader; a Standby follows the line's leader until it takes over
+        try:
+            self.standby: Standby | None = Standby(self) if settings.standby else None
+        except StandbyError as exc:
+            self.journal.close()
+            self._release_state_dir()
+            raise DaemonError(str(exc)) from None
 
     @property
     def storage_fault(self) -> str | None:
@@ -211,19 +223,27 @@ class Daemon:
         ))
         try:
             for config in self.configs:
-                self._claim(config.id)
+                if self.standby is None:  # a standby follows the holder instead
+                    self._claim(config.id)
             for config in self.configs:
                 self.lines[config.id] = self._load_line(config)
             for runtime in self.lines.values():
                 warm_up(runtime.line)
+                if self.standby is not None:
+                    self._declare_inputs(runtime)
+                    continue
                 self._declare(runtime)
-                self._resend_desired(runtime)
-                assert runtime.alarms is not None
-                with self._lock:  # what the state it starts from has active, raised again
-                    self._publish_alarms(runtime, runtime.alarms.start(runtime.handler))
-            self._worker = threading.Thread(target=self._work, name="lubtwin-worker", daemon=True)
-            self._worker.start()
+                self._serve(runtime)
+            if self.standby is not None:
+                try:
+                    self.standby.start()
+                except StandbyError as exc:
+                    raise DaemonError(str(exc)) from None
+            else:
+                self._start_worker()
         except BaseException:
+            if self.standby is not None:
+                self.standby.stop()
             self._close_session()
             self.journal.close()
             self._release_state_dir()
@@ -231,9 +251,39 @@ class Daemon:
         self.ready.set()
         log.info("lubtwin daemon ready: lines %s", sorted(self.lines))
 
+    def _serve(self, runtime: LineRuntime) -> None:
+        """What a leader does once declared: re-send desired settings, raise active alarms."""
+        self._resend_desired(runtime)
+        assert runtime.alarms is not None
+        with self._lock:  # what the state it starts from has active, raised again
+            self._publish_alarms(runtime, runtime.alarms.start(runtime.handler))
+
+    def _start_worker(self) -> None:
+        self._worker = threading.Thread(target=self._work, name="lubtwin-worker", daemon=True)
+        self._worker.start()
+
+    def _become_leader(self, runtime: LineRuntime, unacked: list[_Inbound]) -> None:
+        """A standby's take-over: serve the line from the state it holds (its one role switch).
+
+        Declares the publishers, queryables and token a leader has, starts the day log and
+        the worker, then queues ``unacked`` (held events the old leader never acked, in
+        arrival order) ahead of anything arriving now: they are journaled, applied, acked.
+        """
+        if self.settings.mcap_log:
+            with self._lock:
+                runtime.log = McapDayLog(self.settings.mcap_dir, runtime.line.config, runtime.handler)
+        self._declare_outputs(runtime)
+        self._declare_serving(runtime)
+        self._serve(runtime)
+        self._start_worker()
+        for item in unacked:
+            self._queue.put(item)
+
     def stop(self) -> None:
         """Finish queued work, save every line's state, leave the network."""
         self._stop.set()
+        if self.standby is not None:
+            self.standby.stop()
         if self._worker is not None:
             self._worker.join(timeout=30.0)
         with self._lock:
@@ -273,7 +323,14 @@ class Daemon:
         assert self.session is not None
         wait_s = self.settings.liveliness_timeout_s
         client = TwinClient(self.session, name, timeout_s=wait_s)
-        zids = client.holders(wait_s)
+        # a young session's query reaches only the peers it is linked to already; the tokens
+        # of peers it links to during the wait come to a liveliness subscriber (a returning
+        # old leader must see the standby that took over: README, Hot standby)
+        presence = DaemonPresence(self.session, name)
+        try:
+            zids = sorted(set(client.holders(wait_s)) | set(presence.holders))
+        finally:
+            presence.undeclare()
         if not zids:
             return
         held = "; ".join(
@@ -286,7 +343,8 @@ class Daemon:
         )
         raise DaemonError(
             f"line {name!r} is already served or claimed on this Zenoh network ({held}). Stop the "
-            "process holding the token, or run this config under another name with "
+            "process holding the token, start this one as its hot standby (--standby), or run "
+            "this config under another name with "
             "--as-line; on a shared network use the secure profile (README, Security), whose "
             "access control lets only the line's daemon declare its token"
         )
@@ -301,7 +359,7 @@ class Daemon:
         # every snapshot_every events still snapshots, and the tail a restart replays stays short
         runtime = LineRuntime(config.id, line, loaded.handler, since_snapshot=loaded.replayed,
                               journal_pos=loaded.journal_pos)
-        if self.settings.mcap_log:
+        if self.settings.mcap_log and self.standby is None:  # a standby's starts at take-over
             # recovers unfinished files of an earlier crash; new files start from this state
             runtime.log = McapDayLog(self.settings.mcap_dir, config, loaded.handler)
         for track in line.geometry:
@@ -310,6 +368,11 @@ class Daemon:
         return runtime
 
     def _declare(self, runtime: LineRuntime) -> None:
+        self._declare_outputs(runtime)
+        self._declare_inputs(runtime)
+        self._declare_serving(runtime)
+
+    def _declare_outputs(self, runtime: LineRuntime) -> None:
         assert self.session is not None
         session, keys = self.session, runtime.keys
         block = zenoh.CongestionControl.BLOCK
@@ -332,6 +395,10 @@ class Daemon:
             )
             runtime.publishers[key] = publisher
             self._declared.append(publisher)
+
+    def _declare_inputs(self, runtime: LineRuntime) -> None:
+        assert self.session is not None
+        session, keys = self.session, runtime.keys
         # One subscriber for both event kinds: its callbacks run on one thread, in the order
         # the events arrived; two subscribers would let a burst of passages overtake the
         # dispenses sent before them.
@@ -341,6 +408,10 @@ class Daemon:
         self._declared.append(
             session.declare_subscriber(keys.devices_reported, self._on_report(runtime))
         )
+
+    def _declare_serving(self, runtime: LineRuntime) -> None:
+        assert self.session is not None
+        session, keys = self.session, runtime.keys
         self._declared.append(
             session.declare_queryable(keys.state, self._on_state_query(runtime))
         )
@@ -356,8 +427,10 @@ class Daemon:
     def _enqueue(self, item: _Inbound) -> bool:
         """Queue a message from a bus callback: wait briefly for room, else drop it (counted).
 
-        False if it was dropped.
+        False if it was dropped. A standby that follows holds it instead (``Standby.take``).
         """
+        if self.standby is not None and self.standby.take(item):
+            return True
         try:
             self._queue.put(item, timeout=self.settings.queue_block_s)
         except queue.Full:
@@ -469,6 +542,9 @@ class Daemon:
         runtime = self.lines.get(line)
         if runtime is None:
             return {"accepted": False, "reason": f"unknown line {line!r}"}
+        if self.standby is not None and self.standby.following:
+            return {"accepted": False, "reason": f"this daemon is a hot standby of line {line!r}: "
+                    "send commands to the leader (the holder of the line's token)"}
         if not self.keyring:
             return {
                 "accepted": False,

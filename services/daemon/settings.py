@@ -135,6 +135,22 @@ class DaemonSettings(BaseSettings):
         1.0, gt=0.0, le=60.0,
         description="How long to look for another daemon owning a line at start (s).",
     )
+    standby: bool = Field(
+        False,
+        description="Run as the hot standby of the line's leader (services.daemon.standby): "
+        "follow its events in its ack order, journal them, publish nothing; take over when "
+        "its liveliness token goes.",
+    )
+    standby_gap_s: float = Field(
+        2.0, gt=0.0, le=600.0,
+        description="How long a standby waits for the event of an ack before it loads the "
+        "leader's exact state instead, and at take-over for events the leader acked still in "
+        "flight (s). An engineering choice: loopback and LAN deliver within milliseconds.",
+    )
+    standby_wait_s: float = Field(
+        30.0, ge=0.0, le=3600.0,
+        description="How long a standby waits at start for a leader to follow (s), then exits.",
+    )
     batch_max: int = Field(256, ge=1, le=100_000, description="Messages per journal commit.")
     log_dir: Path | None = Field(
         None, description="Where the MCAP day logs go; default <state_dir>/mcap.",
