@@ -249,11 +249,10 @@ class Standby:
             ready = self._ready()
         if ready:
             self._apply(ready)
-        with self._cond:
-            waiting = bool(self._acks)
-            if not waiting:
+        with self._cond:  # the gap clock runs from the last progress
+            if not self._acks:
                 self._stuck_since = None
-            elif self._stuck_since is None:
+            elif ready or self._stuck_since is None:
                 self._stuck_since = time.monotonic()
         return len(ready)
 

@@ -1,0 +1,72 @@
+"""A standby applies events in its leader's order, whatever order they reach it in.
+
+Two daemons in this process on real Zenoh (loopback): the leader takes the demo day's events
+in order (``submit``, not over the bus); the standby gets the same events in reverse order
+(through its inbound path, as bus callbacks would hand them over) and the leader's acks over
+the bus. Reversed, most passages would be beyond the reorder window and applied late: applied
+in arrival order the state would differ. The standby's full state (``TwinHandler.snapshot``
+bytes: model, seq, history, counters) must equal the leader's. Then the leader applies events
+the standby never receives: after ``standby_gap_s`` the standby loads the leader's state.
+"""
+
+from pathlib import Path
+
+from schemas.loading import load_line
+from services.bus.keys import LineKeys
+from services.bus.settings import ZenohSettings
+from services.daemon.daemon import Daemon, _Inbound
+from services.daemon.settings import DaemonSettings
+from tests.services.demo_day import event_stream
+from tests.services.zenoh_util import free_port, listen_settings, wait_for
+
+PASSAGES = 24
+
+
+def test_standby_state_equals_the_leaders_though_events_arrive_reversed(tmp_path: Path) -> None:
+    events = event_stream(PASSAGES)
+    first, rest = events[:-3], events[-3:]
+    port = free_port()
+    leader = Daemon(
+        DaemonSettings(state_dir=tmp_path / "leader", zenoh=listen_settings(port), mcap_log=False),
+        [load_line("demo")],
+    )
+    leader.start()
+    try:
+        hub = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+        standby = Daemon(
+            DaemonSettings(state_dir=tmp_path / "standby", zenoh=hub, mcap_log=False,
+                           standby=True, standby_gap_s=0.5),
+            [load_line("demo")],
+        )
+        standby.start()
+        try:
+            assert standby.standby is not None and standby.standby.resyncs == 1  # at start
+            keys = LineKeys("demo")
+            for kind, _, payload in reversed(first):
+                standby._enqueue(_Inbound("demo", kind, keys.event(kind), payload))  # type: ignore[arg-type]
+            for kind, _, payload in first:
+                leader.submit("demo", kind, payload)  # type: ignore[arg-type]
+            wait_for(lambda: standby.read("demo", lambda h: h.seq) == len(first), timeout=60.0,
+                     what="the standby at the leader's seq")
+            mirrored = standby.read("demo", lambda h: h.snapshot())
+            assert mirrored == leader.read("demo", lambda h: h.snapshot())
+            assert standby.standby.resyncs == 1  # followed event by event, no state loaded
+            assert standby.journal.last_pos("demo") == len(first)  # each journaled
+
+            # events the standby never gets: a gap, closed by the leader's state
+            for kind, _, payload in rest:
+                leader.submit("demo", kind, payload)  # type: ignore[arg-type]
+            wait_for(lambda: standby.read("demo", lambda h: h.seq) == len(events), timeout=60.0,
+                     what="the standby at the leader's seq after the gap")
+            assert standby.standby.resyncs == 2
+            assert standby.read("demo", lambda h: h.snapshot()) == leader.read(
+                "demo", lambda h: h.snapshot()
+            )
+            assert standby.standby.following
+            # a command to a standby is refused, not applied
+            refused = standby.submit_command("demo", None)  # type: ignore[arg-type]
+            assert not refused["accepted"] and "hot standby" in str(refused["reason"])
+        finally:
+            standby.stop()
+    finally:
+        leader.stop()
