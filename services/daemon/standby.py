@@ -27,6 +27,7 @@ worker: they are journaled, applied and acked. Senders re-send what has no ack; 
 duplicates.
 """
 
+import contextlib
 import json
 import logging
 import threading
@@ -47,6 +48,12 @@ if TYPE_CHECKING:
     from services.daemon.daemon import Daemon, LineRuntime, _Inbound
 
 log = logging.getLogger(__name__)
+
+
+HELD_MAX_BYTES = 64 * 1024 * 1024
+"""Payload bytes a standby holds at most for acks still to come (oldest dropped first; an
+ack for a dropped one is a gap, closed by the leader's state). An engineering bound: at the
+leader's batch latency it holds a few hundred events."""
 
 
 class StandbyError(RuntimeError):
@@ -94,6 +101,7 @@ class Standby:
         self._cond = threading.Condition()
         self._acks: dict[int, _Acked] = {}  # non-duplicate acks ahead of the state, by seq
         self._held: OrderedDict[str, _Inbound] = OrderedDict()  # payloads by event id, arrival order
+        self._held_bytes = 0
         self._stuck_since: float | None = None
         self._lost_at: float | None = None
         self._stop = threading.Event()
@@ -162,24 +170,32 @@ class Standby:
     # ----- bus callbacks (they only record) ------------------------------------------------
     def take(self, item: "_Inbound") -> bool:
         """Hold an inbound message while following (True); False once leading (queue it)."""
+        event_id: str | None = None
+        if item.reason is None and item.kind != "invalid":
+            with contextlib.suppress(InputError):  # else the leader refuses it: no ack names it
+                event_id = event_identity(parse_event(item.kind, item.payload))[0]
         with self._cond:
             if self._leading:
                 return False
-            if item.reason is not None or item.kind == "invalid":
-                return True  # the leader refuses it; no ack will name it
-            try:
-                event_id = event_identity(parse_event(item.kind, item.payload))[0]
-            except InputError:
+            if event_id is None or event_id in self._held:
                 return True
-            if event_id in self._held or event_id in self.runtime.handler.seen_ids:
-                return True  # a re-send of what is held or applied
-            if len(self._held) >= self.settings.queue_max:
+            if event_id in self.runtime.handler.seen_ids:
+                return True  # a re-send of what is applied
+            while self._held and (len(self._held) >= self.settings.queue_max
+                                  or self._held_bytes + len(item.payload) > HELD_MAX_BYTES):
                 # the oldest un-acked one goes; if the leader acks it later, that is a gap
                 # and the leader's state is loaded
-                self._held.popitem(last=False)
+                self._held_bytes -= len(self._held.popitem(last=False)[1].payload)
             self._held[event_id] = item
+            self._held_bytes += len(item.payload)
             self._cond.notify_all()
         return True
+
+    def _release(self, event_id: str) -> "_Inbound":
+        """Under ``_cond``: take a held event out."""
+        item = self._held.pop(event_id)
+        self._held_bytes -= len(item.payload)
+        return item
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
@@ -239,7 +255,7 @@ class Standby:
         for old in [s for s in self._acks if s <= seq]:
             del self._acks[old]
         while (acked := self._acks.get(seq + 1)) is not None and acked.event_id in self._held:
-            out.append((seq + 1, self._held.pop(acked.event_id)))
+            out.append((seq + 1, self._release(acked.event_id)))
             del self._acks[seq + 1]
             seq += 1
         return out
@@ -308,10 +324,12 @@ class Standby:
             runtime.handler = handler
             for track in runtime.line.geometry:
                 runtime.track_summaries[track] = track_summary(handler, track)
-            daemon._snapshot(runtime)  # this journal restarts from the leader's state
+            # this journal restarts from the leader's state: it supersedes every entry so far
+            runtime.journal_pos = daemon.journal.last_pos(self.name)
+            daemon._snapshot(runtime)
         with self._cond:
             for event_id in [e for e in self._held if e in handler.seen_ids]:
-                del self._held[event_id]
+                self._release(event_id)
             self._stuck_since = None
         self.resyncs += 1
         log.info("standby of line %s: loaded the leader's state at seq %d", self.name, handler.seq)
@@ -347,7 +365,7 @@ class Standby:
         with self._cond:  # acked by the old leader, never received: lost (logged)
             lost = tuple(a.event_id for _, a in sorted(self._acks.items())
                          if a.event_id not in self._held)
-            late = [self._held.pop(a.event_id) for _, a in sorted(self._acks.items())
+            late = [self._release(a.event_id) for _, a in sorted(self._acks.items())
                     if a.event_id in self._held]
             self._acks.clear()
         if lost:
@@ -364,6 +382,7 @@ class Standby:
             self._leading = True
             unacked = late + list(self._held.values())
             self._held.clear()
+            self._held_bytes = 0
             self.daemon._become_leader(self.runtime, unacked)
         self.took_over = TakeOver(lost_at, time.monotonic(), applied, lost, len(unacked))
         log.warning(
