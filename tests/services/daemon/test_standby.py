@@ -225,3 +225,22 @@ def test_standby_takes_over_a_sigkilled_leader_with_the_uninterrupted_state(tmp_
     # the standby journaled what it followed and what it took over: each event once
     stored = journaled_ids(tmp_path / "standby")
     assert stored == ids  # in the order sent (one sender): the leader's order
+
+
+def test_a_standby_with_no_leader_to_follow_says_so_and_exits(tmp_path: Path) -> None:
+    port = free_port()
+    hub = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+    with zenoh.open(hub.zenoh_config()) as session:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli.main", "daemon", "--config", "demo",
+             "--state-dir", str(tmp_path / "standby"), "--connect", f"tcp/127.0.0.1:{port}",
+             "--no-multicast", "--no-http", "--standby"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "LUBTWIN_STANDBY_WAIT_S": "1", "LUBTWIN_LIVELINESS_TIMEOUT_S": "0.3"},
+        )
+        out, err = proc.communicate(timeout=120)
+        # it never declared a token: nobody serves the line
+        assert TwinClient(session, "demo").holders(0.5) == []
+    assert proc.returncode == 2, (out, err)
+    assert "no daemon serves line 'demo'" in err and "start the leader first" in err, err
+    assert "ready" not in out
