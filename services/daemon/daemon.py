@@ -46,7 +46,7 @@ import zenoh
 import zenoh.ext
 
 from schemas.alarms import AlarmMessage
-from schemas.events import MAX_PAYLOAD_BYTES, DesiredSettings, LubricatorCommand, ReportedSettings
+from schemas.events import MAX_PAYLOAD_BYTES, Ack, DesiredSettings, LubricatorCommand, ReportedSettings
 from schemas.line import LineConfig
 from schemas.measurements import MAX_RESIDUALS_ANSWER
 from services.bus.auth import CommandRefused, CommandVerifier, Keyring, redact_api_keys
@@ -262,12 +262,15 @@ class Daemon:
         self._worker = threading.Thread(target=self._work, name="lubtwin-worker", daemon=True)
         self._worker.start()
 
-    def _become_leader(self, runtime: LineRuntime, unacked: list[_Inbound]) -> None:
+    def _become_leader(
+        self, runtime: LineRuntime, unacked: list[_Inbound], acked: list[Ack]
+    ) -> None:
         """A standby's take-over: serve the line from the state it holds (its one role switch).
 
-        Declares the publishers, queryables and token a leader has, starts the day log and
-        the worker, then queues ``unacked`` (held events the old leader never acked, in
-        arrival order) ahead of anything arriving now: they are journaled, applied, acked.
+        Declares the publishers, queryables and token a leader has, sends ``acked`` again
+        (acks of the newest events the old leader acked), starts the day log and the worker,
+        then queues ``unacked`` (held events the old leader never acked, in arrival order)
+        ahead of anything arriving now: they are journaled, applied, acked.
         """
         if self.settings.mcap_log:
             with self._lock:
@@ -275,6 +278,8 @@ class Daemon:
         self._declare_outputs(runtime)
         self._declare_serving(runtime)
         self._serve(runtime)
+        with self._lock:
+            self._publish(runtime, Outputs(acks=acked))
         self._start_worker()
         for item in unacked:
             self._queue.put(item)

@@ -22,9 +22,10 @@ as a query; or an event lost on the follower's link), a seq mismatch, or a missi
 other holder answers a liveliness query, the follower applies every acked event it holds in
 seq order (waiting up to ``standby_gap_s`` for payloads still in flight; acked events that
 never came are logged as lost), then declares the leader's publishers, queryables and token,
-and queues the events it holds that the leader never acked, in arrival order, for the usual
-worker: they are journaled, applied and acked. Senders re-send what has no ack; copies are
-duplicates.
+sends again the acks of the newest events it applied (up to ``batch_max``: the old leader may
+have acked one to this follower and died before the ack reached its sender), and queues the
+events it holds that the leader never acked, in arrival order, for the usual worker: they are
+journaled, applied and acked. Senders re-send what has no ack; copies are duplicates.
 """
 
 import contextlib
@@ -32,12 +33,13 @@ import json
 import logging
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import zenoh
 
+from schemas.events import Ack
 from services.bus.client import TwinClient
 from services.core.inputs import InputError, event_identity, parse_event
 from services.core.state_codec import StateError, restore_handler
@@ -102,6 +104,9 @@ class Standby:
         self._acks: dict[int, _Acked] = {}  # non-duplicate acks ahead of the state, by seq
         self._held: OrderedDict[str, _Inbound] = OrderedDict()  # payloads by event id, arrival order
         self._held_bytes = 0
+        # acks of the newest events applied: sent again at take-over (the old leader may have
+        # reached this follower with an ack and died before it reached the sender)
+        self._recent: deque[Ack] = deque(maxlen=self.settings.batch_max)
         self._stuck_since: float | None = None
         self._lost_at: float | None = None
         self._stop = threading.Event()
@@ -215,7 +220,8 @@ class Standby:
         zid = self.runtime.keys.token_zid(str(sample.key_expr))
         with self._cond:
             if self._leading or zid is None or zid != self.leader:
-                if zid is not None and zid != self.leader and sample.kind == zenoh.SampleKind.PUT:
+                if (zid is not None and self.leader is not None and zid != self.leader
+                        and sample.kind == zenoh.SampleKind.PUT):
                     log.warning("standby: another session %s holds a token of line %s", zid,
                                 self.name)
                 return
@@ -295,6 +301,7 @@ class Standby:
                 runtime.journal_pos = pos
                 runtime.since_snapshot += 1
                 changed.update(outputs.changed_tracks)
+                self._recent.extend(outputs.acks)
                 if runtime.handler.seq != seq:
                     raise StandbyError(
                         f"applying {item.topic} gave seq {runtime.handler.seq}, the leader's "
@@ -383,7 +390,7 @@ class Standby:
             unacked = late + list(self._held.values())
             self._held.clear()
             self._held_bytes = 0
-            self.daemon._become_leader(self.runtime, unacked)
+            self.daemon._become_leader(self.runtime, unacked, list(self._recent))
         self.took_over = TakeOver(lost_at, time.monotonic(), applied, lost, len(unacked))
         log.warning(
             "standby of line %s took over %.2f s after the leader went: %d acked events "
