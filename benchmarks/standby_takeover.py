@@ -5,8 +5,8 @@
 Each run: a leader and a ``--standby`` daemon process on a loopback hub (this process's
 Zenoh session), a sender streaming the demo day's events, the leader SIGKILLed after a third
 of them have acks. Printed per run, from the SIGKILL: when the leader's token went, when the
-standby's token came, its first ack, and when every event sent so far had an ack (no
-re-sends). The process start and warm-up are not counted.
+standby's token came, and when every event sent before that had an ack (no re-sends). The
+process start and warm-up are not counted.
 """
 
 import argparse
@@ -19,7 +19,6 @@ from pathlib import Path
 
 import zenoh
 
-from services.bus.client import TwinClient
 from services.bus.settings import ZenohSettings
 from tests.services.daemon.test_standby import Acks, Tokens, end, started
 from tests.services.demo_day import event_stream
@@ -41,7 +40,8 @@ def one_run(directory: Path, passages: int, rate: float) -> dict[str, float]:
             for kind in ("passage", "dispense")
         }
         leader = started(port, directory / "leader")
-        (leader_zid,) = TwinClient(session, "demo").holders(1.0)
+        wait_for(lambda: bool(tokens.put), timeout=30.0)
+        (leader_zid,) = list(tokens.put)
         standby = started(port, directory / "standby", "--standby")
         try:
             wait_for(lambda: all(p.matching_status.matching for p in publishers.values()))
@@ -72,12 +72,10 @@ def one_run(directory: Path, passages: int, rate: float) -> dict[str, float]:
                     f"{missing[:5]} (indices {[upto.index(m) for m in missing[:5]]})"
                 ) from None
             caught_up = time.monotonic()
-            first_ack = min(t for t, _ in acks.first() if t > killed)
             sender.join(timeout=120.0)
             return {
                 "token gone": tokens.gone.get(leader_zid, float("nan")) - killed,
                 "standby token": at_token - killed,
-                "first ack": first_ack - killed,
                 "all sent acked": caught_up - killed,
             }
         finally:

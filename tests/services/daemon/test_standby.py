@@ -133,7 +133,8 @@ def test_standby_takes_over_a_sigkilled_leader_with_the_uninterrupted_state(tmp_
         standby: subprocess.Popen[str] | None = None
         new_leader: subprocess.Popen[str] | None = None
         try:
-            (leader_zid,) = client.holders(1.0)
+            wait_for(lambda: bool(tokens.put), timeout=30.0, what="the leader's token")
+            (leader_zid,) = list(tokens.put)
             standby = started(port, tmp_path / "standby", "--standby")
             # following: no token, no answer to queries (only the leader's), no output
             assert client.holders(1.0) == [leader_zid]
