@@ -173,7 +173,7 @@ def test_standby_takes_over_a_sigkilled_leader_with_the_uninterrupted_state(tmp_
             after_kill = [t for t, _ in acks.first() if t > killed_at]
             first_ack_s = min(after_kill) - killed_at
             print(f"\nstandby take-over: leader's token gone {gone_s:.2f} s after SIGKILL, the "
-                  f"standby's token {take_over_s:.2f} s, first ack of the new leader "
+                  f"standby's token {take_over_s:.2f} s, first ack after the kill "
                   f"{first_ack_s:.2f} s; {len(before_kill)} acks before the kill")
             assert take_over_s < TAKE_OVER_LIMIT_S
             assert client.holders(1.0) == [standby_zid]

@@ -5,7 +5,8 @@ in order (``submit``, not over the bus); the standby gets the same events in rev
 (through its inbound path, as bus callbacks would hand them over) and the leader's acks over
 the bus. Reversed, most passages would be beyond the reorder window and applied late: applied
 in arrival order the state would differ. The standby's full state (``TwinHandler.snapshot``
-bytes: model, seq, history, counters) must equal the leader's. Then the leader applies events
+bytes: model, seq, history, counters) must equal the leader's, and so must what its journal
+restores. Then the leader applies events
 the standby never receives: after ``standby_gap_s`` the standby loads the leader's state.
 """
 
@@ -14,9 +15,11 @@ from pathlib import Path
 from schemas.loading import load_line
 from services.bus.keys import LineKeys
 from services.bus.settings import ZenohSettings
+from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon, _Inbound
 from services.daemon.settings import DaemonSettings
-from tests.services.demo_day import event_stream
+from services.daemon.startup import handler_settings
+from tests.services.demo_day import demo_line, event_stream
 from tests.services.zenoh_util import free_port, listen_settings, wait_for
 
 PASSAGES = 24
@@ -52,6 +55,14 @@ def test_standby_state_equals_the_leaders_though_events_arrive_reversed(tmp_path
             assert mirrored == leader.read("demo", lambda h: h.snapshot())
             assert standby.standby.resyncs == 1  # followed event by event, no state loaded
             assert standby.journal.last_pos("demo") == len(first)  # each journaled
+            # what a restart would load: the snapshot it took of the leader's state at start
+            # plus its journal after it, re-applied, is that state too
+            saved = standby.journal.latest_snapshot("demo")
+            assert saved is not None and saved[0] == 0
+            restarted = restore_handler(demo_line(), saved[1], handler_settings(standby.settings))
+            for entry in standby.journal.entries_after("demo", saved[0]):
+                restarted.handle_raw(entry.kind, entry.payload, entry.topic)  # type: ignore[arg-type]
+            assert restarted.snapshot() == mirrored
 
             # events the standby never gets: a gap, closed by the leader's state
             for kind, _, payload in rest:
