@@ -10,8 +10,10 @@ restores. Then the leader applies events
 the standby never receives: after ``standby_gap_s`` the standby loads the leader's state.
 """
 
+import time
 from pathlib import Path
 
+from schemas.events import LubricatorCommand
 from schemas.loading import load_line
 from services.bus.keys import LineKeys
 from services.bus.settings import ZenohSettings
@@ -77,6 +79,53 @@ def test_standby_state_equals_the_leaders_though_events_arrive_reversed(tmp_path
             # a command to a standby is refused, not applied
             refused = standby.submit_command("demo", None)  # type: ignore[arg-type]
             assert not refused["accepted"] and "hot standby" in str(refused["reason"])
+        finally:
+            standby.stop()
+    finally:
+        leader.stop()
+
+
+def test_a_command_reaching_only_the_leader_is_taken_from_its_state_at_once(tmp_path: Path) -> None:
+    """A command comes to the leader as a query, never on the bus: on its ack the standby loads
+    the leader's state at once, not after the gap time (60 s here)."""
+    key = "standby-test-key-Vq3xM9bT7kLw2ZpR8yN4cHs6JdF1aGe0"
+    events = event_stream(4)
+    port = free_port()
+    leader = Daemon(
+        DaemonSettings(state_dir=tmp_path / "leader", zenoh=listen_settings(port), mcap_log=False,
+                       command_key=key),
+        [load_line("demo")],
+    )
+    leader.start()
+    try:
+        hub = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+        standby = Daemon(
+            DaemonSettings(state_dir=tmp_path / "standby", zenoh=hub, mcap_log=False,
+                           standby=True, standby_gap_s=60.0),
+            [load_line("demo")],
+        )
+        standby.start()
+        try:
+            assert standby.standby is not None
+            keys = LineKeys("demo")
+            for kind, _, payload in events:
+                standby._enqueue(_Inbound("demo", kind, keys.event(kind), payload))  # type: ignore[arg-type]
+                leader.submit("demo", kind, payload)  # type: ignore[arg-type]
+            wait_for(lambda: standby.read("demo", lambda h: h.seq) == len(events), timeout=30.0,
+                     what="the standby following the events")
+            time_ns = leader.read("demo", lambda h: h.watermark_ns)
+            command = LubricatorCommand(command_id="standby-cmd-1", time_ns=time_ns,
+                                        lubricator="T1-C4-1", enabled=False)
+            assert leader.submit_command("demo", command)["accepted"]
+            started_at = time.monotonic()
+            wait_for(lambda: standby.read("demo", lambda h: h.seq) == len(events) + 1,
+                     timeout=20.0, what="the standby at the command's seq")
+            print(f"\nstandby: a command taken from the leader's state "
+                  f"{time.monotonic() - started_at:.2f} s after it was accepted")
+            assert standby.standby.resyncs == 2
+            assert standby.read("demo", lambda h: h.snapshot()) == leader.read(
+                "demo", lambda h: h.snapshot()
+            )
         finally:
             standby.stop()
     finally:
