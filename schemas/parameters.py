@@ -260,6 +260,67 @@ class TopOfRailParameters(ConfigModel):
         return self
 
 
+MAX_ENSEMBLE_MEMBERS = 64
+"""Most ensemble members a line may run (each is a full copy of the gauge-face rail state,
+advanced by the kernel at every passage: the cost grows linearly, ``benchmarks/daemon.py``)."""
+
+
+class EnsembleParameters(ConfigModel):
+    """The assimilation ensemble (issue 13 item 4; ``twin.ensemble``, ``twin.enkf``).
+
+    Each member runs the gauge face's transport with its own parameters: log-normal
+    multipliers ``exp(sigma z)`` (``z`` standard normal) on ``k_consume_mg_per_j``,
+    ``c_per_mg``, ``mu_dry`` and ``mu_lub``, and a normal shift of ``logit(s_wheel)`` (a
+    multiplier could push the share past 1). Every spread is an assumption (no field figure
+    yet), meant to be replaced by a calibration's standard deviations
+    (``twin.ensemble.spreads_from_calibration``). Members are drawn from a numpy Generator
+    seeded with ``seed`` and the line id, so a replay or a recovery draws the same ones.
+    """
+
+    members: int = Field(
+        0, ge=0, le=MAX_ENSEMBLE_MEMBERS,
+        description="Ensemble members (0: no ensemble, no assimilation; the daemon runs 16 "
+        "unless told, --ensemble-members).",
+    )
+    seed: int = Field(
+        20_261_224, ge=0, lt=2**63,
+        description="Seed of the members' draws, with the line id (-).",
+    )
+    k_consume_log_sigma: float = Field(
+        0.5, ge=0.0, le=3.0,
+        description="Log-normal spread of the consumption factor (-): seed 000 calls the MTM "
+        "figure to be evaluated in track; assumption: a factor e^0.5 = 1.65 either way (1 sd).",
+    )
+    s_wheel_logit_sigma: float = Field(
+        0.3, ge=0.0, le=3.0,
+        description="Spread of logit(s_wheel) (-); the seed's 75/25 split is an assumption: "
+        "1 sd moves 0.75 to 0.69..0.80.",
+    )
+    c_per_mg_log_sigma: float = Field(
+        0.3, ge=0.0, le=3.0, description="Log-normal spread of the friction law's c (-); assumption.",
+    )
+    mu_dry_log_sigma: float = Field(
+        0.05, ge=0.0, le=1.0,
+        description="Log-normal spread of mu_dry (-); assumption (the seed's 0.45 is one test).",
+    )
+    mu_lub_log_sigma: float = Field(
+        0.1, ge=0.0, le=1.0,
+        description="Log-normal spread of mu_lub (-); assumption. A member whose mu_lub would "
+        "reach its mu_dry is clipped to 0.9 mu_dry.",
+    )
+    state_log_sigma: float = Field(
+        0.3, ge=0.0, le=3.0,
+        description="Log-normal spread (per member and rail) of the members drawn around the "
+        "deterministic state when a snapshot without an ensemble is opened (-); assumption.",
+    )
+    localisation_radius_m: float = Field(
+        200.0, gt=0.0, le=100_000.0,
+        description="Gaspari-Cohn localisation half-width c along the chainage (m): a reading "
+        "moves nothing beyond 2c (Gaspari & Cohn 1999, QJRMS 125:723, eq. 4.10); assumption "
+        "(a curve's length).",
+    )
+
+
 class ModelParameters(ConfigModel):
     """Every physics parameter of the twin, in one typed place."""
 
@@ -269,6 +330,7 @@ class ModelParameters(ConfigModel):
     wheels: WheelParameters = WheelParameters()
     weather: WeatherParameters = WeatherParameters()
     top_of_rail: TopOfRailParameters = TopOfRailParameters()
+    ensemble: EnsembleParameters = EnsembleParameters()
 
     @model_validator(mode="after")
     def _wet_above_lubricated(self) -> Self:

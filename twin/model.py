@@ -22,6 +22,7 @@ import numpy.typing as npt
 from schemas.lubricator import Lubricator
 from twin.climate import LOSS_CAUSES, TrackClimate, settle_segments, weather_segments
 from twin.contact import PassageContact, RailContact
+from twin.ensemble import Ensemble
 from twin.events import Dispense, Passage, Weather
 from twin.friction import friction_mu, tor_law, tor_mu_field
 from twin.geometry import RAILS
@@ -37,10 +38,13 @@ FloatArray = npt.NDArray[np.float64]
 RailKey = tuple[str, str]
 ItemKey = tuple[int, int]  # (event time ns, arrival order) of the passage that left a version
 
-SNAPSHOT_FORMAT = 4
+SNAPSHOT_FORMAT = 5
 """Version of ``TwinSnapshot.to_bytes``: 2 adds the fleet's wheels and the grease ledger
 (issue 11), 3 the per-zone ledgers (``ZoneLedger``), 4 the top of rail (issue 12: every
-rail's top-of-rail product, the wheels' top-of-rail loads, the top-of-rail ledgers). A
+rail's top-of-rail product, the wheels' top-of-rail loads, the top-of-rail ledgers), 5 the
+assimilation ensemble (issue 13: the members' normals ``ens_normals`` and their rails
+``ens_<i>``, absent when it is off). A snapshot without members opened by a model running
+an ensemble gets its members drawn around its rails (``Ensemble.draw_around``). A
 snapshot of format 1-3 opens with a clean top of rail (no product on any rail or wheel, its
 ledgers empty): a migration, not a refusal, which ``TwinSnapshot.migrated_from`` records and
 the model logs. A version-1 snapshot (no ``format`` in
@@ -308,6 +312,8 @@ class TwinSnapshot:
     tor_ledgers: dict[str, Ledger] = field(default_factory=dict)  # top of rail, per track
     tor_wheels_forgotten_mg: float = 0.0
     migrated_from: int | None = None  # the format of a migrated snapshot (SNAPSHOT_FORMAT)
+    ensemble_normals: FloatArray | None = None  # the members' draws (twin.ensemble); None: off
+    members: dict[RailKey, FloatArray] = field(default_factory=dict)  # members x segments, mg
 
     @property
     def passages_applied(self) -> int:
@@ -337,6 +343,10 @@ class TwinSnapshot:
         arrays: dict[str, Any] = {f"rail_{i}": a for i, a in enumerate(self.rail_mg.values())}
         for i, key in enumerate(self.rail_mg):  # in the order of the header's "rails"
             arrays[f"tor_{i}"] = self.tor_mg.get(key, np.zeros_like(self.rail_mg[key]))
+        if self.ensemble_normals is not None:
+            arrays["ens_normals"] = self.ensemble_normals
+            for i, key in enumerate(self.rail_mg):
+                arrays[f"ens_{i}"] = self.members[key]
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
         return buffer.getvalue()
 
@@ -346,10 +356,10 @@ class TwinSnapshot:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             meta = json.loads(npz["meta"].tobytes().decode())
             version = meta.get("format", 1)
-            if version not in (1, 2, 3, SNAPSHOT_FORMAT):
+            if version not in (1, 2, 3, 4, SNAPSHOT_FORMAT):
                 raise TwinError(
                     f"twin snapshot of format {version!r}, expected format {SNAPSHOT_FORMAT} "
-                    "(or 1, 2 or 3, which are migrated): it was written by another version of "
+                    "(or 1 to 4, which are migrated): it was written by another version of "
                     "lubtwin"
                 )
             rails = {
@@ -364,7 +374,15 @@ class TwinSnapshot:
                 )
                 for i, (track, rail) in enumerate(meta["rails"])
             }
-        if version < SNAPSHOT_FORMAT:
+            normals = (
+                np.array(npz["ens_normals"], dtype=np.float64) if "ens_normals" in npz.files
+                else None
+            )
+            members = {} if normals is None else {
+                (track, rail): np.array(npz[f"ens_{i}"], dtype=np.float64)
+                for i, (track, rail) in enumerate(meta["rails"])
+            }
+        if version < 4:
             logger.info(
                 "twin snapshot of format %s migrated to format %s: the top of rail opens clean "
                 "(no product on rails or wheels)", version, SNAPSHOT_FORMAT,
@@ -394,6 +412,8 @@ class TwinSnapshot:
             tor_ledgers={t: Ledger.from_meta(m) for t, m in meta.get("tor_ledgers", {}).items()},
             tor_wheels_forgotten_mg=float.fromhex(meta.get("tor_wheels_forgotten_mg", "0x0p+0")),
             migrated_from=None if version == SNAPSHOT_FORMAT else int(version),
+            ensemble_normals=normals,
+            members=members,
         )
 
 
@@ -410,6 +430,8 @@ class TrackState:
     climate: TrackClimate = TrackClimate()
     tor_mg: dict[str, FloatArray] = field(default_factory=dict)  # empty: a clean top of rail
     tor_ledger: Ledger = field(default_factory=Ledger)
+    members: dict[str, FloatArray] = field(default_factory=dict)
+    """Per rail the ensemble members' lubricant (members x segments, mg); empty: no ensemble."""
 
 
 def geometry_hash(line: LineModel) -> str:
@@ -481,6 +503,13 @@ class TwinModel:
         self.tor_wheels_forgotten_mg = 0.0  # the same on their treads (top of rail)
         self._forget_checked_ns = -(2**63)  # no train's newest exit is before this (ns)
         self._names: dict[tuple[str, str, str], dict[str, list[str]]] = {}
+        # the assimilation ensemble (twin.ensemble): members of the gauge face, or None
+        self.ensemble: Ensemble | None = None
+        if line.params.ensemble.members > 0:
+            self.ensemble = Ensemble(
+                line.id, {key: a.shape[0] for key, a in self._rail_mg.items()}, line.params,
+                line.dx_m,
+            )
 
     # ----- reading -----------------------------------------------------------------------
     @property
@@ -656,6 +685,10 @@ class TwinModel:
             tor_mg={k: a.copy() for k, a in self._tor_mg.items()},
             tor_ledgers={t: ledger.copy() for t, ledger in self.tor_ledgers.items()},
             tor_wheels_forgotten_mg=self.tor_wheels_forgotten_mg,
+            ensemble_normals=None if self.ensemble is None else self.ensemble.normals.copy(),
+            members={} if self.ensemble is None else {
+                k: a.copy() for k, a in self.ensemble.rail_mg.items()
+            },
         )
 
     @classmethod
@@ -693,7 +726,30 @@ class TwinModel:
             model.settings[lub_id] = model.settings[lub_id].model_validate(
                 {**model.settings[lub_id].model_dump(), **changes}
             )
+        model._restore_members(snapshot)
         return model
+
+    def _restore_members(self, snapshot: TwinSnapshot) -> None:
+        """The snapshot's ensemble where it is the one this line runs, else drawn around.
+
+        The line's ``EnsembleParameters`` decide whether there is one and its size: members
+        of the same draws (same normals) are taken exactly; otherwise (no members in the
+        snapshot, or other draws) they are drawn around its rails (``SNAPSHOT_FORMAT``).
+        """
+        if self.ensemble is None:
+            return
+        normals = snapshot.ensemble_normals
+        if normals is not None and normals.shape == self.ensemble.normals.shape and np.array_equal(
+            normals, self.ensemble.normals
+        ):
+            for key, array in snapshot.members.items():
+                self.ensemble.rail_mg[key][:] = array
+            return
+        logger.info(
+            "twin snapshot without this line's ensemble (%s members): members drawn around "
+            "its rails", self.ensemble.size,
+        )
+        self.ensemble.draw_around({k: a for k, a in self._rail_mg.items()})
 
     def track_state(self, track: str) -> "TrackState":
         """A copy of everything a passage on ``track`` can change (for roll-back)."""
@@ -708,6 +764,7 @@ class TwinModel:
             climate=self.climate[track],
             tor_mg={rail: self._tor_mg[(track, rail)].copy() for rail in RAILS},
             tor_ledger=self.tor_ledgers[track].copy(),
+            members={} if self.ensemble is None else self.ensemble.track_members(track, RAILS),
         )
 
     def restore_track_state(self, state: "TrackState") -> None:
@@ -728,6 +785,14 @@ class TwinModel:
             state.track, self.tor_ledgers[state.track],
             {r: self._tor_mg[(state.track, r)] for r in RAILS}, tor=True,
         )
+        if self.ensemble is not None:
+            if all(
+                a.shape == self.ensemble.rail_mg[(state.track, r)].shape
+                for r, a in state.members.items()
+            ) and len(state.members) == len(RAILS):
+                self.ensemble.restore_track(state.track, state.members)
+            else:  # a pre-state without (these) members: drawn around its rails
+                self.ensemble.draw_around({(state.track, r): state.rail_mg[r] for r in RAILS})
 
     def _open_zones(
         self, track: str, ledger: Ledger, rail_mg: dict[str, FloatArray], *, tor: bool = False
@@ -802,6 +867,8 @@ class TwinModel:
         for rail, mass_mg in per_rail.items():
             added[rail] = self._deposit_profile(lubricator.id, mass_mg)
             self._rail_mg[(lubricator.track, rail)] += added[rail]
+            if self.ensemble is not None:
+                self.ensemble.deposit(lubricator.track, rail, added[rail])
             self.ledgers[lubricator.track].dispensed_mg += mass_mg
             self._book_zones(lubricator.track, rail, dispensed=added[rail])
         self._draw_reservoir(dispense)
@@ -911,6 +978,8 @@ class TwinModel:
     def _settle_rails(self, track: str, time_ns: int) -> dict[str, dict[str, float]]:
         rails = [self._rail_mg[(track, rail)] for rail in RAILS]
         tor = [self._tor_mg[(track, rail)] for rail in RAILS]
+        if self.ensemble is not None:  # the members age and wash as the twin, same climate
+            self.ensemble.settle(track, RAILS, self.climate[track], time_ns)
         # the top of rail ages and washes off as the gauge face does (an assumption: no
         # friction modifier's own figure), and only where there is some (a dry line: nothing)
         with_tor = any(a.any() for a in tor)
@@ -1119,6 +1188,8 @@ class TwinModel:
     ) -> RailResult:
         state = self._rail_mg[(passage.track, rail)]
         state += deposit  # SPEC §1 step 0: rail deposits before the first wheel
+        if self.ensemble is not None:
+            self.ensemble.deposit(passage.track, rail, deposit)
         reverse = contact.reverse
         travel_state = np.ascontiguousarray(state[::-1]) if reverse else state
         order = sorted(doses, key=lambda s: contact.travel_index(s, n_seg))
@@ -1148,6 +1219,13 @@ class TwinModel:
         rows = [unique.index(w) for w in recorded]
         if reverse:
             state[:] = travel_state[::-1]
+        if self.ensemble is not None:  # the same kernel and inputs at each member's parameters
+            self.ensemble.advance(
+                passage.track, rail, rail_contact, reverse=reverse, dose_seg=dose_seg,
+                dose_mg=dose_mg, wheel_mg_in=wheel_in,
+                wet=None if (wet_now := self.wet(passage.track)) is None
+                else (wet_now[::-1] if reverse else wet_now),
+            )
 
         def track_order(a: FloatArray) -> FloatArray:
             return np.ascontiguousarray(a[..., ::-1]) if reverse else a

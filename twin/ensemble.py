@@ -1,0 +1,229 @@
+"""The assimilation ensemble: members of perturbed parameters, each with its own rail state.
+
+Issue 13 item 4. A member is the gauge face's transport (``twin.kernel``) at its own
+parameters (``EnsembleParameters``: log-normal multipliers on the consumption factor, the
+friction law's c, mu_dry and mu_lub, a normal shift of logit(s_wheel)) over its own copy of
+every rail's lubricant. The ensemble is one of *rail states*: every member sees the
+deterministic twin's doses, deposits, weather and the wheels' incoming loads (what the
+deterministic wheels carry in), so the spread says how uncertain the rails are given the
+traffic and grease the twin knows, not how uncertain the fleet's wheels are. The top of rail
+has no members (its spread is not published).
+
+Draws come from a numpy ``Generator`` seeded with the ensemble's seed and the line id: a
+replay, a roll-back or a recovery draws the same members. ``normals`` (members x 5) is what
+a snapshot stores; the members' parameters are rebuilt from it and the line's parameters.
+
+The members advance with the same kernel the deterministic rail uses, inside
+``TwinModel`` (``advance``, ``deposit``, ``settle``), so the timeline's checkpoints and
+roll-backs carry them (``TrackState.members``) and the snapshot holds them exactly.
+"""
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.parameters import EnsembleParameters, ModelParameters, TransportParameters
+from twin.climate import TrackClimate, settle_segments
+from twin.contact import RailContact
+from twin.friction import FrictionLaw, friction_mu
+from twin.kernel import KernelParameters, RailPassageOutput, transport_rail_into
+
+FloatArray = npt.NDArray[np.float64]
+RailKey = tuple[str, str]
+
+PERTURBED = ("k_consume_mg_per_j", "s_wheel", "c_per_mg", "mu_dry", "mu_lub")
+"""The gauge face's parameters a member perturbs, in the columns of ``Ensemble.normals``."""
+
+QUANTILES = (0.1, 0.5, 0.9)
+"""The spread published per segment: p10, p50, p90 of the members' mu (``numpy.quantile``,
+its default linear interpolation between order statistics)."""
+
+
+def line_entropy(line_id: str, seed: int, purpose: str) -> list[int]:
+    """Seed material of a draw: the ensemble seed and a hash of the line id and the purpose."""
+    digest = hashlib.sha256(f"{line_id}\0{purpose}".encode()).digest()
+    return [int(seed), int.from_bytes(digest[:8], "little")]
+
+
+def draw_normals(line_id: str, params: EnsembleParameters) -> FloatArray:
+    """Standard normals (members x 5) of a line's members, one column per ``PERTURBED``."""
+    rng = np.random.default_rng(line_entropy(line_id, params.seed, "members"))
+    return rng.standard_normal((params.members, len(PERTURBED)))
+
+
+def member_transport(
+    base: TransportParameters, params: EnsembleParameters, z: FloatArray
+) -> TransportParameters:
+    """The transport parameters of one member with normals ``z`` (``PERTURBED`` order).
+
+    Multipliers ``exp(sigma z)``; ``s_wheel`` moves in logit space (stays in 0..1); every
+    value is kept inside the parameter's valid range, and mu_lub below 0.9 mu_dry.
+    """
+    k = min(1.0, base.k_consume_mg_per_j * math.exp(params.k_consume_log_sigma * z[0]))
+    logit = math.log(base.s_wheel / (1.0 - base.s_wheel)) + params.s_wheel_logit_sigma * z[1]
+    s = min(0.999, max(0.001, 1.0 / (1.0 + math.exp(-logit))))
+    c = min(100.0, base.c_per_mg * math.exp(params.c_per_mg_log_sigma * z[2]))
+    mu_dry = min(1.0, base.mu_dry * math.exp(params.mu_dry_log_sigma * z[3]))
+    mu_lub = base.mu_lub * math.exp(params.mu_lub_log_sigma * z[4])
+    mu_lub = max(0.001, min(mu_lub, 0.9 * mu_dry))
+    return base.model_copy(update={
+        "k_consume_mg_per_j": k, "s_wheel": s, "c_per_mg": c, "mu_dry": mu_dry, "mu_lub": mu_lub,
+    })
+
+
+def spreads_from_calibration(path: Path, params: EnsembleParameters) -> EnsembleParameters:
+    """The ensemble's spreads from a calibration (``lubtwin calibrate``'s ``calibration.json``).
+
+    For each perturbed gauge-face parameter the calibration reports (``parameters.<name>``
+    or ``parameters.transport.<name>`` with ``value`` and ``std``), the log spread becomes
+    ``std / value`` (the first-order log-normal width; for ``s_wheel`` the logit's,
+    ``std / (s (1 - s))``). Parameters it does not report keep their spread.
+    """
+    data = json.loads(Path(path).read_text())
+    found = data.get("parameters", {})
+    update: dict[str, float] = {}
+    for name, field in (
+        ("k_consume_mg_per_j", "k_consume_log_sigma"), ("c_per_mg", "c_per_mg_log_sigma"),
+        ("mu_dry", "mu_dry_log_sigma"), ("mu_lub", "mu_lub_log_sigma"),
+        ("s_wheel", "s_wheel_logit_sigma"),
+    ):
+        entry = found.get(name, found.get(f"transport.{name}"))
+        if not isinstance(entry, dict) or "value" not in entry or "std" not in entry:
+            continue
+        value, std = float(entry["value"]), float(entry["std"])
+        if not (math.isfinite(value) and math.isfinite(std) and value > 0.0 and std >= 0.0):
+            continue
+        width = std / (value * (1.0 - value)) if name == "s_wheel" else std / value
+        update[field] = min(3.0, width)
+    return params.model_copy(update=update)
+
+
+@dataclass(frozen=True)
+class Member:
+    """One member's parameters, as the kernel and the friction field take them."""
+
+    transport: TransportParameters
+    kernel: KernelParameters
+    law: FrictionLaw
+
+
+class Ensemble:
+    """The members of a line: their parameters and their rails (members x segments, mg)."""
+
+    def __init__(
+        self, line_id: str, rails: dict[RailKey, int], model_params: ModelParameters,
+        dx_m: float, normals: FloatArray | None = None,
+    ) -> None:
+        """Members drawn for ``line_id`` (or given by ``normals``), clean rails.
+
+        ``rails``: segments per rail. The members' parameters are ``model_params``' gauge
+        face perturbed (``member_transport``).
+        """
+        self.params = model_params.ensemble
+        self.line_id = line_id
+        self.normals = (
+            draw_normals(line_id, self.params) if normals is None
+            else np.array(normals, dtype=np.float64).reshape(-1, len(PERTURBED))
+        )
+        wet = model_params.weather.wet_mu_dry
+        self.members: list[Member] = []
+        for z in self.normals:
+            transport = member_transport(model_params.transport, self.params, z)
+            self.members.append(Member(
+                transport, KernelParameters.from_params(transport, dx_m, wet),
+                FrictionLaw.from_params(transport),
+            ))
+        self.model_params = model_params
+        self.rail_mg: dict[RailKey, FloatArray] = {
+            key: np.zeros((self.size, n)) for key, n in rails.items()
+        }
+
+    @property
+    def size(self) -> int:
+        """How many members."""
+        return int(self.normals.shape[0])
+
+    # ----- following the deterministic twin -------------------------------------------------
+    def settle(self, track: str, rails: tuple[str, ...], climate: TrackClimate, time_ns: int) -> None:
+        """Age and wash every member's rails of ``track`` as the twin's (``climate`` before)."""
+        rows = [row for rail in rails for row in self.rail_mg[(track, rail)]]
+        settle_segments(rows, climate, time_ns, self.model_params)
+
+    def deposit(self, track: str, rail: str, added_mg: FloatArray) -> None:
+        """A deposit (mg per segment, track order) lands on every member's rail."""
+        self.rail_mg[(track, rail)] += added_mg
+
+    def advance(
+        self,
+        track: str,
+        rail: str,
+        contact: RailContact,
+        *,
+        reverse: bool,
+        dose_seg: list[int],
+        dose_mg: FloatArray,
+        wheel_mg_in: FloatArray | None,
+        wet: npt.NDArray[np.bool_] | None,
+    ) -> None:
+        """Run one rail's passage over every member (its deposit already on the rails).
+
+        The inputs are the deterministic call's, already checked by it: the kernel is
+        called directly (``transport_rail_into``), each member with its own parameters.
+        """
+        states = self.rail_mg[(track, rail)]
+        q = contact.q_max_j
+        n_wheels, n_seg = q.shape
+        area = np.ascontiguousarray(contact.area_mm2, np.float64)
+        segs = np.asarray(dose_seg, dtype=np.int64).reshape(-1)
+        doses = np.ascontiguousarray(dose_mg, dtype=np.float64)
+        carried = np.zeros(n_wheels) if wheel_mg_in is None else np.asarray(wheel_mg_in, np.float64)
+        no_record = np.full(n_wheels, -1, dtype=np.int64)
+        wet_mask = np.zeros(n_seg, np.bool_) if wet is None else np.ascontiguousarray(wet, np.bool_)
+        no_edges = np.zeros(0, np.int64)
+        out = RailPassageOutput.empty(carried.copy(), n_seg, 0, 0)  # scratch, not read
+        for m, member in enumerate(self.members):
+            out.wheel_exit_mg[:] = carried
+            travel = np.ascontiguousarray(states[m, ::-1]) if reverse else states[m]
+            transport_rail_into(travel, q, area, contact.runs, segs, doses, no_record, out,
+                                member.kernel, wet_mask, no_edges)
+            if reverse:
+                states[m] = travel[::-1]
+
+    # ----- reading ----------------------------------------------------------------------------
+    def mu(self, track: str, rail: str) -> FloatArray:
+        """Every member's published friction field (members x segments): its law on its rail."""
+        per_m = self.members[0].kernel.per_m if self.members else 1.0
+        states = self.rail_mg[(track, rail)]
+        return np.stack([
+            friction_mu(states[m] * per_m, member.law) for m, member in enumerate(self.members)
+        ]) if self.members else np.zeros((0, states.shape[1]))
+
+    def spread(self, track: str, rail: str) -> FloatArray:
+        """p10, p50, p90 of the members' mu per segment (3 x segments; ``QUANTILES``)."""
+        return np.quantile(self.mu(track, rail), QUANTILES, axis=0)
+
+    # ----- state ------------------------------------------------------------------------------
+    def track_members(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray]:
+        """Copies of a track's member rails (for its roll-back pre-states)."""
+        return {rail: self.rail_mg[(track, rail)].copy() for rail in rails}
+
+    def restore_track(self, track: str, members: dict[str, FloatArray]) -> None:
+        """Put a track's member rails back (a pre-state of another size: drawn around it)."""
+        for rail, array in members.items():
+            self.rail_mg[(track, rail)][:] = array
+
+    def draw_around(self, rail_mg: dict[RailKey, FloatArray]) -> None:
+        """Members around a deterministic state: each rail times ``exp(sigma z)`` per member.
+
+        For a state that had no ensemble (an older snapshot, or one written with the
+        ensemble off); ``state_log_sigma`` is the spread, the draw seeded like the members'.
+        """
+        rng = np.random.default_rng(line_entropy(self.line_id, self.params.seed, "around"))
+        z = rng.standard_normal((self.size, len(rail_mg)))
+        for j, (key, det) in enumerate(rail_mg.items()):
+            self.rail_mg[key][:] = det[None, :] * np.exp(self.params.state_log_sigma * z[:, j])[:, None]
