@@ -953,6 +953,27 @@ class TwinModel:
         lost["off_contact"] = sum(r.off_contact_lost_mg for r in results.values())
         return PassageResult(passage, results, lost, tor_results)
 
+    def shift_rail(
+        self, track: str, rail: str, first: int, increment_mg: FloatArray, cause: str
+    ) -> float:
+        """Add ``increment_mg`` to a rail's segments from ``first`` on, clipped at 0 mg.
+
+        An analysis's correction (``twin.assimilation``): what it removes is booked as lost
+        by ``cause`` in the track's ledger and its zones' (what it adds, negative), so the
+        mass balance holds. Returns the mg added (negative: removed).
+        """
+        state = self._rail_mg[(track, rail)]
+        end = first + increment_mg.shape[0]
+        before = state[first:end].copy()
+        state[first:end] = np.maximum(before + increment_mg, 0.0)
+        removed = np.zeros_like(state)
+        removed[first:end] = before - state[first:end]
+        total = float(removed.sum())
+        if total:
+            self.ledgers[track].lose(cause, total)
+        self._book_zones(track, rail, lost={cause: removed})
+        return -total
+
     def apply_weather(self, track: str, weather: Weather) -> dict[str, float]:
         """Put ``weather`` in force on ``track`` at its time (its range there, or all of it).
 

@@ -32,17 +32,21 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from schemas.parameters import MAX_ENSEMBLE_MEMBERS
 from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
 from twin.climate import TrackClimate
+from twin.ensemble import PERTURBED
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.line_model import LineModel
 from twin.model import Ledger, TrackState, TwinError, TwinModel, TwinSnapshot
 from twin.model_version import MODEL_HISTORY, MODEL_VERSION
 
+NORMALS_MOST = MAX_ENSEMBLE_MEMBERS * len(PERTURBED) * 8 + 4096
+"""Most bytes of the ensemble's normals in a model snapshot (``twin.ensemble``)."""
 _NOT_A_STATE = (
     ValueError, KeyError, TypeError, IndexError, AttributeError, EOFError, OSError,
     zipfile.BadZipFile,
@@ -92,9 +96,13 @@ MAX_MEMBERS = 1_000_000
 
 _PRE = re.compile(r"^pre/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
 _RAIL = re.compile(r"^(?:rail|tor)_(\d{1,6})\.npy$")
+_ENSEMBLE = re.compile(r"^ens_(\d{1,6})\.npy$")
 TOR_PREFIX = "tor_"
 """A pre-state's top-of-rail array of rail ``r`` is ``pre/<track>/<k>/tor_<r>`` (format 4)."""
-_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS))
+ENSEMBLE_PREFIX = "ens_"
+"""A pre-state's ensemble members of rail ``r`` (members x segments) are
+``pre/<track>/<k>/ens_<r>`` (format 5, ``twin.ensemble``; absent with the ensemble off)."""
+_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
 
 
 def _check_npz(
@@ -176,8 +184,12 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
     if line is None:
         return
     rail_bytes = {t: g.n_segments * 8 + NPY_HEADER_MAX for t, g in line.geometry.items()}
-    # the model: its header, and two arrays per rail of the line (gauge face, top of rail)
-    model_most = MAX_META_BYTES + NPY_HEADER_MAX + 4 * sum(rail_bytes.values())
+    # the model: its header, two arrays per rail of the line (gauge face, top of rail) and
+    # the ensemble's members of each rail (at most MAX_ENSEMBLE_MEMBERS rows) and normals
+    model_most = (
+        MAX_META_BYTES + NPY_HEADER_MAX + (4 + 2 * MAX_ENSEMBLE_MEMBERS) * sum(rail_bytes.values())
+        + NORMALS_MOST
+    )
 
     def this_line(name: str) -> int | None:
         if name == "meta.npy":
@@ -187,11 +199,16 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
         found = _PRE.match(name)
         if found is None or found.group(3) not in _PRE_MEMBERS:
             return None
-        return rail_bytes.get(found.group(1))
+        most = rail_bytes.get(found.group(1))
+        if most is not None and found.group(3).startswith(ENSEMBLE_PREFIX):
+            return MAX_ENSEMBLE_MEMBERS * most
+        return most
 
     def pre_segments(name: str) -> int | None:
         found = _PRE.match(name)
-        return None if found is None else line.geometry[found.group(1)].n_segments
+        if found is None or found.group(3).startswith(ENSEMBLE_PREFIX):
+            return None  # members x segments: sized by the limit, shaped when restored
+        return line.geometry[found.group(1)].n_segments
 
     _check_npz(data, this_line, "the state", line, pre_segments)
 
@@ -204,10 +221,12 @@ def _check_model(data: bytes, line: LineModel) -> None:
     def limit(name: str) -> int | None:
         if name == "meta.npy":
             return MAX_META_BYTES + NPY_HEADER_MAX
-        found = _RAIL.match(name)
+        if name == "ens_normals.npy":
+            return NORMALS_MOST
+        found = _RAIL.match(name) or _ENSEMBLE.match(name)
         if found is None or int(found.group(1)) >= len(rails):
             return None
-        return max(rails)
+        return max(rails) * (MAX_ENSEMBLE_MEMBERS if name.startswith(ENSEMBLE_PREFIX) else 1)
 
     sizes = sorted({g.n_segments for g in line.geometry.values()})
 
@@ -290,6 +309,8 @@ def encode_handler(handler: TwinHandler) -> bytes:
                     arrays[f"{pre_key}/{rail}"] = array
                 for rail, array in item.pre.tor_mg.items():
                     arrays[f"{pre_key}/{TOR_PREFIX}{rail}"] = array
+                for rail, array in item.pre.members.items():
+                    arrays[f"{pre_key}/{ENSEMBLE_PREFIX}{rail}"] = array
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
@@ -393,6 +414,11 @@ def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
             tor_ledger=(
                 Ledger.from_meta(row["pre"]["tor_ledger"]) if "tor_ledger" in row["pre"] else Ledger()
             ),
+            # with the ensemble on (format 5); a pre-state without members is drawn around
+            members={
+                rail: np.array(npz[f"{key}/{ENSEMBLE_PREFIX}{rail}"], dtype=np.float64)
+                for rail in RAILS if f"{key}/{ENSEMBLE_PREFIX}{rail}" in npz.files
+            },
         )
         # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
         pre.ledger = (

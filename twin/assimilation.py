@@ -1,0 +1,168 @@
+"""A reading corrects the twin: the ensemble update (``twin.enkf``) applied to a model.
+
+``assimilate(model, reading)`` at a measurement item (the handler's single place,
+``services.core.handler``): the track is settled to the reading's time (twin and members),
+each member predicts the reading with its own friction law on its own rail (the observation
+operator of ``twin.observation``, same segments and overlap weights), the members of that
+rail are updated by the localised square-root filter inside ``2c`` of the reading, clipped
+at 0 mg, and the deterministic rail is shifted by the analysis mean increment (clipped at
+0 mg). What that adds or removes is booked in the track's ledger (and its zones') as the
+loss cause ``assimilated`` (negative: grease the reading added), so the mass balance holds.
+
+Assimilated: friction readings of the gauge face (mu, sigma) and inspections of the gauge
+face that give a film (g/m, or a film class: the band's centre and width). Not assimilated:
+top-of-rail readings (the top of rail has no members), seen / not seen findings (a 0/1 value
+the filter's Gaussian update fits badly), energy readings. The parameters are not updated
+here: members keep their draws; a line's parameters change only by ``lubtwin calibrate``.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.measurements import FrictionReading, Inspection
+from twin.enkf import distance_to_reading, gaspari_cohn, update_members
+from twin.friction import friction_mu
+from twin.model import TwinModel
+from twin.observation import MG_PER_G, Reading, observe, reading_segments
+
+FloatArray = npt.NDArray[np.float64]
+ASSIMILATED = "assimilated"
+"""Ledger cause of what the analysis removed from a rail (negative: what it added), mg."""
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """What one reading's update did on its rail."""
+
+    track: str
+    rail: str
+    first_segment: int  # the updated window [first, end) of the rail's segments
+    end_segment: int
+    prior_mean: float  # the members' mean prediction of the reading before the update
+    posterior_mean: float  # after it
+    prior_std: float  # the members' spread of that prediction (sd) before and after
+    posterior_std: float
+    added_mg: float  # to the deterministic rail (negative: removed)
+
+
+@dataclass(frozen=True)
+class VisibleLubricant:
+    """The state the filter updates: ``u = exp(-c v)``, v a segment's lubricant per metre.
+
+    The friction law is linear in ``u`` (``mu = mu_lub + (mu_dry - mu_lub) u``, seed 000
+    eq. (1); exactly so at the line's c, nearly at a member's), so the update of a linear
+    Gaussian filter fits it, where in mg it does not: shrinking the members' deviations in mg
+    greases the dry members far more than it dries the saturated ones (the mean mu moves away
+    from the reading). A Gaussian anamorphosis of the state (Simon & Bertino 2009, Ocean Sci.
+    5:495). ``u`` in (0, 1] maps back to v >= 0; ``backward`` keeps ``u`` at or above the
+    value of ``max(v, saturation)`` of the state it came from, so an update never puts more
+    grease on a segment than it had or than saturates its contact (which no reading can see).
+    """
+
+    c_per_mg: float  # the line's (m/mg)
+    per_m: float  # 1 m / dx
+    saturation_mg_per_m: float  # the line's law: above it mu is exactly mu_lub
+
+    @classmethod
+    def of(cls, model: TwinModel) -> "VisibleLubricant":
+        """The transform at the line's friction law and segment length."""
+        law = model._kernel_params.friction
+        return cls(law.c_per_mg, model._kernel_params.per_m, law.saturation_mg)
+
+    def forward(self, mg: FloatArray) -> FloatArray:
+        """``exp(-c v)`` of rail lubricant ``mg`` per segment."""
+        return np.asarray(np.exp(-self.c_per_mg * mg * self.per_m), dtype=np.float64)
+
+    def backward(self, u: FloatArray, mg_before: FloatArray) -> FloatArray:
+        """Lubricant per segment (mg) of ``u``, clipped to ``[u(max(v, saturation)), 1]``."""
+        ceiling = np.maximum(mg_before * self.per_m, self.saturation_mg_per_m)
+        clipped = np.clip(u, np.exp(-self.c_per_mg * ceiling), 1.0)
+        return np.asarray(-np.log(clipped) / self.c_per_mg / self.per_m, dtype=np.float64)
+
+
+def assimilable(reading: Reading) -> bool:
+    """Whether the ensemble update uses this reading (the module's docstring says which)."""
+    if reading.interface != "gauge_face":
+        return False
+    return isinstance(reading, FrictionReading) or (
+        isinstance(reading, Inspection) and reading.lubricant_seen is None
+    )
+
+
+def member_predictions(model: TwinModel, reading: Reading, states: FloatArray) -> FloatArray:
+    """Each member's value of the reading's quantity from ``states`` (members x segments)."""
+    ensemble = model.ensemble
+    assert ensemble is not None
+    first, weights = reading_segments(model, reading)
+    end = first + len(weights)
+    per_m = states[:, first:end] * model._kernel_params.per_m  # mg/m
+    if isinstance(reading, Inspection):
+        values = per_m / MG_PER_G
+    else:
+        wet = model.wet(reading.track)
+        here = None if wet is None else wet[first:end]
+        values = np.empty_like(per_m)
+        for m, member in enumerate(ensemble.members):
+            values[m] = friction_mu(per_m[m], member.kernel.friction)
+            if here is not None and here.any():  # where it rains, the wet law (mu_field)
+                values[m, here] = friction_mu(per_m[m, here], member.kernel.friction_wet)
+    return np.asarray(values @ weights / weights.sum(), dtype=np.float64)
+
+
+def reading_slice(model: TwinModel, reading: Reading) -> slice:
+    """The segments a reading covers (``twin.observation.reading_segments``)."""
+    first, weights = reading_segments(model, reading)
+    return slice(first, first + len(weights))
+
+
+def assimilate(model: TwinModel, reading: Reading) -> Analysis | None:
+    """Update ``model``'s members and rail by one reading; None where nothing is updated.
+
+    Nothing without an ensemble, for a reading ``assimilable`` refuses, or where the
+    members do not differ in their prediction or in their state on the reading's segments
+    (a rail dry in every member: the prediction's spread is then the parameters' alone, and
+    the state cannot be told apart; the parameters are not updated here). So a reading of
+    grease where no member has any cannot put it there: a limit of an ensemble of rail
+    states (docs/model.md).
+    """
+    ensemble = model.ensemble
+    if ensemble is None or ensemble.size < 2 or not assimilable(reading):
+        return None
+    track, rail = reading.track, reading.rail
+    states = ensemble.rail_mg[(track, rail)]
+    # ageing scales every member alike, so whether they differ is known before settling
+    if not np.ptp(states[:, reading_slice(model, reading)], axis=0).max() > 0.0:
+        return None  # every member holds the same there (a dry rail): nothing to tell apart
+    model.settle(track, reading.time_ns)  # the state the reading met, twin and members
+    observation = observe(reading)
+    predicted = member_predictions(model, reading, states)
+    if not np.ptp(predicted) > 0.0:
+        return None
+    geometry = model.line.geometry[track]
+    low = reading.chainage_m if reading.chainage_m is not None else reading.from_m
+    high = reading.chainage_m if reading.chainage_m is not None else reading.to_m
+    assert low is not None and high is not None  # the schema's rule: a point or a span
+    half_width = model.line.params.ensemble.localisation_radius_m
+    # the window where the localisation is not 0: within 2c of the reading
+    first = max(0, int(np.floor((low - 2.0 * half_width) / geometry.dx_m)))
+    end = min(geometry.n_segments, int(np.ceil((high + 2.0 * half_width) / geometry.dx_m)))
+    rho = gaspari_cohn(distance_to_reading(geometry.centres_m[first:end], low, high), half_width)
+    moved = rho > 0.0
+    to_visible = VisibleLubricant.of(model)
+    window = states[:, first:end]
+    visible = to_visible.forward(window)
+    analysis = update_members(visible, predicted, observation.measured, observation.sigma, rho)
+    increment = analysis.mean(axis=0) - visible.mean(axis=0)
+    updated = to_visible.backward(analysis, window)
+    window[:, moved] = updated[:, moved]  # beyond 2c: the members stay, bit for bit
+    det = model.rail_mg(track, rail)[first:end]
+    det_new = to_visible.backward(to_visible.forward(det) + increment, det)
+    shift = np.where(moved, det_new - det, 0.0)
+    added = model.shift_rail(track, rail, first, shift, ASSIMILATED)
+    after = member_predictions(model, reading, states)
+    return Analysis(
+        track, rail, first, end, float(predicted.mean()), float(after.mean()),
+        float(predicted.std(ddof=1)), float(after.std(ddof=1)), added,
+    )
