@@ -53,6 +53,7 @@ from services.core.inputs import (
 from services.core.ordering import EventTimeline
 from services.core.outputs import Counters, FieldUpdate, Outputs, track_fields
 from services.core.residuals import ResidualStore
+from twin.assimilation import assimilate
 from twin.model import PassageResult, TwinError, TwinModel
 from twin.observation import observe, predict, reading_curve
 
@@ -105,6 +106,7 @@ class TwinHandler:
         self.device = DeviceSettings()  # desired and reported settings per lubricator
         self.residuals = ResidualStore()  # of field readings, with their per-curve aggregates
         self._new_residuals: list[Residual] = []  # computed while handling the current event
+        self._assimilated_tracks: set[str] = set()  # tracks a reading corrected meanwhile
 
     @property
     def line_id(self) -> str:
@@ -173,6 +175,8 @@ class TwinHandler:
         self.timeline.prune()
         self.seen_ids.expire(self.watermark_ns - self.dedupe_horizon_ns)
         self.seq += 1
+        out.changed_tracks |= self._assimilated_tracks  # a reading corrected their fields
+        self._assimilated_tracks = set()
         for track in sorted(out.changed_tracks):
             out.fields.extend(self.current_fields(track))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
@@ -222,7 +226,11 @@ class TwinHandler:
         out.changed_tracks.update(tracks)
 
     def _on_measurement(self, reading: Measurement) -> None:
-        """A field reading in its event-time place on its track; it changes no field."""
+        """A field reading in its event-time place on its track.
+
+        It changes the track's fields only with the ensemble on (``_assimilate``); the
+        handler's ``handle`` publishes the track's fields then.
+        """
         if not self.timeline.place_measurement(reading):
             log.info("measurement %s came too late for its place: predicted from the newest "
                      "state", reading.event_id)
@@ -252,6 +260,20 @@ class TwinHandler:
         if self.residuals.record(entry):
             self._new_residuals = [r for r in self._new_residuals if r.event_id != entry.event_id]
             self._new_residuals.append(entry)
+        self._assimilate(track, item)
+
+    def _assimilate(self, track: str, item: AppliedItem) -> None:
+        """With the ensemble on, the reading corrects the members and the twin (closed loop).
+
+        After its residual (the innovation: the prediction before the update). The same
+        on a roll-back's re-apply (``_replay``): the state before it is the same, so is the
+        update. Off (``EnsembleParameters.members`` 0) nothing changes (open loop).
+        """
+        reading = item.measurement
+        if reading is None or isinstance(reading, EnergyReading) or self.model.ensemble is None:
+            return
+        if assimilate(self.model, reading) is not None:
+            self._assimilated_tracks.add(track)
 
     def _on_command(self, command: LubricatorCommand) -> DesiredSettings:
         """A command is a desired setting for the unit; the model's settings stay."""
@@ -292,6 +314,7 @@ class TwinHandler:
         record and the track's newest result stay as they are (a reading's residual too).
         """
         if item.measurement is not None:
+            self._assimilate(track, item)  # the model's change of a reading (ensemble on)
             return
         if item.weather is not None:
             self.model.apply_weather(track, item.weather)

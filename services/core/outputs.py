@@ -31,6 +31,9 @@ class FieldUpdate:
     lubricant_mg: npt.NDArray[np.float32]
     contact_spans: ContactSpans
     adhesion_mu: npt.NDArray[np.float32]
+    mu_spread: npt.NDArray[np.float32] | None = None
+    """p10, p50, p90 of the ensemble members' gauge-face mu (3 x segments, -;
+    ``twin.ensemble.Ensemble.spread``); None with the ensemble off."""
 
 
 def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> list[FieldUpdate]:
@@ -45,6 +48,8 @@ def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> 
             lubricant_mg=model.rail_mg(track, rail).astype("<f4"),
             contact_spans=model.line.contact_spans(track, rail),
             adhesion_mu=model.adhesion_field(track, rail).astype("<f4"),
+            mu_spread=None if model.ensemble is None
+            else model.ensemble.spread(track, rail).astype("<f4"),
         )
         for rail in RAILS
     ]
