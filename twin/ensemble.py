@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from schemas.line import LineConfig
 from schemas.parameters import EnsembleParameters, ModelParameters, TransportParameters
 from twin.climate import TrackClimate, settle_segments
 from twin.contact import RailContact
@@ -42,6 +43,28 @@ PERTURBED = ("k_consume_mg_per_j", "s_wheel", "c_per_mg", "mu_dry", "mu_lub")
 QUANTILES = (0.1, 0.5, 0.9)
 """The spread published per segment: p10, p50, p90 of the members' mu (``numpy.quantile``,
 its default linear interpolation between order statistics)."""
+
+
+DAEMON_ENSEMBLE_MEMBERS = 16
+"""Members the daemon runs on a line whose config sets none (``--ensemble-members``)."""
+
+
+def with_members(config: LineConfig, members: int | None) -> LineConfig:
+    """``config`` running ``members`` ensemble members (the daemon's setting).
+
+    None: the config's own ``parameters.ensemble.members`` where it sets one, else
+    ``DAEMON_ENSEMBLE_MEMBERS``.
+    """
+    ensemble = config.parameters.ensemble
+    if members is None:
+        if "members" in ensemble.model_fields_set:
+            return config
+        members = DAEMON_ENSEMBLE_MEMBERS
+    if members == ensemble.members:
+        return config
+    raw = config.model_dump()
+    raw["parameters"]["ensemble"]["members"] = members
+    return LineConfig.model_validate(raw)
 
 
 def line_entropy(line_id: str, seed: int, purpose: str) -> list[int]:

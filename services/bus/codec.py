@@ -16,7 +16,7 @@ Every sample and reply says which with its Zenoh encoding (``ENCODING_*``):
 """
 
 import json
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -55,7 +55,7 @@ def field_sample(
     line: str,
     track: str,
     rail: str,
-    quantity: Quantity,
+    quantity: Quantity | Literal["mu_spread"],
     segment_length_m: float,
     seq: int,
     event_time_ns: int,
@@ -91,6 +91,20 @@ def encode_field(
         values, line=line, track=update.track, rail=update.rail, quantity=quantity,
         segment_length_m=segment_length_m, seq=update.seq, event_time_ns=update.event_time_ns,
         contact_spans=spans_of(quantity, update.contact_spans, int(values.shape[0])),
+    )
+
+
+def encode_spread(update: FieldUpdate, line: str, segment_length_m: float) -> tuple[bytes, bytes]:
+    """(payload, attachment) of a field update's ensemble spread: p10, p50, p90 of mu.
+
+    Three arrays of one float32 per segment, one after the other (``FieldMeta`` quantity
+    ``mu_spread``, count 3 x segments); the flange's contact spans, of each third.
+    """
+    assert update.mu_spread is not None
+    return field_sample(
+        update.mu_spread.reshape(-1), line=line, track=update.track, rail=update.rail,
+        quantity="mu_spread", segment_length_m=segment_length_m, seq=update.seq,
+        event_time_ns=update.event_time_ns, contact_spans=update.contact_spans,
     )
 
 

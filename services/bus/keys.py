@@ -6,8 +6,10 @@ Below ``lubtwin/<line>/``:
   (field readings, ``schemas.measurements``; the daemon subscribes to ``events/*``);
 - out: ``friction/<track>/<rail>`` (gauge-face mu), ``lubricant/<track>/<rail>`` (grease on
   the gauge face, mg/segment), ``adhesion/<track>/<rail>`` (top-of-rail mu: the adhesion
-  wheels meet in traction and braking) — the fields —, ``summary``, ``alarms``, ``errors``,
-  ``acks``, ``residuals`` (a ``Residual`` per new or re-computed residual of a reading);
+  wheels meet in traction and braking) — the fields —, ``friction_spread/<track>/<rail>``
+  (the assimilation ensemble's p10/p50/p90 of gauge-face mu, with the ensemble on),
+  ``summary``, ``alarms``, ``errors``, ``acks``, ``residuals`` (a ``Residual`` per new or
+  re-computed residual of a reading);
 - queryables: ``state/**`` (``state/summary``,
   ``state/friction|lubricant|adhesion/<track>/<rail>``, ``state/alarms``, ``state/residuals``,
   ``state/snapshot``)
@@ -44,6 +46,9 @@ QUANTITY_OF_WORD: dict[str, Quantity] = {
 }
 """The key chunk of a field (``friction``, ``lubricant``, ``adhesion``) -> its quantity."""
 WORD_OF_QUANTITY: dict[Quantity, str] = {q: w for w, q in QUANTITY_OF_WORD.items()}
+SPREAD_WORD = "friction_spread"
+"""The key chunk of the ensemble's spread of gauge-face mu (``FieldMeta`` quantity
+``mu_spread``: p10, p50, p90 one after the other; only with the ensemble on)."""
 
 NOT_IN_CHUNK = "/*$?#"
 """Characters an id put into a key may not hold: the separator and the key-expression
@@ -158,6 +163,10 @@ class LineKeys:
     def fields(self, quantity: Quantity) -> str:
         """``friction/**``, ``lubricant/**`` or ``adhesion/**``: a quantity of every rail."""
         return self.below(WORD_OF_QUANTITY[quantity], "**")
+
+    def spread(self, track: str, rail: str) -> str:
+        """``friction_spread/<track>/<rail>``: the ensemble's p10/p50/p90 of a rail's mu."""
+        return self.below(SPREAD_WORD, *_rail_chunks(track, rail))
 
     def parse_field(self, key: str) -> FieldKey | None:
         """The rail and quantity of a published field key of this line, else None."""

@@ -58,6 +58,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     parser.add_argument("--no-mcap-log", action="store_true", help="do not log to MCAP")
     parser.add_argument(
+        "--ensemble-members", type=int, default=None, metavar="N",
+        help="assimilation ensemble members per line, 0..64 (0: off; default: the line "
+        "config's parameters.ensemble.members if set, else 16; LUBTWIN_ENSEMBLE_MEMBERS)",
+    )
+    parser.add_argument(
         "--reorder-window", type=float, default=None, metavar="S",
         help="event time within which a late event is put in its place (default 120 s)",
     )
@@ -178,6 +183,7 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
     options = {
         "dedupe_horizon": "dedupe_horizon_s", "snapshots_keep": "snapshots_keep",
         "confirm_timeout": "confirm_timeout_s", "checkpoint_every": "checkpoint_every",
+        "ensemble_members": "ensemble_members",
         "max_future_skew": "max_future_skew_s", "max_past_age": "max_past_age_s",
         "queue_max": "queue_max", "queue_block": "queue_block_s",
         "log_keep_days": "log_keep_days", "log_max_mb": "log_max_mb",

@@ -49,6 +49,7 @@ from services.bus.codec import (
     ENCODING_TEXT,
     encode_field,
     encode_message,
+    encode_spread,
     json_bytes,
     snapshot_attachment,
 )
@@ -76,6 +77,7 @@ from services.daemon.state_lock import StateLock
 from services.log.layout import event_time_of
 from services.log.writer import McapDayLog
 from twin.controllers import controller_dispenses
+from twin.ensemble import with_members
 from twin.events import Passage
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -158,6 +160,8 @@ class Daemon:
         if len(set(names)) != len(names):
             raise DaemonError(f"line names {names} must be unique (use --as-line to rename)")
         self.settings = settings
+        # the assimilation ensemble each line runs (the daemon's setting, twin.ensemble)
+        configs = [with_members(c, settings.ensemble_members) for c in configs]
         self.configs = configs
         self.keyring = Keyring(
             settings.command_key, settings.command_key_id, settings.command_keyring
@@ -316,6 +320,8 @@ class Daemon:
                 latest += [
                     (keys.field(quantity, track, rail), ENCODING_FIELD) for quantity in QUANTITIES
                 ]
+                if runtime.line.params.ensemble.members > 0:  # the ensemble's spread of mu
+                    latest.append((keys.spread(track, rail), ENCODING_FIELD))
         publisher: zenoh.Publisher | zenoh.ext.AdvancedPublisher
         for key, encoding in latest:  # the publisher's encoding goes with each of its puts
             publisher = latest_publisher(session, key, encoding)
@@ -722,6 +728,12 @@ class Daemon:
             for quantity in QUANTITIES:
                 payload, attachment = encode_field(update, name, quantity, runtime.line.dx_m)
                 key = keys.field(quantity, update.track, update.rail)
+                runtime.publishers[key].put(payload, attachment=attachment)
+                if runtime.log is not None:
+                    runtime.log.log_output(key, payload, attachment, update.event_time_ns)
+            if update.mu_spread is not None and runtime.line.params.ensemble.members > 0:
+                payload, attachment = encode_spread(update, name, runtime.line.dx_m)
+                key = keys.spread(update.track, update.rail)
                 runtime.publishers[key].put(payload, attachment=attachment)
                 if runtime.log is not None:
                     runtime.log.log_output(key, payload, attachment, update.event_time_ns)

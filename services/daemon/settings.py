@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.alarms import AlarmThresholds
 from schemas.events import KEY_ID
+from schemas.parameters import MAX_ENSEMBLE_MEMBERS
 from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
 from services.core.device import CONFIRM_TIMEOUT_S
@@ -41,6 +42,12 @@ class DaemonSettings(BaseSettings):
         description="Event time behind the watermark an accepted event's id is remembered, so a "
         "re-send is recognised as a duplicate (s). Default 7 days: longer than any plausible "
         "re-send (a wayside unit storing through a long weekend's outage); older ids expire.",
+    )
+    ensemble_members: int | None = Field(
+        None, ge=0, le=MAX_ENSEMBLE_MEMBERS,
+        description="Assimilation ensemble members of every line (twin.ensemble; 0: off, "
+        "readings then only get residuals). None: the line config's parameters.ensemble."
+        "members where it sets one, else DAEMON_ENSEMBLE_MEMBERS (16).",
     )
     checkpoint_every: int = Field(
         CHECKPOINT_EVERY, ge=1, le=MAX_CHECKPOINT_EVERY,
