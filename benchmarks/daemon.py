@@ -11,7 +11,8 @@ connects a client session and
 
 Targets: p99 latency <= 20 ms at 10 passages/s; >= 200 passages/s sustained.
 Run: ``.venv/bin/python benchmarks/daemon.py [--rate 10] [--passages 300] [--burst 1000]
-[--checkpoint-every K]`` (K = 1: a pre-state on every history item, as before checkpoints).
+[--checkpoint-every K] [--ensemble-members N]`` (K = 1: a pre-state on every history item, as
+before checkpoints; N: the assimilation ensemble, default the daemon's 16, 0 off).
 """
 
 import argparse
@@ -44,8 +45,13 @@ BLOCK = zenoh.CongestionControl.BLOCK  # the default, DROP, loses events under l
 DEMO = LineKeys("demo")
 
 
-def start_daemon(port: int, state_dir: str, checkpoint_every: int | None = None) -> subprocess.Popen[str]:
+def start_daemon(
+    port: int, state_dir: str, checkpoint_every: int | None = None,
+    ensemble_members: int | None = None,
+) -> subprocess.Popen[str]:
     extra = [] if checkpoint_every is None else ["--checkpoint-every", str(checkpoint_every)]
+    if ensemble_members is not None:
+        extra += ["--ensemble-members", str(ensemble_members)]
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -154,11 +160,13 @@ def main() -> None:
     parser.add_argument("--burst", type=int, default=1000, help="passages in the burst run")
     parser.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
                         help="the daemon's --checkpoint-every (default: the daemon's default)")
+    parser.add_argument("--ensemble-members", type=int, default=None, metavar="N",
+                        help="the daemon's --ensemble-members (default: the daemon's, 16; 0: off)")
     args = parser.parse_args()
     events = demo_traffic(args.passages + args.burst)
     port = free_loopback_port()
     with tempfile.TemporaryDirectory() as state_dir:
-        proc = start_daemon(port, state_dir, args.checkpoint_every)
+        proc = start_daemon(port, state_dir, args.checkpoint_every, args.ensemble_members)
         try:
             config = ZenohSettings(
                 connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False
@@ -171,8 +179,9 @@ def main() -> None:
             proc.wait(timeout=30)
     p50, p99 = np.percentile(lat, [50, 99])
     every = "default" if args.checkpoint_every is None else args.checkpoint_every
+    members = "16 (default)" if args.ensemble_members is None else args.ensemble_members
     print(f"daemon benchmark, demo line, journal on (SQLite WAL, synchronous=FULL), cpus={os.cpu_count()}, "
-          f"checkpoint every {every}")
+          f"checkpoint every {every}, ensemble members {members}")
     print(f"  latency publish passage -> mu field at {args.rate:g} passages/s over {len(lat)} passages:")
     print(
         f"    p50 {p50:.2f} ms   p99 {p99:.2f} ms   max {lat.max():.2f} ms   "

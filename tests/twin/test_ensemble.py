@@ -15,7 +15,14 @@ from schemas.measurements import FrictionReading
 from tests.twin._helpers import small_line
 from twin.assimilation import ASSIMILATED, assimilate
 from twin.controllers import controller_dispenses
-from twin.ensemble import PERTURBED, draw_normals, member_transport, spreads_from_calibration
+from twin.ensemble import (
+    PERTURBED,
+    QUANTILES,
+    draw_normals,
+    member_quantiles,
+    member_transport,
+    spreads_from_calibration,
+)
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.line_model import LineModel
@@ -233,6 +240,9 @@ def test_spread_is_the_members_quantiles() -> None:
     assert np.array_equal(spread[0], ordered[1]) and np.array_equal(spread[1], ordered[5])
     assert np.array_equal(spread[2], ordered[9])
     assert np.all(spread[0] <= spread[2])
+    for n in (2, 5, 16, 17):  # numpy's own default method, bit for bit
+        values = np.random.default_rng(n).gamma(2.0, size=(n, 300))
+        assert np.array_equal(member_quantiles(values, QUANTILES), np.quantile(values, QUANTILES, axis=0))
 
 
 def test_spreads_from_a_calibration(tmp_path: Any) -> None:

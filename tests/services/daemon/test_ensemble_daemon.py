@@ -7,7 +7,6 @@ in-process handler fed the same events (the one handler, not the daemon under te
 """
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -40,18 +39,6 @@ def port() -> int:
     return free_port()
 
 
-@pytest.fixture
-def running(tmp_path: Path, port: int) -> Iterator[tuple[Daemon, zenoh.Session]]:
-    daemon = Daemon(settings(tmp_path, port), [load_line("demo")])
-    daemon.start()
-    session = zenoh.open(client_config(port))
-    try:
-        yield daemon, session
-    finally:
-        session.close()
-        daemon.stop()
-
-
 def events(n: int) -> list[tuple[str, bytes]]:
     groups, _ = controlled_day(n)
     out = []
@@ -61,10 +48,20 @@ def events(n: int) -> list[tuple[str, bytes]]:
     return out
 
 
-def test_spread_out_reading_in_correction_out_and_restart(
-    running: tuple[Daemon, zenoh.Session], tmp_path: Path, port: int
-) -> None:
-    daemon, session = running
+def test_spread_out_reading_in_correction_out_and_restart(tmp_path: Path, port: int) -> None:
+    daemon = Daemon(settings(tmp_path, port), [load_line("demo")])
+    daemon.start()
+    session = zenoh.open(client_config(port))
+    try:
+        run(daemon, session, tmp_path)
+    finally:
+        session.close()
+        if daemon.session is not None:  # a failure before run stopped it
+            daemon.stop()
+
+
+def run(daemon: Daemon, session: zenoh.Session, tmp_path: Path) -> None:
+    """Everything of the test; it stops ``daemon`` (and restarts on its state directory)."""
     line = LineModel(with_members(load_line("demo"), MEMBERS))
     reference = TwinHandler(TwinModel(line))
     spreads, acks, friction = Collector(), Collector(), Collector()
