@@ -232,6 +232,12 @@ class FieldPublic(ApiResponse):
         None, description="Top-of-rail friction coefficient (-): the adhesion a tread meets in "
         "traction and braking; the tread touches the whole range.",
     )
+    mu_p10: list[float] | None = Field(
+        None, description="With the assimilation ensemble on: the 10th percentile of its "
+        "members' gauge-face mu (-); absent with it off (docs/model.md, section 8).",
+    )
+    mu_p50: list[float] | None = Field(None, description="The members' median mu (-).")
+    mu_p90: list[float] | None = Field(None, description="The members' 90th percentile of mu (-).")
     contact_spans: list[tuple[int, int]] = Field(
         description="Where a flange touches the rail within this range: [first, end) indices "
         "into these values (end exclusive), as in the bus field's FieldMeta. Outside them mu "

@@ -21,6 +21,7 @@ roll-backs carry them (``TrackState.members``) and the snapshot holds them exact
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,9 +185,29 @@ class Ensemble:
                 FrictionLaw.from_params(transport),
             ))
         self.model_params = model_params
-        self.rail_mg: dict[RailKey, FloatArray] = {
+        self._states: dict[RailKey, FloatArray] = {
             key: np.zeros((self.size, n)) for key, n in rails.items()
         }
+        # the members' work waits here until someone reads them (``flush``): a daemon
+        # publishes the deterministic field first, then the spread (docs/model.md, section 8)
+        self._pending: list[Callable[[], None]] = []
+
+    @property
+    def rail_mg(self) -> dict[RailKey, FloatArray]:
+        """Every rail's members (members x segments, mg), brought up to date first."""
+        self.flush()
+        return self._states
+
+    def flush(self) -> None:
+        """Do the members' waiting work, in the order it came (the same bits as at once)."""
+        pending, self._pending = self._pending, []
+        for work in pending:
+            work()
+
+    @property
+    def behind(self) -> int:
+        """How many changes of the members wait for ``flush``."""
+        return len(self._pending)
 
     @property
     def size(self) -> int:
@@ -196,12 +217,21 @@ class Ensemble:
     # ----- following the deterministic twin -------------------------------------------------
     def settle(self, track: str, rails: tuple[str, ...], climate: TrackClimate, time_ns: int) -> None:
         """Age and wash every member's rails of ``track`` as the twin's (``climate`` before)."""
-        rows = [row for rail in rails for row in self.rail_mg[(track, rail)]]
-        settle_segments(rows, climate, time_ns, self.model_params)
+
+        def work() -> None:
+            rows = [row for rail in rails for row in self._states[(track, rail)]]
+            settle_segments(rows, climate, time_ns, self.model_params)
+
+        self._pending.append(work)
 
     def deposit(self, track: str, rail: str, added_mg: FloatArray) -> None:
         """A deposit (mg per segment, track order) lands on every member's rail."""
-        self.rail_mg[(track, rail)] += added_mg
+        added = added_mg.copy()
+
+        def work() -> None:
+            self._states[(track, rail)] += added
+
+        self._pending.append(work)
 
     def advance(
         self,
@@ -219,8 +249,21 @@ class Ensemble:
 
         The inputs are the deterministic call's, already checked by it: the kernel is
         called directly (``transport_rail_into``), each member with its own parameters.
+        The work waits for ``flush``, with copies of the inputs.
         """
-        states = self.rail_mg[(track, rail)]
+        doses = np.array(dose_mg, dtype=np.float64)
+        loads = None if wheel_mg_in is None else np.array(wheel_mg_in, np.float64)
+        rain = None if wet is None else np.array(wet, np.bool_)
+        segments = list(dose_seg)
+        self._pending.append(lambda: self._advance(
+            track, rail, contact, reverse, segments, doses, loads, rain
+        ))
+
+    def _advance(
+        self, track: str, rail: str, contact: RailContact, reverse: bool, dose_seg: list[int],
+        dose_mg: FloatArray, wheel_mg_in: FloatArray | None, wet: npt.NDArray[np.bool_] | None,
+    ) -> None:
+        states = self._states[(track, rail)]
         q = contact.q_max_j
         n_wheels, n_seg = q.shape
         area = np.ascontiguousarray(contact.area_mm2, np.float64)
@@ -259,8 +302,9 @@ class Ensemble:
 
     def restore_track(self, track: str, members: dict[str, FloatArray]) -> None:
         """Put a track's member rails back (a pre-state of another size: drawn around it)."""
+        states = self.rail_mg  # the waiting work first: it may be another track's
         for rail, array in members.items():
-            self.rail_mg[(track, rail)][:] = array
+            states[(track, rail)][:] = array
 
     def draw_around(self, rail_mg: dict[RailKey, FloatArray]) -> None:
         """Members around a deterministic state: each rail times ``exp(sigma z)`` per member.
@@ -270,5 +314,6 @@ class Ensemble:
         """
         rng = np.random.default_rng(line_entropy(self.line_id, self.params.seed, "around"))
         z = rng.standard_normal((self.size, len(rail_mg)))
+        states = self.rail_mg
         for j, (key, det) in enumerate(rail_mg.items()):
-            self.rail_mg[key][:] = det[None, :] * np.exp(self.params.state_log_sigma * z[:, j])[:, None]
+            states[key][:] = det[None, :] * np.exp(self.params.state_log_sigma * z[:, j])[:, None]

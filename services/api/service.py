@@ -81,6 +81,9 @@ def package_version(name: str) -> str:
         return "unknown"
 
 
+SPREAD_QUANTITIES = ("mu_p10", "mu_p50", "mu_p90")
+"""The ensemble's p10, p50, p90 of gauge-face mu as field quantities (rows of ``mu_spread``)."""
+
 class TwinService:
     """What the endpoints do; thread-safe, blocking methods run off the event loop."""
 
@@ -300,7 +303,28 @@ class TwinService:
             adhesion_mu=(
                 listed(values.adhesion_mu) if quantity in (None, "adhesion_mu") else None
             ),
+            **{  # the ensemble's spread of mu, with it on
+                name: listed(values.mu_spread[k])
+                for k, name in enumerate(SPREAD_QUANTITIES)
+                if values.mu_spread is not None and quantity in (None, name)
+            },
         )
+
+    @staticmethod
+    def spread_values(meta: FieldMeta, values: RailField, quantity: str) -> FloatArray:
+        """One percentile of the ensemble's mu (``SPREAD_QUANTITIES``), full length.
+
+        ``InvalidRequest`` if the line runs no ensemble (nothing to give).
+        """
+        if values.mu_spread is None:
+            raise InvalidRequest(
+                f"{quantity} is the assimilation ensemble's spread of mu, and line {meta.line} "
+                "runs no ensemble (the daemon's --ensemble-members 0, or a line config with "
+                "parameters.ensemble.members 0); expected mu, lubricant_mg or adhesion_mu",
+                loc=["query", "quantity"],
+            )
+        array: FloatArray = values.mu_spread[SPREAD_QUANTITIES.index(quantity)]
+        return array
 
     # ----- lubricators -----------------------------------------------------------------
     @staticmethod

@@ -19,7 +19,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -161,9 +161,14 @@ class TwinClient:
             raise self._no_answer(self.keys.state_snapshot)
         return found
 
-    def fields(self, track: str, rail: str) -> dict[Quantity, tuple[FieldMeta, npt.NDArray[np.float32]]]:
-        """Every field of a rail (``state/*/<track>/<rail>``), by quantity."""
-        values: dict[Quantity, tuple[FieldMeta, npt.NDArray[np.float32]]] = {}
+    def fields(
+        self, track: str, rail: str
+    ) -> dict[Quantity | Literal["mu_spread"], tuple[FieldMeta, npt.NDArray[np.float32]]]:
+        """Every field of a rail (``state/*/<track>/<rail>``), by quantity.
+
+        With the daemon's ensemble on also ``mu_spread`` (p10, p50, p90 one after the other).
+        """
+        values: dict[Quantity | Literal["mu_spread"], tuple[FieldMeta, npt.NDArray[np.float32]]] = {}
         for sample in self._answers(self.keys.state_fields(track, rail)):
             if sample.attachment is None:
                 continue
@@ -173,9 +178,9 @@ class TwinClient:
                 raise QueryFailed(
                     f"the daemon's field answer for {self.keys.line}/{track}/{rail}: {exc}"
                 ) from None
-            if meta.quantity in QUANTITIES:
+            if meta.quantity in QUANTITIES or meta.quantity == "mu_spread":
                 values[meta.quantity] = (meta, array)
-        if set(values) != set(QUANTITIES):
+        if not set(QUANTITIES) <= set(values):
             raise BusClientError(
                 f"the daemon gave incomplete fields for {self.keys.line}/{track}/{rail}"
             )

@@ -231,6 +231,10 @@ class LineKeys:
         """``state/friction|lubricant|adhesion/<track>/<rail>``: a rail's field now."""
         return self.below("state", WORD_OF_QUANTITY[quantity], *_rail_chunks(track, rail))
 
+    def state_spread(self, track: str, rail: str) -> str:
+        """``state/friction_spread/<track>/<rail>``: the ensemble's p10/p50/p90 of mu now."""
+        return self.below("state", SPREAD_WORD, *_rail_chunks(track, rail))
+
     def state_fields(self, track: str, rail: str) -> str:
         """``state/*/<track>/<rail>``: every field of a rail now."""
         return self.below("state", "*", *_rail_chunks(track, rail))

@@ -178,7 +178,9 @@ class TwinHandler:
         out.changed_tracks |= self._assimilated_tracks  # a reading corrected their fields
         self._assimilated_tracks = set()
         for track in sorted(out.changed_tracks):
-            out.fields.extend(self.current_fields(track))
+            # the deterministic fields at once; the ensemble's spread when asked for
+            # (current_fields): a daemon publishes it after them (docs/model.md, section 8)
+            out.fields.extend(self.current_fields(track, spread=False))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
         out.residuals, self._new_residuals = self._new_residuals, []
         return out
@@ -332,9 +334,9 @@ class TwinHandler:
 
         return encode_handler(self)
 
-    def current_fields(self, track: str) -> list[FieldUpdate]:
-        """Both rails' fields of a track as they are now."""
-        return track_fields(self.model, track, self.seq, self.watermark_ns)
+    def current_fields(self, track: str, *, spread: bool = True) -> list[FieldUpdate]:
+        """Both rails' fields of a track as they are now (``spread``: with the ensemble's)."""
+        return track_fields(self.model, track, self.seq, self.watermark_ns, spread=spread)
 
     def lubricator_settings(self) -> dict[str, dict[str, object]]:
         """Per lubricator: reported (in use) and desired settings, pending and unconfirmed."""

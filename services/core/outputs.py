@@ -36,8 +36,14 @@ class FieldUpdate:
     ``twin.ensemble.Ensemble.spread``); None with the ensemble off."""
 
 
-def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> list[FieldUpdate]:
-    """Both rails' fields of a track as they are now, stamped with ``seq`` and event time (ns)."""
+def track_fields(
+    model: TwinModel, track: str, seq: int, event_time_ns: int, *, spread: bool = True
+) -> list[FieldUpdate]:
+    """Both rails' fields of a track as they are now, stamped with ``seq`` and event time (ns).
+
+    ``spread``: with the ensemble's p10/p50/p90 of mu (which brings the members up to date,
+    ``twin.ensemble.Ensemble.flush``); without it the members' work may still wait.
+    """
     return [
         FieldUpdate(
             track=track,
@@ -48,7 +54,7 @@ def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> 
             lubricant_mg=model.rail_mg(track, rail).astype("<f4"),
             contact_spans=model.line.contact_spans(track, rail),
             adhesion_mu=model.adhesion_field(track, rail).astype("<f4"),
-            mu_spread=None if model.ensemble is None
+            mu_spread=None if model.ensemble is None or not spread
             else model.ensemble.spread(track, rail).astype("<f4"),
         )
         for rail in RAILS

@@ -551,6 +551,10 @@ class Daemon:
                             update, name, quantity, runtime.line.dx_m
                         )
                         replies.append((key, payload, attachment, ENCODING_FIELD))
+                key = keys.state_spread(track, update.rail)
+                if update.mu_spread is not None and asked.intersects(zenoh.KeyExpr(key)):
+                    payload, attachment = encode_spread(update, name, runtime.line.dx_m)
+                    replies.append((key, payload, attachment, ENCODING_FIELD))
         return replies
 
     # ----- the worker --------------------------------------------------------------------
@@ -674,6 +678,10 @@ class Daemon:
         for name, track in changed:
             runtime = self.lines[name]
             runtime.track_summaries[track] = track_summary(runtime.handler, track)
+        # the ensemble's spread once per batch, after the fields: the members' work waits
+        # until here (twin.ensemble.Ensemble.flush), off the passage -> field latency
+        for name, track in sorted(changed):
+            self._publish_spread(self.lines[name], track)
         for name in {name for name, _ in changed}:
             runtime = self.lines[name]
             if runtime.alarms is not None:
@@ -741,12 +749,6 @@ class Daemon:
                 runtime.publishers[key].put(payload, attachment=attachment)
                 if runtime.log is not None:
                     runtime.log.log_output(key, payload, attachment, update.event_time_ns)
-            if update.mu_spread is not None and runtime.line.params.ensemble.members > 0:
-                payload, attachment = encode_spread(update, name, runtime.line.dx_m)
-                key = keys.spread(update.track, update.rail)
-                runtime.publishers[key].put(payload, attachment=attachment)
-                if runtime.log is not None:
-                    runtime.log.log_output(key, payload, attachment, update.event_time_ns)
         for ack in outputs.acks:
             body = encode_message(ack)
             runtime.publishers[keys.acks].put(body)
@@ -760,6 +762,17 @@ class Daemon:
         self._publish_errors(runtime, outputs.errors)
         for desired in outputs.desired:
             self._send_desired(runtime, desired)
+
+    def _publish_spread(self, runtime: LineRuntime, track: str) -> None:
+        """Publish and log a track's ensemble spread of mu (``friction_spread``), if it runs one."""
+        if runtime.handler.model.ensemble is None or runtime.line.params.ensemble.members == 0:
+            return
+        for update in runtime.handler.current_fields(track):
+            payload, attachment = encode_spread(update, runtime.name, runtime.line.dx_m)
+            key = runtime.keys.spread(update.track, update.rail)
+            runtime.publishers[key].put(payload, attachment=attachment)
+            if runtime.log is not None:
+                runtime.log.log_output(key, payload, attachment, update.event_time_ns)
 
     def _publish_alarms(self, runtime: LineRuntime, alarms: list[AlarmMessage]) -> None:
         """Publish and log alarms raised or cleared (``services.core.alarms``)."""

@@ -253,3 +253,19 @@ def test_spreads_from_a_calibration(tmp_path: Any) -> None:
     assert params.k_consume_log_sigma == pytest.approx(0.25)
     assert params.s_wheel_logit_sigma == pytest.approx(0.04 / (0.8 * 0.2))
     assert params.c_per_mg_log_sigma == line(8).params.ensemble.c_per_mg_log_sigma
+
+
+def test_the_members_work_waits_and_comes_out_the_same() -> None:
+    """Members advanced later (``flush`` on the first read) hold what at once would."""
+    waiting, eager = TwinModel(line(8)), TwinModel(line(8))
+    assert waiting.ensemble is not None and eager.ensemble is not None
+    for k in range(10):
+        p = passage(k, "reverse" if k % 4 == 3 else "forward")
+        shots = controller_dispenses(waiting, p)
+        waiting.apply_passage(p, shots)
+        eager.apply_passage(p, shots)
+        eager.ensemble.flush()
+    assert waiting.ensemble.behind > 0 and eager.ensemble.behind == 0
+    for key in waiting.line.rails:
+        assert waiting.ensemble.rail_mg[key].tobytes() == eager.ensemble.rail_mg[key].tobytes()
+    assert waiting.ensemble.behind == 0

@@ -10,15 +10,17 @@ from schemas.lubricator import RailSide
 from schemas.summary import SummaryMessage
 from services.api.deps import ServiceDep
 from services.api.routers.common import errors
+from services.api.service import SPREAD_QUANTITIES
 
 router = APIRouter(prefix="/v1/lines/{line}/state", tags=["state"])
 
 FIELD_HEADER = "X-Lubtwin-Field"
 """Header of a binary field response: its ``schemas.events.FieldMeta`` as JSON."""
 
-Quantity = Literal["mu", "lubricant_mg", "adhesion_mu"]
+Quantity = Literal["mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90"]
 """The fields of a rail: published gauge-face friction coefficient (-), grease on the gauge
-face (mg/segment), top-of-rail friction coefficient (adhesion, -)."""
+face (mg/segment), top-of-rail friction coefficient (adhesion, -); with the assimilation
+ensemble on, the members' p10/p50/p90 of the gauge-face mu (-)."""
 BINARY_DEFAULT: Quantity = "mu"
 """The quantity of a binary field answer that names none."""
 
@@ -105,8 +107,10 @@ def get_field(
             "-), `lubricant_mg` (grease on the gauge face, mg per segment) or `adhesion_mu` "
             "(the top-of-rail friction coefficient: the adhesion a tread meets, -). This is "
             "the interface selector: `adhesion_mu` is the top of rail, the others the gauge "
-            "face. Absent: JSON gives all three, binary gives `mu` (one quantity per binary "
-            "answer). Any other value is a 422 naming these three.",
+            "face. `mu_p10`, `mu_p50`, `mu_p90`: with the assimilation ensemble on, its "
+            "members' percentiles of the gauge-face mu (-; a 422 on a line without one). "
+            "Absent: JSON gives every field the line has, binary gives `mu` (one quantity per "
+            "binary answer). Any other value is a 422 naming these.",
         ),
     ] = None,
     format: Annotated[  # noqa: A002 - the query parameter's public name
@@ -123,11 +127,18 @@ def get_field(
     """
     meta, values, span = service.field(line, track, rail, start_m, end_m)
     if format == "json":
+        if quantity in SPREAD_QUANTITIES:
+            service.spread_values(meta, values, quantity)  # a 422 on a line without ensemble
         return service.field_json(meta, values, span, quantity)
     quantity = quantity or BINARY_DEFAULT
-    array = {"mu": values.mu, "lubricant_mg": values.lubricant_mg,
-             "adhesion_mu": values.adhesion_mu}[quantity]
-    update: dict[str, object] = {"quantity": quantity}
+    if quantity in SPREAD_QUANTITIES:
+        array = service.spread_values(meta, values, quantity)
+    else:
+        array = {"mu": values.mu, "lubricant_mg": values.lubricant_mg,
+                 "adhesion_mu": values.adhesion_mu}[quantity]
+    # a percentile of the spread goes as one float32 array, described as mu (its FieldMeta
+    # on the bus, mu_spread, holds all three)
+    update: dict[str, object] = {"quantity": "mu" if quantity in SPREAD_QUANTITIES else quantity}
     if quantity == "adhesion_mu":
         update["contact_spans"] = ((0, meta.count),) if meta.count else ()
     meta = meta.model_copy(update=update)

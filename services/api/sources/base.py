@@ -42,6 +42,7 @@ class RailField:
     mu: FloatArray
     lubricant_mg: FloatArray
     adhesion_mu: FloatArray  # top-of-rail mu (-)
+    mu_spread: FloatArray | None = None  # p10, p50, p90 of the ensemble's mu (3 x n); None: off
 
 
 def live_view(handler: TwinHandler) -> LiveView:
@@ -65,6 +66,8 @@ def rail_field(handler: TwinHandler, track: str, rail: str) -> RailField:
         mu=handler.model.mu_field(track, rail),
         lubricant_mg=np.array(handler.model.rail_mg(track, rail)),
         adhesion_mu=handler.model.adhesion_field(track, rail),
+        mu_spread=None if handler.model.ensemble is None
+        else handler.model.ensemble.spread(track, rail),
     )
 
 

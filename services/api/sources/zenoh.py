@@ -16,6 +16,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import zenoh
 from pydantic import SecretStr, ValidationError
 from typing_extensions import override
@@ -210,9 +211,11 @@ class ZenohSource(TwinSource):
         except BusClientError as exc:
             raise Unavailable(str(exc)) from None
         meta = values["mu"][0]
+        spread = values.get("mu_spread")
         return RailField(
             meta.seq, meta.event_time_ns, values["mu"][1], values["lubricant_mg"][1],
             values["adhesion_mu"][1],
+            None if spread is None else spread[1].astype(np.float64).reshape(3, -1),
         )
 
     @override

@@ -86,7 +86,8 @@ def test_a_reading_corrects_the_twin_and_its_fields_are_published() -> None:
     assert not np.array_equal(plain.model.rail_mg("T1", "right"), corrected.model.rail_mg("T1", "right"))
     assert plain.model.rail_mg("T2", "left").tobytes() == corrected.model.rail_mg("T2", "left").tobytes()
     assert corrected.model.ledgers["T1"].lost_mg["assimilated"] != 0.0
-    spread = out.fields[1].mu_spread
+    assert out.fields[1].mu_spread is None  # the spread when asked for (after the fields)
+    spread = corrected.current_fields("T1")[1].mu_spread
     assert spread is not None and spread.shape == (3, LINE.geometry["T1"].n_segments)
     assert spread.dtype == np.float32 and np.all(spread[0] <= spread[2])
 
