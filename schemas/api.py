@@ -379,6 +379,14 @@ class CurveFigures(ApiResponse):
     mu_mean_horizon: float = Field(
         description="Mean published mu over the curve and the passages of the horizon (-).",
     )
+    mu_mean_p10: float | None = Field(
+        None, description="With the assimilation ensemble on: the 10th percentile over its "
+        "members of their mean mu over the curve at the end (-): the twin's uncertainty of "
+        "mu_mean given its parameters' spread (docs/model.md, section 8). Absent with it off.",
+    )
+    mu_mean_p90: float | None = Field(
+        None, description="The members' 90th percentile of the curve's mean mu at the end (-).",
+    )
     tor_mu_min: float = Field(
         ge=0.0, le=2.0, description="Lowest top-of-rail mu over the curve, both rails, at the "
         "end of the horizon (-): the adhesion left for traction and braking.",

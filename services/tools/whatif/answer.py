@@ -137,6 +137,18 @@ def tor_span(
     return min(s[0] for s in spans), float(np.mean([s[1] for s in spans]))
 
 
+def member_spread(run: HorizonRun, curve: CurveSpan) -> tuple[float, float] | None:
+    """p10 and p90 over the ensemble's members of their mean mu over a curve's outer rail.
+
+    None without an ensemble. Percentiles as ``numpy.quantile`` (its default method).
+    """
+    if run.end_member_mu is None or not run.end_member_mu[curve.outer_rail].shape[0]:
+        return None
+    means = run.end_member_mu[curve.outer_rail][:, curve.first_segment : curve.end_segment]
+    p10, p90 = np.quantile(means.mean(axis=1), (0.1, 0.9))
+    return float(p10), float(p90)
+
+
 def curve_figures(
     line: LineModel, run: HorizonRun, track: str, curve: CurveSpan, lubricators: list[str]
 ) -> CurveFigures:
@@ -151,6 +163,7 @@ def curve_figures(
         mu_mean_horizon, length_mean = end.mu_mean, end.lubricated_length_m
     figures = curve_run(run.results, track, curve, lubricators, lubricator_interfaces(line))
     tor_min, tor_mean = tor_span(line, run.end_adhesion_mu, curve)
+    spread = member_spread(run, curve)
     # a mean of equal values can round past them: keep it within the bounds it lies in
     return CurveFigures(
         lubricated_length_m=end.lubricated_length_m,
@@ -159,6 +172,8 @@ def curve_figures(
         mu_mean=min(end.mu_max, max(end.mu_min, end.mu_mean)),
         mu_max=end.mu_max,
         mu_mean_horizon=min(params.mu_dry, max(params.mu_lub, mu_mean_horizon)),
+        mu_mean_p10=None if spread is None else spread[0],
+        mu_mean_p90=None if spread is None else spread[1],
         tor_mu_min=tor_min,
         tor_mu_mean=max(tor_min, tor_mean),
         grease_g=figures.grease_g,

@@ -39,6 +39,8 @@ class HorizonRun:
     zones: list[ZoneBalance] = field(default_factory=list)  # its zones' over the horizon
     tor_balance: GreaseBalance | None = None  # the same of the top of rail (interface=...)
     tor_zones: list[ZoneBalance] = field(default_factory=list)  # its top-of-rail zones'
+    end_member_mu: dict[str, FloatArray] | None = None
+    """With the ensemble on, per rail every member's published mu at the end (members x n)."""
 
     @property
     def passages(self) -> int:
