@@ -331,7 +331,7 @@
       ctx.beginPath();
       ctx.rect(px0, top, pxW, h);
       ctx.clip();
-      for (const s of panel.series) drawSeries(ctx, s, x0, x1, px0, pxW, yOf);
+      for (const s of panel.series) (s.band ? drawBand : drawSeries)(ctx, s, x0, x1, px0, pxW, yOf);
       ctx.restore();
     }
 
@@ -407,6 +407,70 @@
     }
     ctx.stroke();
     ctx.setLineDash([]);
+  }
+
+  // ----- the ensemble's spread of mu: a shaded p10..p90 band under the mu curves ---------
+  // With the assimilation ensemble on, the state API's JSON fields carry mu_p10 and mu_p90
+  // (docs/model.md, section 8). A rail's band is fetched when its mu is newer than the band,
+  // at most every SPREAD_EVERY_MS; a line without an ensemble answers without them: no band.
+  // spreadBands() gives a track's bands as series of the mu panel; drawBand() fills one.
+  const SPREAD_EVERY_MS = 3000;
+  const spreads = {}; // "T1/left" -> {seq, lo, hi, dx, first, busy, at}
+
+  function spreadBands(trackId) {
+    const bands = [];
+    for (const rail of RAILS) {
+      const key = `${trackId}/${rail}`;
+      const f = state.fields[key];
+      const band = (spreads[key] ||= { seq: -1, busy: false, at: 0 });
+      const now = performance.now();
+      if (f && f.seq > band.seq && !band.busy && now - band.at >= SPREAD_EVERY_MS) {
+        band.busy = true;
+        band.at = now;
+        const path = `v1/lines/${encodeURIComponent(state.line.id)}/state/fields/` +
+          `${encodeURIComponent(trackId)}/${rail}`;
+        getJSON(path).then((body) => {
+          band.seq = body.seq;
+          if (body.mu_p10 && body.mu_p90) {
+            Object.assign(band, { lo: Float32Array.from(body.mu_p10), hi: Float32Array.from(body.mu_p90),
+                                  dx: body.segment_length_m, first: body.first_chainage_m });
+          }
+          state.dirtyTracks.add(trackId);
+        }).catch(() => { /* the next field tries again */ }).finally(() => { band.busy = false; });
+      }
+      if (band.lo) {
+        bands.push({ band: true, lo: band.lo, hi: band.hi, dx: band.dx, first: band.first,
+                     fill: rail === "left" ? "rgba(0, 114, 178, 0.16)" : "rgba(213, 94, 0, 0.14)" });
+      }
+    }
+    return bands;
+  }
+
+  // The band between s.lo and s.hi, per pixel column its lowest lo and highest hi.
+  function drawBand(ctx, s, x0, x1, px0, pxW, yOf) {
+    const n = s.lo.length;
+    const i0 = Math.max(0, Math.floor((x0 - (s.first || 0)) / s.dx));
+    const i1 = Math.min(n, Math.ceil((x1 - (s.first || 0)) / s.dx));
+    if (i1 <= i0) return;
+    const columns = Math.max(1, Math.min(Math.round(pxW), i1 - i0));
+    const top = [];
+    const bottom = [];
+    for (let c = 0; c < columns; c++) {
+      const a = i0 + Math.floor((c * (i1 - i0)) / columns);
+      const b = Math.max(a + 1, i0 + Math.floor(((c + 1) * (i1 - i0)) / columns));
+      let lo = Infinity;
+      let hi = -Infinity;
+      for (let i = a; i < b; i++) { lo = Math.min(lo, s.lo[i]); hi = Math.max(hi, s.hi[i]); }
+      const x = px0 + (((s.first || 0) + ((a + b) / 2) * s.dx - x0) / (x1 - x0)) * pxW;
+      top.push([x, yOf(hi)]);
+      bottom.push([x, yOf(lo)]);
+    }
+    ctx.fillStyle = s.fill;
+    ctx.beginPath();
+    top.forEach(([x, y], k) => (k ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    for (let k = bottom.length - 1; k >= 0; k--) ctx.lineTo(bottom[k][0], bottom[k][1]);
+    ctx.closePath();
+    ctx.fill();
   }
 
   function trackInfo(trackId) {
@@ -485,6 +549,7 @@
         for (let i = i0; i < i1; i++) if (f.lubricant_mg[i] > lubMax) lubMax = f.lubricant_mg[i];
       }
     }
+    muSeries.unshift(...spreadBands(trackId)); // under the curves (the ensemble's p10..p90)
     const yMax = niceMax(lubMax * 1.05);
     drawAdhesion(track, card, x0, x1);
     const plot = drawPlot(canvas, {
