@@ -138,9 +138,15 @@ def test_snapshot_round_trip_is_exact_and_goes_on_the_same() -> None:
     data = model.snapshot().to_bytes()
     restored = TwinModel.restore(model.line, TwinSnapshot.from_bytes(data))
     assert restored.snapshot().to_bytes() == data
+    assert model.ensemble is not None and restored.ensemble is not None
+    assert np.array_equal(restored.ensemble.normals, model.ensemble.normals)
+    for key in model.line.rails:  # the members themselves, not drawn again
+        assert restored.ensemble.rail_mg[key].tobytes() == model.ensemble.rail_mg[key].tobytes()
     drive(model, 12, 6)
     drive(restored, 12, 6)
     assert restored.snapshot().to_bytes() == model.snapshot().to_bytes()
+    for key in model.line.rails:
+        assert restored.ensemble.rail_mg[key].tobytes() == model.ensemble.rail_mg[key].tobytes()
 
 
 def test_a_snapshot_without_members_gets_them_drawn_around_its_rails() -> None:

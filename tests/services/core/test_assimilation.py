@@ -129,6 +129,15 @@ def test_two_runs_are_bit_identical_and_the_snapshot_is_exact() -> None:
     feed(half, events[:40])
     restored = restore_handler(LINE, half.snapshot(), HandlerSettings(reorder_window_s=7200.0))
     assert restored.snapshot() == half.snapshot()
+    kept = 0
+    for track, items in half.history.tracks.items():  # the roll-back pre-states' members too
+        for mine, theirs in zip(items, restored.history.tracks[track], strict=True):
+            if mine.pre is not None:
+                assert theirs.pre is not None and set(theirs.pre.members) == set(RAILS)
+                for rail in RAILS:
+                    assert theirs.pre.members[rail].tobytes() == mine.pre.members[rail].tobytes()
+                kept += 1
+    assert kept > 0
     feed(half, events[40:])
     feed(restored, events[40:])
     assert restored.snapshot() == a.snapshot() == half.snapshot()
