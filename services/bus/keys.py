@@ -9,7 +9,8 @@ Below ``lubtwin/<line>/``:
   wheels meet in traction and braking) — the fields —, ``friction_spread/<track>/<rail>``
   (the assimilation ensemble's p10/p50/p90 of gauge-face mu, with the ensemble on),
   ``summary``, ``alarms``, ``errors``, ``acks``, ``residuals`` (a ``Residual`` per new or
-  re-computed residual of a reading);
+  re-computed residual of a reading), ``energy`` (an ``EnergyAttributionReport`` per
+  attributed energy reading);
 - queryables: ``state/**`` (``state/summary``,
   ``state/friction|lubricant|adhesion/<track>/<rail>``, ``state/alarms``, ``state/residuals``,
   ``state/snapshot``)
@@ -200,6 +201,11 @@ class LineKeys:
     def residuals(self) -> str:
         """``residuals``: a ``Residual`` per new or re-computed residual of a field reading."""
         return self.below("residuals")
+
+    @property
+    def energy(self) -> str:
+        """``energy``: an ``EnergyAttributionReport`` per new or re-computed energy attribution."""
+        return self.below("energy")
 
     # ----- queryables --------------------------------------------------------------------
     @property
