@@ -7,8 +7,9 @@ figures per reading:
 
 1. ``twin.assimilation.assimilate`` alone (settle, members' predictions, localised update,
    the twin's shift, the ledger);
-2. ``TwinHandler.handle_raw`` of the reading's JSON: parse, admit, place, residual, update,
-   and the corrected track's fields with the members' p10/p50/p90 (what the daemon publishes).
+2. ``TwinHandler.handle_raw`` of the reading's JSON (parse, admit, place, residual, update,
+   the corrected track's fields) and then the track's fields with the members' p10/p50/p90
+   (``current_fields``): what the daemon publishes for it, the spread after the fields.
 
 Target (issue 13): p95 <= 50 ms for assimilating one reading.
 Run: ``.venv/bin/python benchmarks/assimilation.py [--members 16] [--passages 150] [--readings 200]``.
@@ -78,6 +79,7 @@ def main() -> None:
             alone.append(time.perf_counter() - start)
         start = time.perf_counter()
         out = handler.handle_raw("measurement", json.dumps(body).encode())
+        handler.current_fields(track)  # the spread, as the daemon publishes it after the fields
         whole.append(time.perf_counter() - start)
         used += bool(out.fields)
     a50, a95 = np.percentile(np.array(alone) * 1e3, [50, 95])
@@ -85,7 +87,7 @@ def main() -> None:
     print(f"assimilation benchmark, demo line, {args.members} members, after {args.passages} "
           f"passages, cpus={os.cpu_count()}")
     print(f"  assimilate() alone over {len(alone)} readings: p50 {a50:.2f} ms   p95 {a95:.2f} ms")
-    print(f"  handler answer (parse .. residual .. update .. fields with p10/p50/p90) over "
+    print(f"  handler answer and spread (parse .. residual .. update .. fields, p10/p50/p90) over "
           f"{len(whole)} readings ({used} corrected the state): p50 {w50:.2f} ms   "
           f"p95 {w95:.2f} ms   target p95 <= 50 ms: {'met' if w95 <= 50.0 else 'NOT met'}")
 

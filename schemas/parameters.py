@@ -274,7 +274,8 @@ class EnsembleParameters(ConfigModel):
     multiplier could push the share past 1). Every spread is an assumption (no field figure
     yet), meant to be replaced by a calibration's standard deviations
     (``twin.ensemble.spreads_from_calibration``). Members are drawn from a numpy Generator
-    seeded with ``seed`` and the line id, so a replay or a recovery draws the same ones.
+    seeded with ``seed`` and the line's geometry fingerprint, so a replay (also under another
+    line name) or a recovery draws the same ones.
     """
 
     members: int = Field(
@@ -284,7 +285,7 @@ class EnsembleParameters(ConfigModel):
     )
     seed: int = Field(
         20_261_224, ge=0, lt=2**63,
-        description="Seed of the members' draws, with the line id (-).",
+        description="Seed of the members' draws, with the line's geometry fingerprint (-).",
     )
     k_consume_log_sigma: float = Field(
         0.5, ge=0.0, le=3.0,

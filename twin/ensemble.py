@@ -9,8 +9,10 @@ deterministic wheels carry in), so the spread says how uncertain the rails are g
 traffic and grease the twin knows, not how uncertain the fleet's wheels are. The top of rail
 has no members (its spread is not published).
 
-Draws come from a numpy ``Generator`` seeded with the ensemble's seed and the line id: a
-replay, a roll-back or a recovery draws the same members. ``normals`` (members x 5) is what
+Draws come from a numpy ``Generator`` seeded with the ensemble's seed and the line's
+identity, its geometry fingerprint (``twin.model.geometry_hash``: tracks, segments,
+lubricators) rather than its id, so a replay, a roll-back, a recovery and a day replayed
+under another name (``--as-line``) draw the same members. ``normals`` (members x 5) is what
 a snapshot stores; the members' parameters are rebuilt from it and the line's parameters.
 
 The members advance with the same kernel the deterministic rail uses, inside
@@ -68,15 +70,18 @@ def with_members(config: LineConfig, members: int | None) -> LineConfig:
     return LineConfig.model_validate(raw)
 
 
-def line_entropy(line_id: str, seed: int, purpose: str) -> list[int]:
-    """Seed material of a draw: the ensemble seed and a hash of the line id and the purpose."""
-    digest = hashlib.sha256(f"{line_id}\0{purpose}".encode()).digest()
+def line_entropy(identity: str, seed: int, purpose: str) -> list[int]:
+    """Seed material of a draw: the ensemble seed and a hash of the line's identity and purpose."""
+    digest = hashlib.sha256(f"{identity}\0{purpose}".encode()).digest()
     return [int(seed), int.from_bytes(digest[:8], "little")]
 
 
-def draw_normals(line_id: str, params: EnsembleParameters) -> FloatArray:
-    """Standard normals (members x 5) of a line's members, one column per ``PERTURBED``."""
-    rng = np.random.default_rng(line_entropy(line_id, params.seed, "members"))
+def draw_normals(identity: str, params: EnsembleParameters) -> FloatArray:
+    """Standard normals (members x 5) of a line's members, one column per ``PERTURBED``.
+
+    ``identity``: the line's geometry fingerprint (``twin.model.geometry_hash``).
+    """
+    rng = np.random.default_rng(line_entropy(identity, params.seed, "members"))
     return rng.standard_normal((params.members, len(PERTURBED)))
 
 
@@ -162,18 +167,18 @@ class Ensemble:
     """The members of a line: their parameters and their rails (members x segments, mg)."""
 
     def __init__(
-        self, line_id: str, rails: dict[RailKey, int], model_params: ModelParameters,
+        self, identity: str, rails: dict[RailKey, int], model_params: ModelParameters,
         dx_m: float, normals: FloatArray | None = None,
     ) -> None:
-        """Members drawn for ``line_id`` (or given by ``normals``), clean rails.
+        """Members drawn for ``identity`` (or given by ``normals``), clean rails.
 
         ``rails``: segments per rail. The members' parameters are ``model_params``' gauge
         face perturbed (``member_transport``).
         """
         self.params = model_params.ensemble
-        self.line_id = line_id
+        self.identity = identity
         self.normals = (
-            draw_normals(line_id, self.params) if normals is None
+            draw_normals(identity, self.params) if normals is None
             else np.array(normals, dtype=np.float64).reshape(-1, len(PERTURBED))
         )
         wet = model_params.weather.wet_mu_dry
@@ -312,7 +317,7 @@ class Ensemble:
         For a state that had no ensemble (an older snapshot, or one written with the
         ensemble off); ``state_log_sigma`` is the spread, the draw seeded like the members'.
         """
-        rng = np.random.default_rng(line_entropy(self.line_id, self.params.seed, "around"))
+        rng = np.random.default_rng(line_entropy(self.identity, self.params.seed, "around"))
         z = rng.standard_normal((self.size, len(rail_mg)))
         states = self.rail_mg
         for j, (key, det) in enumerate(rail_mg.items()):

@@ -506,8 +506,10 @@ class TwinModel:
         # the assimilation ensemble (twin.ensemble): members of the gauge face, or None
         self.ensemble: Ensemble | None = None
         if line.params.ensemble.members > 0:
+            # seeded by the line's geometry, not its id: a day replayed under another name
+            # (--as-line) draws the same members (twin.ensemble)
             self.ensemble = Ensemble(
-                line.id, {key: a.shape[0] for key, a in self._rail_mg.items()}, line.params,
+                self._hash, {key: a.shape[0] for key, a in self._rail_mg.items()}, line.params,
                 line.dx_m,
             )
 

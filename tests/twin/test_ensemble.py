@@ -111,7 +111,7 @@ def test_every_member_is_a_plain_run_at_its_parameters() -> None:
             assert model.ensemble.rail_mg[("T1", rail)][m].tobytes() == single.rail_mg("T1", rail).tobytes()
 
 
-def test_draws_are_seeded_by_the_line_and_the_seed() -> None:
+def test_draws_are_seeded_by_the_line_geometry_and_the_seed() -> None:
     params = line(8).params.ensemble
     assert np.array_equal(draw_normals("small", params), draw_normals("small", params))
     assert not np.array_equal(draw_normals("small", params), draw_normals("other", params))
@@ -122,6 +122,10 @@ def test_draws_are_seeded_by_the_line_and_the_seed() -> None:
     drive(a, 0, 10)
     drive(b, 0, 10)
     assert a.snapshot().to_bytes() == b.snapshot().to_bytes()
+    # the same line under another name (a day replayed --as-line) draws the same members
+    renamed = LineModel(line(8).config.model_copy(update={"id": "renamed"}))
+    assert a.ensemble is not None
+    assert np.array_equal(TwinModel(renamed).ensemble.normals, a.ensemble.normals)  # type: ignore[union-attr]
 
 
 def test_member_parameters_stay_valid() -> None:

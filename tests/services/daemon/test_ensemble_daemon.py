@@ -75,16 +75,23 @@ def run(daemon: Daemon, session: zenoh.Session, tmp_path: Path) -> None:
         assert reference.handle_raw(kind, payload).accepted
         session.put(f"lubtwin/demo/events/{kind}", payload, congestion_control=BLOCK)
     wait_for(lambda: acks.count() == len(inputs), what="every event acked")
-    wait_for(lambda: any(k.endswith("/T1/right") for k, _, _ in spreads.samples), what="a spread")
-    key, payload, attachment = [s for s in spreads.samples if s[0].endswith("/T1/right")][-1]
+    want = reference.current_fields("T1")[1].mu_spread
+    assert want is not None
+
+    def newest_spread() -> tuple[bytes, bytes | None] | None:
+        found = [(p, a) for k, p, a in spreads.samples if k.endswith("/T1/right")]
+        return found[-1] if found else None
+
+    # the spread goes out after its batch's fields and acks: wait for the one of the last batch
+    wait_for(lambda: (s := newest_spread()) is not None and s[0] == want.reshape(-1).tobytes(),
+             what="the spread of the newest state")
+    payload, attachment = newest_spread()  # type: ignore[misc]
     assert attachment is not None
     meta, values = decode_field(payload, attachment)
     n_seg = line.geometry["T1"].n_segments
     assert (meta.quantity, meta.count) == ("mu_spread", 3 * n_seg)
     p10, p50, p90 = values.reshape(3, n_seg)
     assert np.all(p10 <= p50) and np.all(p50 <= p90) and np.any(p10 < p90)
-    want = reference.current_fields("T1")[1].mu_spread
-    assert want is not None and values.tobytes() == want.reshape(-1).tobytes()
     # a reading at a place the members disagree on corrects the field
     assert reference.model.ensemble is not None
     spread_mg = np.ptp(reference.model.ensemble.rail_mg[("T1", "right")], axis=0)

@@ -36,6 +36,7 @@ from tests.services.core.test_measurements import reading
 from tests.services.daemon.test_crash import end, start_daemon
 from tests.services.demo_day import controlled_day, demo_line, event_stream
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
+from twin.ensemble import with_members
 from twin.line_model import LineModel
 from twin.model import TwinModel
 
@@ -91,7 +92,7 @@ def reference(line: LineModel) -> TwinHandler:
 def test_a_reading_through_the_daemon_is_acked_published_journaled_logged_and_replayed(
     tmp_path: Path,
 ) -> None:
-    line = demo_line()
+    line = LineModel(with_members(demo_line().config, None))  # as the daemon runs it (ensemble)
     port = free_port()
     settings = DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(port))
     daemon = Daemon(settings, [line.config])
@@ -246,7 +247,7 @@ def test_sigkill_right_after_a_readings_ack_loses_nothing(tmp_path: Path) -> Non
                       if r.ok][0].payload.to_bytes()
         finally:
             end(proc, signal.SIGTERM)
-    line = LineModel(load_line("demo"))
+    line = LineModel(with_members(load_line("demo"), None))  # as the daemon runs it (ensemble)
     crashed = restore_handler(line, snapshot)
     ref = reference(line)
     assert crashed.model.snapshot().to_bytes() == ref.model.snapshot().to_bytes()
