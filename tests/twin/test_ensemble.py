@@ -11,17 +11,20 @@ import numpy as np
 import pytest
 
 from schemas.line import LineConfig
+from schemas.loading import load_line
 from schemas.measurements import FrictionReading
 from tests.twin._helpers import small_line
 from twin.assimilation import ASSIMILATED, assimilate
 from twin.controllers import controller_dispenses
 from twin.ensemble import (
+    DAEMON_ENSEMBLE_MEMBERS,
     PERTURBED,
     QUANTILES,
     draw_normals,
     member_quantiles,
     member_transport,
     spreads_from_calibration,
+    with_members,
 )
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
@@ -279,3 +282,17 @@ def test_the_members_work_waits_and_comes_out_the_same() -> None:
     for key in waiting.line.rails:
         assert waiting.ensemble.rail_mg[key].tobytes() == eager.ensemble.rail_mg[key].tobytes()
     assert waiting.ensemble.behind == 0
+
+
+def test_the_daemons_members_setting() -> None:
+    config = load_line("demo")
+    assert with_members(config, None).parameters.ensemble.members == DAEMON_ENSEMBLE_MEMBERS
+    assert with_members(config, 0).parameters.ensemble.members == 0
+    assert with_members(config, 5).parameters.ensemble.members == 5
+    raw = config.model_dump(exclude_unset=True)
+    raw.setdefault("parameters", {})["ensemble"] = {"members": 4}
+    set_here = LineConfig.model_validate(raw)
+    assert with_members(set_here, None).parameters.ensemble.members == 4  # the config's own
+    assert with_members(set_here, 0).parameters.ensemble.members == 0  # the setting wins
+    with pytest.raises(ValueError, match="members"):
+        with_members(config, 65)

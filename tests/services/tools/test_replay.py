@@ -95,8 +95,10 @@ def test_selection_by_topic_and_event_time() -> None:
 def replay_daemon(tmp_path: Path, next_day: Path) -> Iterator[tuple[Daemon, int]]:
     """A daemon serving demo-replay from the state ``next_day`` starts from."""
     port = free_port()
+    # the day was generated without the assimilation ensemble (its config: members 0): the
+    # daemon runs the same, so its state can equal the offline replay's bit for bit
     settings = DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(port),
-                              from_mcap=next_day, mcap_log=False)
+                              from_mcap=next_day, mcap_log=False, ensemble_members=0)
     daemon = Daemon(settings, [load_line("demo").model_copy(update={"id": "demo-replay"})])
     daemon.start()
     try:
