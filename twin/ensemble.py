@@ -288,17 +288,31 @@ class Ensemble:
                 states[m] = travel[::-1]
 
     # ----- reading ----------------------------------------------------------------------------
-    def mu(self, track: str, rail: str) -> FloatArray:
-        """Every member's published friction field (members x segments): its law on its rail."""
-        per_m = self.members[0].kernel.per_m if self.members else 1.0
-        states = self.rail_mg[(track, rail)]
-        return np.stack([
-            friction_mu(states[m] * per_m, member.law) for m, member in enumerate(self.members)
-        ]) if self.members else np.zeros((0, states.shape[1]))
+    def mu(
+        self, track: str, rail: str, wet: npt.NDArray[np.bool_] | None = None
+    ) -> FloatArray:
+        """Every member's published friction field (members x segments): its law on its rail.
 
-    def spread(self, track: str, rail: str) -> FloatArray:
+        ``wet``: where it rains (``TwinModel.wet``): there each member's wet law, as the
+        twin's own field (``TwinModel.mu_field``).
+        """
+        states = self.rail_mg[(track, rail)]
+        if not self.members:
+            return np.zeros((0, states.shape[1]))
+        per_m = self.members[0].kernel.per_m
+        out = np.empty_like(states)
+        for m, member in enumerate(self.members):
+            per_metre = states[m] * per_m
+            out[m] = friction_mu(per_metre, member.kernel.friction)
+            if wet is not None:
+                out[m, wet] = friction_mu(per_metre[wet], member.kernel.friction_wet)
+        return out
+
+    def spread(
+        self, track: str, rail: str, wet: npt.NDArray[np.bool_] | None = None
+    ) -> FloatArray:
         """p10, p50, p90 of the members' mu per segment (3 x segments; ``QUANTILES``)."""
-        return member_quantiles(self.mu(track, rail), QUANTILES)
+        return member_quantiles(self.mu(track, rail, wet), QUANTILES)
 
     # ----- state ------------------------------------------------------------------------------
     def track_members(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray]:

@@ -55,7 +55,7 @@ def track_fields(
             contact_spans=model.line.contact_spans(track, rail),
             adhesion_mu=model.adhesion_field(track, rail).astype("<f4"),
             mu_spread=None if model.ensemble is None or not spread
-            else model.ensemble.spread(track, rail).astype("<f4"),
+            else model.ensemble.spread(track, rail, model.wet(track)).astype("<f4"),
         )
         for rail in RAILS
     ]

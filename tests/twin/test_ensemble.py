@@ -43,7 +43,7 @@ def line(members: int = 8, *, memory: bool = True, ageing: bool = True, **ensemb
         "ensemble": {"members": members, **ensemble},
         "wheels": {"memory": memory},
         "transport": {"rail_ageing_time_constant_h": 24.0} if ageing else {},
-        "weather": {"rain_washoff_per_mm": 0.05},
+        "weather": {"rain_washoff_per_mm": 0.05, "wet_mu_dry": 0.3},
     }
     raw = small_line(
         curves=[{"id": "C1", "start_m": 200.0, "end_m": 700.0, "radius_m": 300.0,
@@ -96,6 +96,11 @@ def test_a_member_of_zero_spread_is_the_twin_bit_for_bit() -> None:
         assert det.any() or rail == "left"
         for row in model.ensemble.rail_mg[("T1", rail)]:
             assert row.tobytes() == det.tobytes()
+        # and their field is the twin's, the wet law where it rains included
+        wet = model.wet("T1")
+        assert wet is not None and wet.any()
+        for row in model.ensemble.mu("T1", rail, wet):
+            assert row.tobytes() == model.mu_field("T1", rail).tobytes()
 
 
 def test_every_member_is_a_plain_run_at_its_parameters() -> None:

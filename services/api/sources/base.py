@@ -67,7 +67,7 @@ def rail_field(handler: TwinHandler, track: str, rail: str) -> RailField:
         lubricant_mg=np.array(handler.model.rail_mg(track, rail)),
         adhesion_mu=handler.model.adhesion_field(track, rail),
         mu_spread=None if handler.model.ensemble is None
-        else handler.model.ensemble.spread(track, rail),
+        else handler.model.ensemble.spread(track, rail, handler.model.wet(track)),
     )
 
 

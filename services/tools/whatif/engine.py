@@ -273,7 +273,7 @@ class WhatIfEngine:
                 end_rail_mg={rail: np.array(model.rail_mg(track, rail)) for rail in RAILS},
                 end_adhesion_mu={rail: model.adhesion_field(track, rail) for rail in RAILS},
                 end_member_mu=None if model.ensemble is None else {
-                    rail: model.ensemble.mu(track, rail) for rail in RAILS
+                    rail: model.ensemble.mu(track, rail, model.wet(track)) for rail in RAILS
                 },
                 reservoir_kg={lub: model.reservoir_g[lub] / 1000.0 for lub in on_track[track]},
                 settings={lub: model.settings[lub] for lub in on_track[track]},

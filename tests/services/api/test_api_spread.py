@@ -51,7 +51,7 @@ def client(handlers: dict[str, TwinHandler]) -> Iterator[TestClient]:
 def test_json_fields_carry_the_spread(client: TestClient, handlers: dict[str, TwinHandler]) -> None:
     model = handlers["demo"].model
     assert model.ensemble is not None
-    spread = model.ensemble.spread("T1", "right")
+    spread = model.ensemble.spread("T1", "right", model.wet("T1"))
     body = client.get("/v1/lines/demo/state/fields/T1/right?start_m=600&end_m=1100").json()
     dx = model.line.dx_m
     lo, hi = int(600 / dx), int(1100 / dx)
@@ -68,7 +68,7 @@ def test_binary_percentile(client: TestClient, handlers: dict[str, TwinHandler])
     assert model.ensemble is not None
     answer = client.get("/v1/lines/demo/state/fields/T2/left?quantity=mu_p10&format=binary")
     assert answer.status_code == 200
-    assert answer.content == model.ensemble.spread("T2", "left")[0].astype("<f4").tobytes()
+    assert answer.content == model.ensemble.spread("T2", "left", model.wet("T2"))[0].astype("<f4").tobytes()
 
 
 def test_no_ensemble_no_spread() -> None:

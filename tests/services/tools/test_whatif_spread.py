@@ -50,7 +50,9 @@ def test_curves_carry_the_members_spread_of_mu() -> None:
         base = curve.baseline
         assert base.mu_mean_p10 is not None and base.mu_mean_p90 is not None
         assert base.mu_mean_p10 <= base.mu_mean_p90
-        members = whole.model.ensemble.mu(curve.track, span.outer_rail)
+        members = whole.model.ensemble.mu(
+            curve.track, span.outer_rail, whole.model.wet(curve.track)
+        )
         means = members[:, span.first_segment : span.end_segment].mean(axis=1)
         p10, p90 = np.quantile(means, (0.1, 0.9))
         assert (base.mu_mean_p10, base.mu_mean_p90) == (float(p10), float(p90))
