@@ -6,6 +6,7 @@ from functools import cache
 from schemas.loading import load_line
 from services.core.inputs import dispense_event, passage_event
 from twin.controllers import apply_with_controllers
+from twin.ensemble import with_members
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -17,6 +18,13 @@ DEMO_DAY = dt.date(2026, 12, 14)
 @cache
 def demo_line() -> LineModel:
     return LineModel(load_line("demo"))
+
+
+@cache
+def daemon_line() -> LineModel:
+    """The demo line as a daemon runs it: with its default assimilation ensemble (16 members,
+    ``twin.ensemble.with_members``), so a reference handler's state equals the daemon's."""
+    return LineModel(with_members(load_line("demo"), None))
 
 
 @cache

@@ -47,7 +47,8 @@ def running(tmp_path: Path) -> Iterator[tuple[Daemon, zenoh.Session]]:
         daemon.stop()
 
 
-FIELD_PREFIXES = ("lubtwin/demo/friction/", "lubtwin/demo/lubricant/", "lubtwin/demo/adhesion/")
+FIELD_PREFIXES = ("lubtwin/demo/friction/", "lubtwin/demo/lubricant/", "lubtwin/demo/adhesion/",
+                  "lubtwin/demo/friction_spread/")  # the ensemble's spread (daemon default)
 
 
 def test_published_samples_and_query_replies_carry_their_encoding(
@@ -76,10 +77,10 @@ def test_published_samples_and_query_replies_carry_their_encoding(
         with lock:
             keys = set(seen)
         return {"lubtwin/demo/acks", "lubtwin/demo/errors", "lubtwin/demo/summary"} <= keys and (
-            sum(k.startswith(FIELD_PREFIXES) for k in keys) == 12
+            sum(k.startswith(FIELD_PREFIXES) for k in keys) == 16
         )
 
-    wait_for(all_outputs, what="acks, an error report, a summary and the 12 fields")
+    wait_for(all_outputs, what="acks, an error report, a summary and the 16 fields (with the spread)")
     subscriber.undeclare()
     with lock:
         published = {k: v for k, v in seen.items() if "/events/" not in k}

@@ -27,16 +27,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.loading import load_line
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.state_codec import restore_handler
 from services.log.layout import day_files
 from services.log.reader import read_day
 from services.log.recovery import is_unfinished
-from tests.services.demo_day import demo_line, event_stream
+from tests.services.demo_day import daemon_line, demo_line, event_stream
 from tests.services.zenoh_util import free_port, wait_for
-from twin.line_model import LineModel
 from twin.model import TwinModel
 from twin.summary import zone_balances
 
@@ -256,7 +254,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
             snapshot = replies[0].payload.to_bytes()
         finally:
             end(proc, signal.SIGTERM)
-    line = LineModel(load_line("demo"))
+    line = daemon_line()  # the config as the daemon runs it (its ensemble)
     crashed = restore_handler(line, snapshot)
     reference = TwinHandler(TwinModel(line))
     for kind, _, payload in every:

@@ -29,7 +29,7 @@ from services.log.reader import read_day
 from services.tools.gateway import SimulatedGateway
 from services.tools.replay.offline import replay_offline
 from tests.services.daemon.test_crash import end, start_daemon
-from tests.services.demo_day import DEMO_DAY, demo_line
+from tests.services.demo_day import DEMO_DAY, daemon_line, demo_line
 from tests.services.faults.common import reference
 from tests.services.zenoh_util import Collector, client_config, free_port, listen_settings, wait_for
 from twin.traffic import passages_for_day
@@ -227,7 +227,7 @@ def test_a_crash_between_desired_and_reported_recovers_both_exactly(tmp_path: Pa
             proc = start_daemon(port, state, env)
             snap = client.snapshot(10.0)
             assert snap is not None
-            after_crash = restore_handler(demo_line(), snap.data)
+            after_crash = restore_handler(daemon_line(), snap.data)
             command_only = reference([("command", "c-crash", json.dumps(body).encode())])
             assert snap.data == command_only.snapshot()  # the desired setting, exactly
             assert after_crash.lubricator_settings()["T1-C4-1"]["pending"] == 1
@@ -250,7 +250,7 @@ def test_a_crash_between_desired_and_reported_recovers_both_exactly(tmp_path: Pa
             both = reference([("command", "c-crash", json.dumps(body).encode()),
                               ("report", "reported:c-crash", report.model_dump_json().encode())])
             assert snap.data == both.snapshot()  # desired done, reported in use, exactly
-            restored = restore_handler(demo_line(), snap.data)
+            restored = restore_handler(daemon_line(), snap.data)
             assert restored.model.settings["T1-C4-1"].controller.pulses == 3  # type: ignore[union-attr]
             assert restored.lubricator_settings()["T1-C4-1"]["reported"]["command_id"] == "c-crash"  # type: ignore[index]
             end(proc, signal.SIGTERM)

@@ -19,7 +19,7 @@ from services.daemon.journal import Journal
 from services.daemon.settings import DaemonSettings
 from services.daemon.state_dir import StateDirError, export_state, import_state, verify_state
 from services.log.retention import prune_day_logs
-from tests.services.demo_day import controlled_day, demo_line
+from tests.services.demo_day import controlled_day, daemon_line
 from tests.services.zenoh_util import free_port, listen_settings, wait_for
 from twin.model import TwinModel
 
@@ -149,7 +149,7 @@ def settings(state_dir: Path, **changes: object) -> DaemonSettings:
 
 
 def uninterrupted(stream: list[tuple[str, bytes]]) -> bytes:
-    handler = TwinHandler(TwinModel(demo_line()), HandlerSettings())
+    handler = TwinHandler(TwinModel(daemon_line()), HandlerSettings())  # as the daemon runs it
     for kind, payload in stream:
         handler.handle_raw(kind, payload)  # type: ignore[arg-type]
     return handler.snapshot()

@@ -4,15 +4,14 @@ import json
 import sqlite3
 from pathlib import Path
 
-from schemas.loading import load_line
 from services.core.handler import TwinHandler
-from twin.line_model import LineModel
+from tests.services.demo_day import daemon_line
 from twin.model import TwinModel
 
 
 def reference(items: list[tuple[str, str, bytes]]) -> TwinHandler:
     """A handler that took every event once, in order, with nothing in between."""
-    handler = TwinHandler(TwinModel(LineModel(load_line("demo"))))
+    handler = TwinHandler(TwinModel(daemon_line()))  # the config as the daemon runs it
     for kind, _, payload in items:
         assert handler.handle_raw(kind, payload).accepted  # type: ignore[arg-type]
     return handler
