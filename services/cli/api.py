@@ -18,6 +18,7 @@ from services.cli.exits import fail
 from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
 from services.daemon.daemon import DaemonError
+from twin.ensemble import with_members
 
 DEFAULT_API_HTTP = "127.0.0.1:8001"
 """Default address of an API process (the daemon's own API defaults to port 8000)."""
@@ -97,7 +98,9 @@ def command(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM."""
     try:
         host, port = parse_http(args.http)
-        configs = configs_from_args(args)
+        # the daemon's default ensemble (twin.ensemble.with_members: a config's own value
+        # wins), so this process restores the daemon's state with its members
+        configs = [with_members(c, None) for c in configs_from_args(args)]
     except (ValueError, DaemonError) as exc:
         return fail("api", exc)
     try:

@@ -17,6 +17,7 @@ from services.cli.signals import stop_on_signals
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
 from services.log.errors import McapLogError
 from services.tools.recorder import Recorder, RecorderError
+from twin.ensemble import with_members
 
 PEER_WAIT_S = 3.0
 """How long ``record`` waits for a Zenoh peer or router before it warns (s)."""
@@ -53,7 +54,9 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
 
 def command(args: argparse.Namespace) -> int:
     """``lubtwin record``: until SIGINT/SIGTERM or ``--duration``."""
-    config = load_line(args.config)
+    # the config as a daemon runs it by default (its ensemble; a config's own value wins), so
+    # the day file replays offline as the live twin ran (twin.ensemble.with_members)
+    config = with_members(load_line(args.config), None)
     try:
         conf = joined_settings(args, "record").zenoh_config()
         with stop_on_signals() as stop, zenoh.open(conf) as session:

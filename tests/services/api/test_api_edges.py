@@ -251,7 +251,8 @@ def test_binary_fields_default_to_mu_and_openapi_documents_quantity(
         "/v1/lines/{line}/state/fields/{track}/{rail}"]["get"]
     quantity = next(p for p in operation["parameters"] if p["name"] == "quantity")
     enums = [b.get("enum") for b in quantity["schema"]["anyOf"] if "enum" in b]
-    assert enums == [["mu", "lubricant_mg", "adhesion_mu"]]
+    # with the assimilation ensemble's percentiles of mu (docs/model.md, section 8)
+    assert enums == [["mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90"]]
     assert "binary gives `mu`" in quantity["description"]
 
 

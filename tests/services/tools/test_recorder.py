@@ -47,8 +47,9 @@ def state_of(day: DayLog) -> bytes:
 
 def test_records_service_days_each_starting_from_the_twins_state(tmp_path: Path) -> None:
     port = free_port()
+    # no assimilation ensemble: the generated days replay offline without one (their config)
     daemon = Daemon(DaemonSettings(state_dir=tmp_path / "state", zenoh=listen_settings(port),
-                                   mcap_log=False), [load_line("demo")])
+                                   mcap_log=False, ensemble_members=0), [load_line("demo")])
     daemon.start()
     try:
         with zenoh.open(client_config(port)) as rec_session, zenoh.open(client_config(port)) as sender:
