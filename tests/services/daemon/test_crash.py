@@ -205,6 +205,12 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
     config = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
     state_dir = tmp_path / "state"
     env = {"LUBTWIN_SNAPSHOT_EVERY": str(snapshot_every)}
+    # a snapshot every 7 events of a state with the assimilation ensemble (16 members: some 17
+    # times the rail arrays) takes most of a short life on a loaded machine, so few restarts
+    # would find one: that variant runs without the ensemble; the others run the default
+    ensemble = snapshot_every != 7
+    if not ensemble:
+        env["LUBTWIN_ENSEMBLE_MEMBERS"] = "0"
     every = event_stream(passages)
     from_snapshot = 0  # restarts that load a snapshot and replay a journal tail after it
     with zenoh.open(config.zenoh_config()) as session:
@@ -254,7 +260,7 @@ def test_sigkill_at_random_points_loses_nothing_and_applies_nothing_twice(
             snapshot = replies[0].payload.to_bytes()
         finally:
             end(proc, signal.SIGTERM)
-    line = daemon_line()  # the config as the daemon runs it (its ensemble)
+    line = daemon_line() if ensemble else demo_line()  # the config as the daemon runs it
     crashed = restore_handler(line, snapshot)
     reference = TwinHandler(TwinModel(line))
     for kind, _, payload in every:
