@@ -235,6 +235,12 @@ class FieldPublic(ApiResponse):
         None, description="Top-of-rail friction coefficient (-): the adhesion a tread meets in "
         "traction and braking; the tread touches the whole range.",
     )
+    mu_p10: list[float] | None = Field(
+        None, description="With the assimilation ensemble on: the 10th percentile of its "
+        "members' gauge-face mu (-); absent with it off (docs/model.md, section 10).",
+    )
+    mu_p50: list[float] | None = Field(None, description="The members' median mu (-).")
+    mu_p90: list[float] | None = Field(None, description="The members' 90th percentile of mu (-).")
     contact_spans: list[tuple[int, int]] = Field(
         description="Where a flange touches the rail within this range: [first, end) indices "
         "into these values (end exclusive), as in the bus field's FieldMeta. Outside them mu "
@@ -375,6 +381,14 @@ class CurveFigures(ApiResponse):
     mu_max: float = Field(description="Published mu at the end, maximum over the curve (-).")
     mu_mean_horizon: float = Field(
         description="Mean published mu over the curve and the passages of the horizon (-).",
+    )
+    mu_mean_p10: float | None = Field(
+        None, description="With the assimilation ensemble on: the 10th percentile over its "
+        "members of their mean mu over the curve at the end (-): the twin's uncertainty of "
+        "mu_mean given its parameters' spread (docs/model.md, section 10). Absent with it off.",
+    )
+    mu_mean_p90: float | None = Field(
+        None, description="The members' 90th percentile of the curve's mean mu at the end (-).",
     )
     tor_mu_min: float = Field(
         ge=0.0, le=2.0, description="Lowest top-of-rail mu over the curve, both rails, at the "

@@ -54,6 +54,7 @@ from services.core.ordering import EventTimeline
 from services.core.outputs import Counters, FieldUpdate, Outputs, track_fields
 from services.core.reading_horizon import READING_HORIZON_S, ReadingHorizon
 from services.core.residuals import MAX_RESIDUALS, ResidualStore
+from twin.assimilation import assimilate
 from twin.energy_attribution import attribute_energy
 from twin.model import PassageResult, TwinError, TwinModel
 from twin.observation import observe, predict, reading_curve
@@ -100,11 +101,15 @@ class TwinHandler:
             apply=self._apply,
             checkpoint_every=self.settings.checkpoint_every,
             replay=self._replay,
+            # with the ensemble a reading corrects the state: one placed in the past
+            # re-applies what follows it (twin.assimilation)
+            readings_change_state=model.ensemble is not None,
         )
         # readings older than the roll-back window: the state as of their time, rebuilt
         self.horizon = ReadingHorizon(model.line, int(self.settings.reading_horizon_s * NS))
         self.timeline.forget = self._forget_items
         self.timeline.late_reading = self._on_late_reading
+        self.horizon.reapply_reading = self._reassimilate
         self.health = LineHealth(
             model.settings, self.settings.health_window_trains, self.settings.health_tolerance
         )
@@ -112,6 +117,7 @@ class TwinHandler:
         self.device = DeviceSettings()  # desired and reported settings per lubricator
         self.residuals = ResidualStore()  # of field readings, with their per-curve aggregates
         self._new_residuals: list[Residual] = []  # computed while handling the current event
+        self._assimilated_tracks: set[str] = set()  # tracks a reading corrected meanwhile
         self.energy: dict[str, EnergyAttributionReport] = {}  # energy readings, by event id
         self._new_energy: list[EnergyAttributionReport] = []
 
@@ -183,8 +189,12 @@ class TwinHandler:
         self.horizon.trim(self.watermark_ns)
         self.seen_ids.expire(self.watermark_ns - self.dedupe_horizon_ns)
         self.seq += 1
+        out.changed_tracks |= self._assimilated_tracks  # a reading corrected their fields
+        self._assimilated_tracks = set()
         for track in sorted(out.changed_tracks):
-            out.fields.extend(self.current_fields(track))
+            # the deterministic fields at once; the ensemble's spread when asked for
+            # (current_fields): a daemon publishes it after them (docs/model.md, section 10)
+            out.fields.extend(self.current_fields(track, spread=False))
         out.acks.append(Ack(event_id=event_id, kind=kind, seq=self.seq))
         out.residuals, self._new_residuals = self._new_residuals, []
         out.energy, self._new_energy = self._new_energy, []
@@ -276,11 +286,13 @@ class TwinHandler:
     def _correct_at_arrival(self, track: str, reading: Measurement, residual: Residual | None) -> None:
         """Assimilation of a reading older than the roll-back window (the one place for it).
 
-        A documented approximation: the correction is applied to the newest state, at
-        arrival, with the residual of the event-time prediction (``residual``; None for an
-        energy reading). Open loop (the default) changes nothing; the ensemble's assimilation
-        (``readings_change_state``) hooks in here.
+        It corrects nothing: its residual is the event-time one (from the reading horizon),
+        but a correction of the newest state could not be re-applied exactly by a later
+        roll-back (the reading holds no place in the history), so the ensemble leaves it
+        out and counts it (``readings_not_assimilated``). Open loop changes nothing anyway.
         """
+        if self.model.ensemble is not None and not isinstance(reading, EnergyReading):
+            self.counters.readings_not_assimilated += 1
 
     def _on_measurement_applied(self, track: str, item: AppliedItem) -> None:
         """A reading meets the track's state as of its event time: its residual, kept.
@@ -294,6 +306,7 @@ class TwinHandler:
         if reading is None:
             return
         self._record_reading(track, reading, self.model)
+        self._assimilate(track, item)
 
     def _record_reading(
         self, track: str, reading: Measurement, model: TwinModel, *, age_s: float | None = None
@@ -322,6 +335,29 @@ class TwinHandler:
             self._new_residuals = [r for r in self._new_residuals if r.event_id != entry.event_id]
             self._new_residuals.append(entry)
         return entry
+
+    def _assimilate(self, track: str, item: AppliedItem) -> None:
+        """With the ensemble on, the reading corrects the members and the twin (closed loop).
+
+        After its residual (the innovation: the prediction before the update). The same
+        on a roll-back's re-apply (``_replay``): the state before it is the same, so is the
+        update. Off (``EnsembleParameters.members`` 0) nothing changes (open loop).
+        """
+        reading = item.measurement
+        if reading is None or isinstance(reading, EnergyReading) or self.model.ensemble is None:
+            return
+        if assimilate(self.model, reading) is not None:
+            self._assimilated_tracks.add(track)
+
+    @staticmethod
+    def _reassimilate(scratch: TwinModel, track: str, reading: Measurement) -> None:
+        """The reading horizon's re-apply of an assimilated reading on its scratch model.
+
+        The horizon keeps a corrected reading as an item (``keep_readings``) and its
+        pre-states carry the members, so the rebuilt state is corrected as the live one was.
+        """
+        if not isinstance(reading, EnergyReading) and scratch.ensemble is not None:
+            assimilate(scratch, reading)
 
     def _attribute_energy(self, track: str, reading: EnergyReading, model: TwinModel) -> None:
         """``P_rest`` of an energy reading attributed at the state it meets (kept, bounded).
@@ -409,6 +445,7 @@ class TwinHandler:
         record and the track's newest result stay as they are (a reading's residual too).
         """
         if item.measurement is not None:
+            self._assimilate(track, item)  # the model's change of a reading (ensemble on)
             return
         if item.weather is not None:
             self.model.apply_weather(track, item.weather)
@@ -426,9 +463,9 @@ class TwinHandler:
 
         return encode_handler(self)
 
-    def current_fields(self, track: str) -> list[FieldUpdate]:
-        """Both rails' fields of a track as they are now."""
-        return track_fields(self.model, track, self.seq, self.watermark_ns)
+    def current_fields(self, track: str, *, spread: bool = True) -> list[FieldUpdate]:
+        """Both rails' fields of a track as they are now (``spread``: with the ensemble's)."""
+        return track_fields(self.model, track, self.seq, self.watermark_ns, spread=spread)
 
     def lubricator_settings(self) -> dict[str, dict[str, object]]:
         """Per lubricator: reported (in use) and desired settings, pending and unconfirmed."""

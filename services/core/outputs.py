@@ -31,10 +31,19 @@ class FieldUpdate:
     lubricant_mg: npt.NDArray[np.float32]
     contact_spans: ContactSpans
     adhesion_mu: npt.NDArray[np.float32]
+    mu_spread: npt.NDArray[np.float32] | None = None
+    """p10, p50, p90 of the ensemble members' gauge-face mu (3 x segments, -;
+    ``twin.ensemble.Ensemble.spread``); None with the ensemble off."""
 
 
-def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> list[FieldUpdate]:
-    """Both rails' fields of a track as they are now, stamped with ``seq`` and event time (ns)."""
+def track_fields(
+    model: TwinModel, track: str, seq: int, event_time_ns: int, *, spread: bool = True
+) -> list[FieldUpdate]:
+    """Both rails' fields of a track as they are now, stamped with ``seq`` and event time (ns).
+
+    ``spread``: with the ensemble's p10/p50/p90 of mu (which brings the members up to date,
+    ``twin.ensemble.Ensemble.flush``); without it the members' work may still wait.
+    """
     return [
         FieldUpdate(
             track=track,
@@ -45,6 +54,8 @@ def track_fields(model: TwinModel, track: str, seq: int, event_time_ns: int) -> 
             lubricant_mg=model.rail_mg(track, rail).astype("<f4"),
             contact_spans=model.line.contact_spans(track, rail),
             adhesion_mu=model.adhesion_field(track, rail).astype("<f4"),
+            mu_spread=None if model.ensemble is None or not spread
+            else model.ensemble.spread(track, rail, model.wet(track)).astype("<f4"),
         )
         for rail in RAILS
     ]
@@ -81,3 +92,5 @@ class Counters:
     # reading horizon, or beyond it from the newest state (as_of "arrival")
     readings_from_horizon: int = 0
     readings_as_of_arrival: int = 0
+    # ... of which, with the ensemble on, left out of the assimilation (handler._correct_at_arrival)
+    readings_not_assimilated: int = 0

@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.measurements import EnergyAttributionReport, MeasurementEvent
+from schemas.parameters import MAX_ENSEMBLE_MEMBERS
 from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
@@ -48,6 +49,7 @@ from services.core.reading_horizon import (
 )
 from services.core.residuals import ResidualStore
 from twin.climate import TrackClimate
+from twin.ensemble import PERTURBED
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.line_model import LineModel
@@ -62,6 +64,8 @@ from twin.model import (
 )
 from twin.model_version import MODEL_HISTORY, MODEL_VERSION
 
+NORMALS_MOST = MAX_ENSEMBLE_MEMBERS * len(PERTURBED) * 8 + 4096
+"""Most bytes of the ensemble's normals in a model snapshot (``twin.ensemble``)."""
 _NOT_A_STATE = (
     ValueError, KeyError, TypeError, IndexError, AttributeError, EOFError, OSError,
     zipfile.BadZipFile,
@@ -112,9 +116,13 @@ MAX_MEMBERS = 1_000_000
 _PRE = re.compile(r"^(?:pre|horizon)/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
 """A roll-back pre-state's array (``pre/``) or a reading horizon's (``horizon/``)."""
 _RAIL = re.compile(r"^(?:rail|tor)_(\d{1,6})\.npy$")
+_ENSEMBLE = re.compile(r"^ens_(\d{1,6})\.npy$")
 TOR_PREFIX = "tor_"
 """A pre-state's top-of-rail array of rail ``r`` is ``pre/<track>/<k>/tor_<r>`` (format 4)."""
-_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS))
+ENSEMBLE_PREFIX = "ens_"
+"""A pre-state's ensemble members of rail ``r`` (members x segments) are
+``pre/<track>/<k>/ens_<r>`` (format 5, ``twin.ensemble``; absent with the ensemble off)."""
+_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
 
 
 def _check_npz(
@@ -196,8 +204,12 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
     if line is None:
         return
     rail_bytes = {t: g.n_segments * 8 + NPY_HEADER_MAX for t, g in line.geometry.items()}
-    # the model: its header, and two arrays per rail of the line (gauge face, top of rail)
-    model_most = MAX_META_BYTES + NPY_HEADER_MAX + 4 * sum(rail_bytes.values())
+    # the model: its header, two arrays per rail of the line (gauge face, top of rail) and
+    # the ensemble's members of each rail (at most MAX_ENSEMBLE_MEMBERS rows) and normals
+    model_most = (
+        MAX_META_BYTES + NPY_HEADER_MAX + (4 + 2 * MAX_ENSEMBLE_MEMBERS) * sum(rail_bytes.values())
+        + NORMALS_MOST
+    )
 
     def this_line(name: str) -> int | None:
         if name == "meta.npy":
@@ -207,11 +219,16 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
         found = _PRE.match(name)
         if found is None or found.group(3) not in _PRE_MEMBERS:
             return None
-        return rail_bytes.get(found.group(1))
+        most = rail_bytes.get(found.group(1))
+        if most is not None and found.group(3).startswith(ENSEMBLE_PREFIX):
+            return MAX_ENSEMBLE_MEMBERS * most
+        return most
 
     def pre_segments(name: str) -> int | None:
         found = _PRE.match(name)
-        return None if found is None else line.geometry[found.group(1)].n_segments
+        if found is None or found.group(3).startswith(ENSEMBLE_PREFIX):
+            return None  # members x segments: sized by the limit, shaped when restored
+        return line.geometry[found.group(1)].n_segments
 
     _check_npz(data, this_line, "the state", line, pre_segments)
 
@@ -224,10 +241,12 @@ def _check_model(data: bytes, line: LineModel) -> None:
     def limit(name: str) -> int | None:
         if name == "meta.npy":
             return MAX_META_BYTES + NPY_HEADER_MAX
-        found = _RAIL.match(name)
+        if name == "ens_normals.npy":
+            return NORMALS_MOST
+        found = _RAIL.match(name) or _ENSEMBLE.match(name)
         if found is None or int(found.group(1)) >= len(rails):
             return None
-        return max(rails)
+        return max(rails) * (MAX_ENSEMBLE_MEMBERS if name.startswith(ENSEMBLE_PREFIX) else 1)
 
     sizes = sorted({g.n_segments for g in line.geometry.values()})
 
@@ -310,6 +329,8 @@ def encode_handler(handler: TwinHandler) -> bytes:
                     arrays[f"{pre_key}/{rail}"] = array
                 for rail, array in item.pre.tor_mg.items():
                     arrays[f"{pre_key}/{TOR_PREFIX}{rail}"] = array
+                for rail, array in item.pre.members.items():
+                    arrays[f"{pre_key}/{ENSEMBLE_PREFIX}{rail}"] = array
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
@@ -413,6 +434,8 @@ def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) 
                 arrays[f"{key}/{rail}"] = array
             for rail, array in segment.pre.tor_mg.items():
                 arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
+            for rail, array in segment.pre.members.items():
+                arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
             segments.append({"pre": _pre_meta(segment.pre, key), "items": [
                 {
                     "key": list(item.key),
@@ -517,6 +540,11 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
             if f"{key}/{TOR_PREFIX}{rail}" in npz.files
         },
         tor_ledger=Ledger.from_meta(meta["tor_ledger"]) if "tor_ledger" in meta else Ledger(),
+        # with the ensemble on (format 5); a pre-state without members is drawn around
+        members={
+            rail: np.array(npz[f"{key}/{ENSEMBLE_PREFIX}{rail}"], dtype=np.float64)
+            for rail in RAILS if f"{key}/{ENSEMBLE_PREFIX}{rail}" in npz.files
+        },
     )
     # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
     pre.ledger = (

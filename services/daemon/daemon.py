@@ -58,6 +58,7 @@ from services.bus.codec import (
     ENCODING_TEXT,
     encode_field,
     encode_message,
+    encode_spread,
     json_bytes,
     snapshot_attachment,
 )
@@ -86,6 +87,7 @@ from services.daemon.state_lock import StateLock
 from services.log.layout import event_time_of
 from services.log.writer import McapDayLog
 from twin.controllers import controller_dispenses
+from twin.ensemble import with_members
 from twin.events import Passage
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -168,6 +170,8 @@ class Daemon:
         if len(set(names)) != len(names):
             raise DaemonError(f"line names {names} must be unique (use --as-line to rename)")
         self.settings = settings
+        # the assimilation ensemble each line runs (the daemon's setting, twin.ensemble)
+        configs = [with_members(c, settings.ensemble_members) for c in configs]
         self.configs = configs
         self.keyring = Keyring(
             settings.command_key, settings.command_key_id, settings.command_keyring
@@ -407,6 +411,8 @@ class Daemon:
                 latest += [
                     (keys.field(quantity, track, rail), ENCODING_FIELD) for quantity in QUANTITIES
                 ]
+                if runtime.line.params.ensemble.members > 0:  # the ensemble's spread of mu
+                    latest.append((keys.spread(track, rail), ENCODING_FIELD))
         publisher: zenoh.Publisher | zenoh.ext.AdvancedPublisher
         for key, encoding in latest:  # the publisher's encoding goes with each of its puts
             publisher = latest_publisher(session, key, encoding)
@@ -645,6 +651,10 @@ class Daemon:
                             update, name, quantity, runtime.line.dx_m
                         )
                         replies.append((key, payload, attachment, ENCODING_FIELD))
+                key = keys.state_spread(track, update.rail)
+                if update.mu_spread is not None and asked.intersects(zenoh.KeyExpr(key)):
+                    payload, attachment = encode_spread(update, name, runtime.line.dx_m)
+                    replies.append((key, payload, attachment, ENCODING_FIELD))
         return replies
 
     # ----- the worker --------------------------------------------------------------------
@@ -768,6 +778,10 @@ class Daemon:
         for name, track in changed:
             runtime = self.lines[name]
             runtime.track_summaries[track] = track_summary(runtime.handler, track)
+        # the ensemble's spread once per batch, after the fields: the members' work waits
+        # until here (twin.ensemble.Ensemble.flush), off the passage -> field latency
+        for name, track in sorted(changed):
+            self._publish_spread(self.lines[name], track)
         for name in {name for name, _ in changed}:
             runtime = self.lines[name]
             if runtime.alarms is not None:
@@ -853,6 +867,17 @@ class Daemon:
         self._publish_errors(runtime, outputs.errors)
         for desired in outputs.desired:
             self._send_desired(runtime, desired)
+
+    def _publish_spread(self, runtime: LineRuntime, track: str) -> None:
+        """Publish and log a track's ensemble spread of mu (``friction_spread``), if it runs one."""
+        if runtime.handler.model.ensemble is None or runtime.line.params.ensemble.members == 0:
+            return
+        for update in runtime.handler.current_fields(track):
+            payload, attachment = encode_spread(update, runtime.name, runtime.line.dx_m)
+            key = runtime.keys.spread(update.track, update.rail)
+            runtime.publishers[key].put(payload, attachment=attachment)
+            if runtime.log is not None:
+                runtime.log.log_output(key, payload, attachment, update.event_time_ns)
 
     def _publish_alarms(self, runtime: LineRuntime, alarms: list[AlarmMessage]) -> None:
         """Publish and log alarms raised or cleared (``services.core.alarms``)."""
