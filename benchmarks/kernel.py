@@ -619,7 +619,7 @@ def contact_bytes(line: LineModel) -> int:
     """Bytes held by the cached contact arrays of a line (q_max, N, s, area per rail)."""
     seen: set[int] = set()
     total = 0
-    for passage_contact in line._contact.values():
+    for passage_contact in line.contact_cache.contacts():
         for rc in passage_contact.rails.values():
             for array in (rc.q_max_j, rc.normal_force_n, rc.creepage, rc.area_mm2):
                 if id(array) not in seen:

@@ -1,5 +1,6 @@
 """A line prepared for simulation: geometry, lubricators, zones and cached contact conditions."""
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,12 +9,19 @@ import numpy.typing as npt
 from schemas.line import LineConfig
 from schemas.lubricator import Lubricator
 from twin.contact import PassageContact, estimate_contact
+from twin.contact_cache import ContactCache
 from twin.events import Direction
 from twin.geometry import RAILS, CurveSpan, TrackGeometry, build_track_geometry
 from twin.placement import line_lubricators
 
 SPEED_BIN = 0.02
 """Width of the speed-scale bins in which contact conditions are cached (-)."""
+
+NOMINAL_BIN = int(round(1.0 / SPEED_BIN))
+"""The speed bin of the nominal speed profile (speed scale 1): always cached."""
+MAX_PINNED_BIN = int(3.0 / SPEED_BIN)
+"""A contact from a multibody file stands for every bin up to 3 times the nominal speed (the
+largest scale ``TwinModel.passage_contact`` admits)."""
 
 ContactSpans = tuple[tuple[int, int], ...]
 """Segment ranges ``[first, end)`` (end exclusive), sorted, disjoint and not touching."""
@@ -110,7 +118,12 @@ class RailRegions:
 class LineModel:
     """Everything about a line that does not change with lubricant."""
 
-    def __init__(self, config: LineConfig) -> None:
+    def __init__(self, config: LineConfig, *, contact_cache_bytes: int | None = None) -> None:
+        """Prepare ``config``; ``contact_cache_bytes`` caps the cached off-nominal contacts.
+
+        None: ``twin.contact_cache.CONTACT_CACHE_BYTES``; ``twin.contact_cache.UNBOUNDED``:
+        no cap. The cap changes memory and time only, never a result.
+        """
         self.config = config
         self.params = config.parameters
         self.dx_m = config.segment_length_m
@@ -132,8 +145,9 @@ class LineModel:
         self.tor_regions: dict[tuple[str, str], RailRegions] = {
             key: self._regions(*key, zones) for key, zones in self.tor_zones.items()
         }
-        self._contact: dict[tuple[str, Direction, str, int], PassageContact] = {}
+        self._contacts = ContactCache(contact_cache_bytes)
         self._spans: dict[tuple[str, str], ContactSpans] = {}
+        self._spans_lock = threading.Lock()
 
     @property
     def id(self) -> str:
@@ -156,11 +170,17 @@ class LineModel:
     def contact(
         self, track: str, direction: Direction, consist: str, speed_scale: float = 1.0
     ) -> PassageContact:
-        """Contact conditions of a passage type, cached per speed-scale bin."""
+        """Contact conditions of a passage type, cached per speed-scale bin.
+
+        The nominal bin and contacts given by ``set_contact`` stay cached; other bins may
+        be evicted (``twin.contact_cache``) and are then estimated again, identically.
+        Safe to call from several threads.
+        """
         speed_bin = int(round(speed_scale / SPEED_BIN))
         key = (track, direction, consist, speed_bin)
-        found = self._contact.get(key)
+        found = self._contacts.get(key)
         if found is None:
+            # estimated outside the cache's lock: deterministic, so a race only costs time
             found = estimate_contact(
                 self.geometry[track],
                 self.config.consist(consist),
@@ -169,8 +189,13 @@ class LineModel:
                 speed_scale=speed_bin * SPEED_BIN,
                 top_of_rail=self.params.top_of_rail,
             )
-            self._contact[key] = found
+            found = self._contacts.put(key, found, keep=speed_bin == NOMINAL_BIN)
         return found
+
+    @property
+    def contact_cache(self) -> ContactCache:
+        """The cache of contact conditions (sizes, for benchmarks and tests)."""
+        return self._contacts
 
     def contact_spans(self, track: str, rail: str) -> ContactSpans:
         """Segments of a rail where a flange touches, as ``[first, end)`` ranges (track order).
@@ -185,7 +210,8 @@ class LineModel:
         segments; the published spans do not follow single passages.
         """
         key = (track, rail)
-        found = self._spans.get(key)
+        with self._spans_lock:
+            found = self._spans.get(key)
         if found is None:
             n = self.geometry[track].n_segments
             mask = np.zeros(n, dtype=np.bool_)
@@ -196,16 +222,21 @@ class LineModel:
                     touched = np.any(contact.rails[rail].q_max_j > 0.0, axis=0)
                     mask |= touched[::-1] if contact.reverse else touched
             found = mask_spans(mask)
-            self._spans[key] = found
+            with self._spans_lock:
+                self._spans[key] = found
         return found
 
     def set_contact(
         self, track: str, direction: Direction, consist: str, contact: PassageContact
     ) -> None:
-        """Use given contact conditions (from a multibody file) instead of the estimator."""
-        self._spans.clear()
-        for speed_bin in range(1, int(3.0 / SPEED_BIN) + 1):
-            self._contact[(track, direction, consist, speed_bin)] = contact
+        """Use given contact conditions (from a multibody file) instead of the estimator.
+
+        Pinned in every speed bin up to 3 times the nominal speed: not recomputable, so
+        never evicted.
+        """
+        self._contacts.pin((track, direction, consist), contact, range(1, MAX_PINNED_BIN + 1))
+        with self._spans_lock:
+            self._spans.clear()
 
     def _regions(self, track: str, rail: str, zones: list[Zone]) -> RailRegions:
         n = self.geometry[track].n_segments

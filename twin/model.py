@@ -12,6 +12,7 @@ import io
 import json
 import logging
 import math
+import weakref
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Self
@@ -447,7 +448,9 @@ class TwinModel:
         self.settings: dict[str, Lubricator] = dict(line.lubricators)
         self.track_passages: dict[str, int] = {track: 0 for track in line.geometry}
         self._hash = geometry_hash(line)
-        self._dry: dict[int, tuple[RailContact, FloatArray, FloatArray]] = {}
+        # dry fields per cached RailContact, dropped when the contact dies (evicted from
+        # the line's contact cache): a strong reference here would defeat its cap
+        self._dry: dict[int, tuple[weakref.ref[RailContact], FloatArray, FloatArray]] = {}
         self._kernel_params = KernelParameters.from_params(
             line.params.transport, line.dx_m, line.params.weather.wet_mu_dry
         )
@@ -1153,15 +1156,21 @@ class TwinModel:
             return np.ascontiguousarray(a[..., ::-1]) if reverse else a
 
         cached = self._dry.get(id(rail_contact))
-        if cached is None or cached[0] is not rail_contact:
+        if cached is None or cached[0]() is not rail_contact:
             params = self.line.params.transport
-            # the cache holds the contact itself, so its id cannot be reused meanwhile
+            # the entry goes when the contact dies, before its id can be reused
+            key = id(rail_contact)
+            dry_cache = self._dry
+
+            def forget(_: object) -> None:
+                dry_cache.pop(key, None)
+
             cached = (
-                rail_contact,
+                weakref.ref(rail_contact, forget),
                 rail_contact.dry_energy_j(params),
                 rail_contact.dry_wear_ug(params, self.line.dx_m),
             )
-            self._dry[id(rail_contact)] = cached
+            self._dry[key] = cached
         dry = cached[1:]
         return RailResult(
             track=passage.track,

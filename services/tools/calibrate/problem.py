@@ -122,7 +122,7 @@ class _FittedLine(LineModel):
 
     def __init__(self, config: LineConfig, shared: "LineModel") -> None:
         super().__init__(config)
-        self._contact = shared._contact
+        self._contacts = shared._contacts
 
 
 def open_loop(config: LineConfig) -> LineConfig:

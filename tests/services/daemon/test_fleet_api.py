@@ -18,7 +18,7 @@ def test_an_api_of_many_lines_warms_one_and_builds_the_others_on_use() -> None:
     source = ZenohSource(listen_settings(free_loopback_port()), configs)
     source.open()
     try:
-        cached = {name: len(source.line_model(name)._contact) for name in ("L01", "L02", "L03")}
+        cached = {name: len(source.line_model(name).contact_cache) for name in ("L01", "L02", "L03")}
         assert cached["L01"] > 0 and cached["L02"] == cached["L03"] == 0
         line = source.line_model("L03")
         assert line.contact("T1", "forward", "train") is line.contact("T1", "forward", "train")
