@@ -37,12 +37,13 @@ PassageType = tuple[str, Direction, str]
 CONTACT_CACHE_BYTES = 64 * 2**20
 """Default cap on the bytes of a line's evictable (off-nominal) contacts: 64 MiB.
 
-Why this size (assumption, from measurement): one off-nominal bin of the demo line (T1, 4-car
-EMU) is about 1 MB, of a 20 km track about 2.5 MB; the generated days' ±9 % run-time spread
-reaches about ten bins per passage type. 64 MiB holds a typical line's working set of bins
-(a few passage types × ten bins) so a day's evictions stay rare, while a 2,000 km network
-of 40 lines is bounded by 2.5 GiB of such contacts instead of growing with every bin a
-measured speed reaches (``benchmarks/contact_cache.py`` prints the figures)."""
+Why this size (assumption, from ``benchmarks/contact_cache.py``): one speed bin of one
+passage type holds about 0.6 MB per km of its track (the demo's 5.6 km tracks: 3.4 MB), and
+the generated days' ±9 % run-time spread reaches about ten bins per passage type. 64 MiB
+holds the whole working set of the demo line (14 off-nominal bins, 47 MiB after a day of
+measured speeds), so short lines never evict, while a long line's growth stops at 64 MiB
+plus its nominal bins instead of following every bin a measured speed reaches; a miss costs
+one ``estimate_contact`` (about 1 ms per km of track on the development machine)."""
 
 UNBOUNDED = -1
 """``ContactCache(cap_bytes=UNBOUNDED)``: evict nothing (the cache before issue 18)."""

@@ -133,15 +133,15 @@ def test_the_lru_keeps_the_most_recently_used_bins_within_its_cap() -> None:
     sequence = [52, 53, 54, 52, 55, 56, 53, 52, 57, 54, 54, 58]
     naive: OrderedDict[int, None] = OrderedDict()
     evicted = 0
-    for b in sequence:
+    cache = line.contact_cache
+    for step, b in enumerate(sequence):
         line.contact("T1", "forward", consist, b * SPEED_BIN)
         naive[b] = None
         naive.move_to_end(b)
         while len(naive) > 3:
             naive.popitem(last=False)
             evicted += 1
-    cache = line.contact_cache
-    assert [k[3] for k in cache._lru] == list(naive)
+        assert [k[3] for k in cache._lru] == list(naive), f"after step {step} (bin {b})"
     assert cache.sizes()["lru_bytes"] == 3 * size
     assert cache.sizes()["evictions"] == evicted
 
