@@ -11,6 +11,7 @@ Units: energies J, lubricant on rails mg, grease g, wear µg, lengths m, contact
 m·mm², friction coefficients dimensionless.
 """
 
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -243,20 +244,27 @@ def lubricator_interfaces(line: LineModel) -> dict[str, str]:
 class CurveAreas:
     """Per curve of a track, ``sum dx*A`` over a passage's flange contacts (m·mm²), cached.
 
-    Contacts are cached by the line model (one per track, direction and consist), so the
-    areas of a contact are computed once; an entry holds its contact, so the id it is
-    keyed by cannot be reused meanwhile.
+    Contacts are cached by the line model (per track, direction, consist and speed bin), so
+    the areas of a contact are computed once while it stays cached; an entry holds its
+    contact weakly and goes when the contact dies (evicted from the line's bounded cache,
+    ``twin.contact_cache``), before the id it is keyed by can be reused.
     """
 
     def __init__(self, line: LineModel) -> None:
         self.line = line
-        self._areas: dict[int, tuple[PassageContact, dict[str, float]]] = {}
+        self._areas: dict[int, tuple[weakref.ref[PassageContact], dict[str, float]]] = {}
 
     def of(self, contact: PassageContact, track: str) -> dict[str, float]:
         """The areas of every curve of ``track`` under ``contact``."""
         found = self._areas.get(id(contact))
-        if found is None or found[0] is not contact:
-            found = (contact, {
+        if found is None or found[0]() is not contact:
+            key = id(contact)
+            areas = self._areas
+
+            def forget(_: object) -> None:
+                areas.pop(key, None)
+
+            found = (weakref.ref(contact, forget), {
                 curve.id: contact_area_length_mm2_m(
                     contact, curve.outer_rail, curve.first_segment, curve.end_segment,
                     self.line.dx_m,

@@ -170,3 +170,18 @@ def test_threads_asking_for_bins_under_a_tiny_cap_get_the_estimators_values() ->
     assert errors == []
     assert line.contact_cache.sizes()["lru_bytes"] <= _bin_bytes()
     assert line.contact_spans("T1", "left") == reference.contact_spans("T1", "left")
+
+
+def test_the_curve_areas_do_not_keep_evicted_contacts_alive() -> None:
+    from twin.results import CurveAreas
+
+    line = LineModel(load_line("demo"), contact_cache_bytes=0)
+    reference = CurveAreas(LineModel(load_line("demo"), contact_cache_bytes=UNBOUNDED))
+    consist = line.config.consists[0].id
+    areas = CurveAreas(line)
+    for k in range(-5, 6):
+        scale = 1.0 + k * SPEED_BIN
+        got = areas.of(line.contact("T1", "forward", consist, scale), "T1")
+        assert got == reference.of(reference.line.contact("T1", "forward", consist, scale), "T1")
+    live = {id(c) for c in line.contact_cache.contacts()}
+    assert set(areas._areas) <= live and len(areas._areas) == 1  # the nominal bin's
