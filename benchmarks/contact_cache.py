@@ -9,7 +9,11 @@ contacts' arrays (``twin.contact_cache.contact_nbytes``: kept nominal bins + LRU
 of track (each track counts), the evictions, the wall time of the replay, and whether the
 end snapshot's bytes equal the unbounded run's (they must: the script exits 1 otherwise).
 
-Run: ``.venv/bin/python benchmarks/contact_cache.py [--cap-mib 8 0] [--seed 7]``.
+``--km KM``: instead of the demo, a synthetic double-track line of KM km
+(``tests/services/daemon/fleet_rig.line_config``, as ``benchmarks/fleet.py``: a train every 10
+minutes per track from 05:00 to 23:00), a line long enough for the default cap to evict.
+
+Run: ``.venv/bin/python benchmarks/contact_cache.py [--cap-mib 8 0] [--seed 7] [--km 20]``.
 """
 
 import argparse
@@ -21,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from schemas.line import LineConfig  # noqa: E402
 from schemas.loading import load_line  # noqa: E402
 from services.core.handler import TwinHandler  # noqa: E402
 from services.tools.traffic_day import TrafficDay, TrafficSettings, generate_day  # noqa: E402
@@ -31,9 +36,9 @@ from twin.model import TwinModel  # noqa: E402
 MIB = 2**20
 
 
-def replay(traffic: TrafficDay, cap: int) -> tuple[bytes, LineModel, float]:
-    """The day through a handler on a fresh demo line with ``cap``: snapshot, line, seconds."""
-    line = LineModel(load_line("demo"), contact_cache_bytes=cap)
+def replay(config: LineConfig, traffic: TrafficDay, cap: int) -> tuple[bytes, LineModel, float]:
+    """The day through a handler on a fresh line with ``cap``: snapshot, line, seconds."""
+    line = LineModel(config, contact_cache_bytes=cap)
     handler = TwinHandler(TwinModel(line))
     start = time.perf_counter()
     for record in traffic.inputs:
@@ -46,12 +51,21 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cap-mib", type=float, nargs="*", default=[8.0, 0.0])
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--km", type=float, default=None)
     args = parser.parse_args()
-    source = LineModel(load_line("demo"), contact_cache_bytes=UNBOUNDED)
+    if args.km is None:
+        config, name = load_line("demo"), "demo"
+    else:
+        from tests.services.daemon.fleet_rig import line_config
+
+        config = LineConfig.model_validate(
+            line_config(1, length_m=1000.0 * args.km, hours=("05:00", "23:00")))
+        name = f"synthetic {args.km:g} km"
+    source = LineModel(config, contact_cache_bytes=UNBOUNDED)
     traffic = generate_day(source, dt.date(2026, 12, 14), seed=args.seed,
                            settings=TrafficSettings(measured_speed_share=1.0))
     km = sum(g.n_segments for g in source.geometry.values()) * source.dx_m / 1000.0
-    print(f"demo day, seed {args.seed}: {len(traffic.passages)} passages, all with a measured "
+    print(f"{name} day, seed {args.seed}: {len(traffic.passages)} passages, all with a measured "
           f"speed; {km:.2f} km of track")
     print("| cap | cached contacts | per km of track | kept (nominal) + LRU bins | evictions "
           "| replay wall time | snapshot = unbounded |")
@@ -60,7 +74,7 @@ def main() -> int:
     reference = b""
     failed = False
     for cap in caps:
-        snapshot, line, seconds = replay(traffic, cap)
+        snapshot, line, seconds = replay(config, traffic, cap)
         reference = reference or snapshot
         same = snapshot == reference
         failed |= not same
