@@ -31,6 +31,7 @@ from schemas.measurements import (
     Residual,
     ResidualsState,
 )
+from schemas.optimise import OptimiseResult
 from schemas.summary import SummaryMessage
 
 OUT_DIR = Path(__file__).resolve().parent / "json"
@@ -56,6 +57,7 @@ MODELS: dict[str, type[BaseModel]] = {
     "summary_message": SummaryMessage,
     "alarm_message": AlarmMessage,
     "alarm_state": AlarmState,
+    "optimise_result": OptimiseResult,
 }
 
 

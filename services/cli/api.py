@@ -13,11 +13,12 @@ from typing import Any
 from pydantic import ValidationError
 
 from services.api import ApiServer, ApiServerError, ApiSettings, ZenohSource, create_app, parse_http
-from services.cli.daemon import configs_from_args
+from services.cli.daemon import add_fleet_arguments, configs_from_args
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, joined_settings
 from services.daemon.daemon import DaemonError
+from twin.ensemble import with_members
 
 DEFAULT_API_HTTP = "127.0.0.1:8001"
 """Default address of an API process (the daemon's own API defaults to port 8000)."""
@@ -61,9 +62,10 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "changes is the daemon's command key, read from LUBTWIN_COMMAND_KEY.",
     )
     parser.add_argument(
-        "--config", action="append", required=True, metavar="LINE",
+        "--config", action="append", default=None, metavar="LINE",
         help="the line config the daemon serves (path or name in configs/lines/); repeatable",
     )
+    add_fleet_arguments(parser, serving=False)
     parser.add_argument(
         "--as-line", default=None, metavar="NAME",
         help="the name the daemon serves the (single) config under",
@@ -97,7 +99,9 @@ def command(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM."""
     try:
         host, port = parse_http(args.http)
-        configs = configs_from_args(args)
+        # the daemon's default ensemble (twin.ensemble.with_members: a config's own value
+        # wins), so this process restores the daemon's state with its members
+        configs = [with_members(c, None) for c in configs_from_args(args)]
     except (ValueError, DaemonError) as exc:
         return fail("api", exc)
     try:

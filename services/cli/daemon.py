@@ -14,6 +14,7 @@ from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_endpoints, zenoh_settings
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import JournalError
+from services.daemon.multi import FleetDaemon, network_share, parse_share
 from services.daemon.settings import DaemonSettings
 from services.daemon.state_lock import StateDirLocked
 
@@ -27,9 +28,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "commands is read from the environment (LUBTWIN_COMMAND_KEY), never from arguments.",
     )
     parser.add_argument(
-        "--config", action="append", required=True, metavar="LINE",
-        help="line config (path or name in configs/lines/); repeat for several lines",
+        "--config", action="append", default=None, metavar="LINE",
+        help="line config (path or name in configs/lines/); repeat for several lines, which "
+        "then share one journal in --state-dir",
     )
+    add_fleet_arguments(parser)
     parser.add_argument(
         "--state-dir", type=Path, default=None, metavar="DIR",
         help="journal, snapshots and (unless --log-dir) MCAP logs (default ./state)",
@@ -58,6 +61,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     parser.add_argument("--no-mcap-log", action="store_true", help="do not log to MCAP")
     parser.add_argument(
+        "--ensemble-members", type=int, default=None, metavar="N",
+        help="assimilation ensemble members per line, 0..64 (0: off; default: the line "
+        "config's parameters.ensemble.members if set, else 16; LUBTWIN_ENSEMBLE_MEMBERS)",
+    )
+    parser.add_argument(
         "--reorder-window", type=float, default=None, metavar="S",
         help="event time within which a late event is put in its place (default 120 s)",
     )
@@ -74,6 +82,12 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         help="keep a track's full state for roll-back every K history items, 1..1024 "
         "(default 16; LUBTWIN_CHECKPOINT_EVERY): less memory per item, a late event "
         "re-applies up to K - 1 items more; the result is the same for every K",
+    )
+    parser.add_argument(
+        "--reading-horizon-h", type=float, default=None, metavar="H",
+        help="event time behind the watermark within which a late field reading is predicted "
+        "from the state as of its time (default 48 h; LUBTWIN_READING_HORIZON_S in s); older "
+        "ones from the newest state, marked as_of arrival; 0: none",
     )
     parser.add_argument(
         "--confirm-timeout", type=float, default=None, metavar="S",
@@ -143,6 +157,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         help=f"serve the REST API here, in this process (port 0: a free port); default "
         f"{DEFAULT_HTTP}, and if that is taken the daemon runs without the API and says so",
     )
+    parser.add_argument(
+        "--standby", action="store_true",
+        help="run as the hot standby of the line's daemon (README, Hot standby): follow it with "
+        "an own --state-dir, publish nothing, take over when its token goes (LUBTWIN_STANDBY)",
+    )
     parser.add_argument("--no-http", action="store_true", help="do not serve the REST API")
     parser.add_argument(
         "--alarm-traction-mu", type=float, default=None, metavar="MU",
@@ -173,11 +192,14 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["reorder_window_s"] = args.reorder_window
     if args.dispense_wait is not None:
         changes["dispense_wait_s"] = args.dispense_wait
+    if args.reading_horizon_h is not None:
+        changes["reading_horizon_s"] = args.reading_horizon_h * 3600.0
     if args.from_mcap is not None:
         changes["from_mcap"] = args.from_mcap
     options = {
         "dedupe_horizon": "dedupe_horizon_s", "snapshots_keep": "snapshots_keep",
         "confirm_timeout": "confirm_timeout_s", "checkpoint_every": "checkpoint_every",
+        "ensemble_members": "ensemble_members",
         "max_future_skew": "max_future_skew_s", "max_past_age": "max_past_age_s",
         "queue_max": "queue_max", "queue_block": "queue_block_s",
         "log_keep_days": "log_keep_days", "log_max_mb": "log_max_mb",
@@ -204,11 +226,66 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         changes["mcap_log"] = False
     if args.no_alarms:
         changes["alarms"] = False
+    if args.standby:
+        changes["standby"] = True
     return DaemonSettings.model_validate({**base.model_dump(), **changes})
+
+
+def add_fleet_arguments(parser: argparse.ArgumentParser, *, serving: bool = True) -> None:
+    """``--line``, ``--network``, ``--share``: the lines of a fleet (``services.daemon.multi``).
+
+    ``serving``: the daemon's wording (each line its own state directory); else the API's.
+    """
+    own = (" served with its own journal and state directory <state-dir>/<line id>"
+           if serving else " the API serves")
+    parser.add_argument(
+        "--line", action="append", default=None, metavar="LINE",
+        help=f"a line config (path or name in configs/lines/){own}; repeatable",
+    )
+    parser.add_argument(
+        "--network", type=Path, default=None, metavar="DIR",
+        help="the lines of a network directory (DIR/lines/*.yaml), all or --share K/N of them",
+    )
+    parser.add_argument(
+        "--share", default=None, metavar="K/N",
+        help="with --network: the K-th of N shares of its lines, balanced by track length "
+        "(every process computes the same split)",
+    )
+
+
+def fleet_configs(args: argparse.Namespace) -> list[LineConfig] | None:
+    """The configs of ``--line``/``--network [--share]``; None if neither is given."""
+    # getattr: a namespace built by hand (tests, other subcommands) may have only --config
+    lines = getattr(args, "line", None) or []
+    network, share = getattr(args, "network", None), getattr(args, "share", None)
+    if share is not None and network is None:
+        raise DaemonError("--share K/N splits the lines of --network DIR: give --network too")
+    if not lines and network is None:
+        return None
+    if args.config:
+        raise DaemonError(
+            "give the lines either with --config or with --line/--network, not both (a "
+            "daemon keeps --config lines in one journal, --line/--network lines each in its "
+            "own state directory)"
+        )
+    if args.as_line is not None:
+        raise DaemonError("--as-line renames the one line of a single --config")
+    try:
+        configs = [load_line(name) for name in lines]
+        if network is not None:
+            configs += network_share(network, parse_share(share or "1/1"))
+    except ValueError as exc:  # ConfigError and a bad --share are ValueErrors
+        raise DaemonError(str(exc)) from None
+    return configs
 
 
 def configs_from_args(args: argparse.Namespace) -> list[LineConfig]:
     """The line configs, renamed with ``--as-line`` where asked."""
+    fleet = fleet_configs(args)
+    if fleet is not None:
+        return fleet
+    if not args.config:
+        raise DaemonError("give the lines: --config LINE, --line LINE or --network DIR")
     configs = [load_line(name) for name in args.config]
     if args.as_line is not None:
         if len(configs) != 1:
@@ -262,13 +339,23 @@ def command(args: argparse.Namespace) -> int:
         settings = settings_from_args(args)
     except ValueError as exc:  # a setting out of its bounds: pydantic names it and why
         return fail("daemon", exc)
-    configs = configs_from_args(args)
+    try:
+        configs = configs_from_args(args)
+    except (DaemonError, ValueError) as exc:
+        return fail("daemon", exc)
+    if fleet_configs(args) is not None:
+        if args.http is not None:
+            return fail("daemon", "--http: a daemon of --line/--network lines serves no API "
+                        "in its process; run `lubtwin api --network DIR` (or --line ...) "
+                        "connected to the same routers")
+        return run_fleet(settings, configs)
     with stop_on_signals() as stop:
         try:
             daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
         except START_ERRORS as exc:
             return fail("daemon", exc)
-        print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}", flush=True)
+        role = "" if daemon.standby is None else f" (hot standby of {daemon.standby.leader})"
+        print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}{role}", flush=True)
         print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}", flush=True)
         if server is not None:
             print(f"lubtwin daemon: API on {server.url} (docs at {server.url}/docs)", flush=True)
@@ -278,5 +365,24 @@ def command(args: argparse.Namespace) -> int:
             if server is not None:
                 server.stop()
             daemon.stop()
+    print("lubtwin daemon stopped, state saved", flush=True)
+    return 0
+
+
+def run_fleet(settings: DaemonSettings, configs: list[LineConfig]) -> int:
+    """Serve the lines each in its own state directory on one session, until a signal."""
+    with stop_on_signals() as stop:
+        try:
+            fleet = FleetDaemon(settings, configs)
+            fleet.start()
+        except START_ERRORS as exc:
+            return fail("daemon", exc)
+        print(f"lubtwin daemon ready: lines {', '.join(fleet.lines)}", flush=True)
+        print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}; each line's state in "
+              f"{settings.state_dir}/<line>", flush=True)
+        try:
+            wait_until(stop)
+        finally:
+            fleet.stop()
     print("lubtwin daemon stopped, state saved", flush=True)
     return 0

@@ -19,10 +19,11 @@ from twin.model import TrackState
 def state_bytes(state: TrackState) -> int:
     """Bytes a pre-state holds, estimated: its rail arrays plus 1 KiB of the rest.
 
-    The rail arrays are the gauge face's and the top of rail's (``tor_mg``; empty while the
-    top of rail is clean).
+    The rail arrays are the gauge face's, the top of rail's (``tor_mg``; empty while the
+    top of rail is clean) and the ensemble's members (``members``; empty with it off): with
+    16 members a pre-state weighs about 9 times more, so the byte cap keeps fewer items.
     """
-    arrays = [*state.rail_mg.values(), *state.tor_mg.values()]
+    arrays = [*state.rail_mg.values(), *state.tor_mg.values(), *state.members.values()]
     return sum(int(a.nbytes) for a in arrays) + 1024
 
 NS = 1_000_000_000
@@ -262,6 +263,7 @@ class History:
     def prune(
         self, window_start_ns: int, forget_before_ns: int,
         ensure_pre: Callable[[str, int], None] | None = None,
+        forget: Callable[[str, list[AppliedItem]], None] | None = None,
     ) -> None:
         """Drop items older than the window (the newest of a track stays) and old trains.
 
@@ -269,7 +271,9 @@ class History:
         drops its oldest items too; what sorts before them is late from then on (``cut_keys``).
         The first item kept must hold its pre-state: ``ensure_pre(track, index)`` gives it one
         (re-applying from the checkpoint before it) when it is not a checkpoint (without it, as
-        for a bare history of inputs, the items are only dropped).
+        for a bare history of inputs, the items are only dropped). ``forget(track, items)`` is
+        given the items dropped, oldest first, before they go (the reading horizon keeps them,
+        ``services.core.reading_horizon``).
         """
         for track, history in self.tracks.items():
             cut = 0
@@ -286,6 +290,8 @@ class History:
             if cut:
                 if history[cut].pre is None and ensure_pre is not None:
                     ensure_pre(track, cut)
+                if forget is not None:
+                    forget(track, history[:cut])
                 for item in history[:cut]:
                     if item.passage is not None:
                         train = item.passage.train_id

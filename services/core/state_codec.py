@@ -6,9 +6,10 @@ sequence number, watermark, seen ids with their event times (the dedupe horizon 
 them), counters, pending dispenses, the roll-back history, the trains applied and past,
 lubricator health, desired and reported settings (``services.core.device``), the residuals
 of field readings (``services.core.residuals``, once there is one; a history item of a reading
-carries it as ``measurement``); and
-``model_version`` (``twin.model_version``). The model part carries the fleet's wheels and each
-track's grease ledger with its zones' ledgers, every pre-state its track's ledger (snapshot
+carries it as ``measurement``), the reading horizon (``services.core.reading_horizon``, its
+pre-states' arrays under ``horizon/<track>/<k>/<rail>``); and ``model_version``
+(``twin.model_version``). The model part carries the fleet's wheels and each track's grease
+ledger with its zones' ledgers, every pre-state its track's ledger (snapshot
 format 4, ``twin.model.SNAPSHOT_FORMAT``, with the top of rail: its arrays ``tor_<i>`` in the
 model, ``pre/<track>/<k>/tor_<rail>`` in the pre-states; a format-1 snapshot is migrated with
 clean wheels, formats 1 and 2 with zones opening on their rails, formats 1-3 with a clean top
@@ -35,18 +36,36 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.measurements import EnergyAttributionReport, MeasurementEvent
+from schemas.parameters import MAX_ENSEMBLE_MEMBERS
 from services.core.device import DeviceSettings
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.history import AppliedItem, SeenIds
 from services.core.outputs import Counters
+from services.core.reading_horizon import (
+    HorizonItem,
+    HorizonSegment,
+    ReadingHorizon,
+    item_bytes,
+)
 from services.core.residuals import ResidualStore
 from twin.climate import TrackClimate
+from twin.ensemble import PERTURBED
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.line_model import LineModel
-from twin.model import Ledger, TrackState, TwinError, TwinModel, TwinSnapshot
+from twin.model import (
+    Ledger,
+    TrackState,
+    TwinError,
+    TwinModel,
+    TwinSnapshot,
+    wheels_from_meta,
+    wheels_to_meta,
+)
 from twin.model_version import MODEL_HISTORY, MODEL_VERSION
 
+NORMALS_MOST = MAX_ENSEMBLE_MEMBERS * len(PERTURBED) * 8 + 4096
+"""Most bytes of the ensemble's normals in a model snapshot (``twin.ensemble``)."""
 _NOT_A_STATE = (
     ValueError, KeyError, TypeError, IndexError, AttributeError, EOFError, OSError,
     zipfile.BadZipFile,
@@ -94,11 +113,16 @@ EXPANSION_SLACK = 64 * 1024
 MAX_MEMBERS = 1_000_000
 """Most members of a state archive (the roll-back pre-states, two rails each)."""
 
-_PRE = re.compile(r"^pre/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
+_PRE = re.compile(r"^(?:pre|horizon)/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
+"""A roll-back pre-state's array (``pre/``) or a reading horizon's (``horizon/``)."""
 _RAIL = re.compile(r"^(?:rail|tor)_(\d{1,6})\.npy$")
+_ENSEMBLE = re.compile(r"^ens_(\d{1,6})\.npy$")
 TOR_PREFIX = "tor_"
 """A pre-state's top-of-rail array of rail ``r`` is ``pre/<track>/<k>/tor_<r>`` (format 4)."""
-_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS))
+ENSEMBLE_PREFIX = "ens_"
+"""A pre-state's ensemble members of rail ``r`` (members x segments) are
+``pre/<track>/<k>/ens_<r>`` (format 5, ``twin.ensemble``; absent with the ensemble off)."""
+_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
 
 
 def _check_npz(
@@ -180,8 +204,12 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
     if line is None:
         return
     rail_bytes = {t: g.n_segments * 8 + NPY_HEADER_MAX for t, g in line.geometry.items()}
-    # the model: its header, and two arrays per rail of the line (gauge face, top of rail)
-    model_most = MAX_META_BYTES + NPY_HEADER_MAX + 4 * sum(rail_bytes.values())
+    # the model: its header, two arrays per rail of the line (gauge face, top of rail) and
+    # the ensemble's members of each rail (at most MAX_ENSEMBLE_MEMBERS rows) and normals
+    model_most = (
+        MAX_META_BYTES + NPY_HEADER_MAX + (4 + 2 * MAX_ENSEMBLE_MEMBERS) * sum(rail_bytes.values())
+        + NORMALS_MOST
+    )
 
     def this_line(name: str) -> int | None:
         if name == "meta.npy":
@@ -191,11 +219,16 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
         found = _PRE.match(name)
         if found is None or found.group(3) not in _PRE_MEMBERS:
             return None
-        return rail_bytes.get(found.group(1))
+        most = rail_bytes.get(found.group(1))
+        if most is not None and found.group(3).startswith(ENSEMBLE_PREFIX):
+            return MAX_ENSEMBLE_MEMBERS * most
+        return most
 
     def pre_segments(name: str) -> int | None:
         found = _PRE.match(name)
-        return None if found is None else line.geometry[found.group(1)].n_segments
+        if found is None or found.group(3).startswith(ENSEMBLE_PREFIX):
+            return None  # members x segments: sized by the limit, shaped when restored
+        return line.geometry[found.group(1)].n_segments
 
     _check_npz(data, this_line, "the state", line, pre_segments)
 
@@ -208,10 +241,12 @@ def _check_model(data: bytes, line: LineModel) -> None:
     def limit(name: str) -> int | None:
         if name == "meta.npy":
             return MAX_META_BYTES + NPY_HEADER_MAX
-        found = _RAIL.match(name)
+        if name == "ens_normals.npy":
+            return NORMALS_MOST
+        found = _RAIL.match(name) or _ENSEMBLE.match(name)
         if found is None or int(found.group(1)) >= len(rails):
             return None
-        return max(rails)
+        return max(rails) * (MAX_ENSEMBLE_MEMBERS if name.startswith(ENSEMBLE_PREFIX) else 1)
 
     sizes = sorted({g.n_segments for g in line.geometry.values()})
 
@@ -294,6 +329,8 @@ def encode_handler(handler: TwinHandler) -> bytes:
                     arrays[f"{pre_key}/{rail}"] = array
                 for rail, array in item.pre.tor_mg.items():
                     arrays[f"{pre_key}/{TOR_PREFIX}{rail}"] = array
+                for rail, array in item.pre.members.items():
+                    arrays[f"{pre_key}/{ENSEMBLE_PREFIX}{rail}"] = array
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
@@ -303,15 +340,7 @@ def encode_handler(handler: TwinHandler) -> bytes:
                 # a field reading's item only (states without readings keep their bytes)
                 **({"measurement": item.measurement.model_dump(mode="json")}
                    if item.measurement is not None else {}),
-                "pre": None if item.pre is None else {
-                    "key": pre_key,
-                    "trains_seen": item.pre.trains_seen,
-                    "reservoir_g": {lub: v.hex() for lub, v in item.pre.reservoir_g.items()},
-                    "passages": item.pre.passages,
-                    "ledger": item.pre.ledger.to_meta(),
-                    "climate": item.pre.climate.to_json(),
-                    "tor_ledger": item.pre.tor_ledger.to_meta(),
-                },
+                "pre": None if item.pre is None or pre_key is None else _pre_meta(item.pre, pre_key),
             })
         history[track] = rows
     meta = {
@@ -340,6 +369,9 @@ def encode_handler(handler: TwinHandler) -> bytes:
         **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
         **({"energy": [r.model_dump(mode="json") for r in handler.energy.values()]}
            if handler.energy else {}),
+        # the reading horizon (services.core.reading_horizon); always written, so a state
+        # without one is known to be older than the horizon (its forgotten changes are gone)
+        "horizon": _horizon_meta(handler.horizon, arrays),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -359,6 +391,7 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
             if track not in memory.tracks:
                 raise KeyError(f"history of track {track!r}, which the line does not have")
             memory.tracks[track] = [_item(track, row, npz) for row in rows]
+        _restore_horizon(handler, meta, npz)
     handler.seq = meta["seq"]
     handler.timeline.watermark_ns = meta["watermark_ns"]
     handler.seen_ids = SeenIds(
@@ -388,32 +421,97 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
     return handler
 
 
+def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) -> dict[str, Any]:
+    """The horizon's JSON form; its pre-states' arrays go into ``arrays`` (``horizon/...``)."""
+    out: dict[str, Any] = {}
+    for track, held in horizon.tracks.items():
+        if not held.segments and held.floor_key is None:
+            continue
+        segments = []
+        for k, segment in enumerate(held.segments):
+            key = f"horizon/{track}/{k}"
+            for rail, array in segment.pre.rail_mg.items():
+                arrays[f"{key}/{rail}"] = array
+            for rail, array in segment.pre.tor_mg.items():
+                arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
+            for rail, array in segment.pre.members.items():
+                arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
+            segments.append({"pre": _pre_meta(segment.pre, key), "items": [
+                {
+                    "key": list(item.key),
+                    "passage": None if item.passage is None else asdict(item.passage),
+                    "dispenses": [asdict(d) for d in item.dispenses],
+                    "weather": None if item.weather is None else asdict(item.weather),
+                    "wheels_in": None if item.wheels_in is None
+                    else wheels_to_meta({"": [item.wheels_in]})[""][0],
+                    **({"measurement": item.measurement.model_dump(mode="json")}
+                       if item.measurement is not None else {}),
+                }
+                for item in segment.items
+            ]})
+        out[track] = {
+            "floor_key": None if held.floor_key is None else list(held.floor_key),
+            "segments": segments,
+        }
+    return out
+
+
+def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any) -> None:
+    """The horizon of ``_horizon_meta``; a state without one has a horizon from its history on.
+
+    Such a state (saved before the horizon existed) cannot rebuild what it forgot: a reading
+    before its first history item is beyond the horizon (``floor_key``).
+    """
+    horizon = handler.horizon
+    meta = state_meta.get("horizon")
+    if meta is None:
+        if state_meta["seq"]:
+            for track, held in horizon.tracks.items():
+                items = handler.history.tracks[track]
+                first = items[0].key if items else (int(state_meta["watermark_ns"]), 0)
+                held.floor_key = (first[0], first[1] - 1)
+        return
+    for track, row in meta.items():
+        if track not in horizon.tracks:
+            raise KeyError(f"reading horizon of track {track!r}, which the line does not have")
+        held = horizon.tracks[track]
+        floor = row["floor_key"]
+        held.floor_key = None if floor is None else (int(floor[0]), int(floor[1]))
+        for segment_row in row["segments"]:
+            segment = HorizonSegment(_pre_state(track, segment_row["pre"], npz))
+            for item in segment_row["items"]:
+                wheels = item["wheels_in"]
+                segment.items.append(HorizonItem(
+                    (int(item["key"][0]), int(item["key"][1])),
+                    None if item["passage"] is None else Passage(**item["passage"]),
+                    tuple(_dispense(d) for d in item["dispenses"]),
+                    None if item["weather"] is None else Weather(**item["weather"]),
+                    None if wheels is None else wheels_from_meta({"": [wheels]})[""][0],
+                    None if item.get("measurement") is None
+                    else MeasurementEvent.model_validate(item["measurement"]).root,
+                ))
+            if not segment.items:
+                raise ValueError(f"reading horizon of {track}: a segment without items")
+            held.segments.append(segment)
+            held.held_bytes += segment.bytes()
+            held.item_bytes += sum(item_bytes(i) for i in segment.items)
+
+
+def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:
+    """A pre-state's JSON form, its arrays stored under ``key`` (exact floats)."""
+    return {
+        "key": key,
+        "trains_seen": pre.trains_seen,
+        "reservoir_g": {lub: v.hex() for lub, v in pre.reservoir_g.items()},
+        "passages": pre.passages,
+        "ledger": pre.ledger.to_meta(),
+        "climate": pre.climate.to_json(),
+        "tor_ledger": pre.tor_ledger.to_meta(),
+    }
+
+
 def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
-    pre = None
-    if row["pre"] is not None:
-        key = row["pre"]["key"]
-        pre = TrackState(
-            track=track,
-            rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
-            trains_seen=row["pre"]["trains_seen"],
-            reservoir_g={lub: float.fromhex(v) for lub, v in row["pre"]["reservoir_g"].items()},
-            passages=row["pre"]["passages"],
-            ledger=Ledger(),
-            climate=TrackClimate.from_json(row["pre"].get("climate")),
-            # before format 4: no top-of-rail arrays, a clean top of rail (twin.model)
-            tor_mg={
-                rail: np.array(npz[f"{key}/{TOR_PREFIX}{rail}"]) for rail in RAILS
-                if f"{key}/{TOR_PREFIX}{rail}" in npz.files
-            },
-            tor_ledger=(
-                Ledger.from_meta(row["pre"]["tor_ledger"]) if "tor_ledger" in row["pre"] else Ledger()
-            ),
-        )
-        # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
-        pre.ledger = (
-            Ledger.from_meta(row["pre"]["ledger"]) if "ledger" in row["pre"]
-            else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
-        )
+    pre = None if row["pre"] is None else _pre_state(track, row["pre"], npz)
     return AppliedItem(
         row["time_ns"], row["order"],
         None if row["passage"] is None else Passage(**row["passage"]),
@@ -423,6 +521,37 @@ def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
         None if row.get("measurement") is None
         else MeasurementEvent.model_validate(row["measurement"]).root,
     )
+
+
+def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
+    """The pre-state of ``_pre_meta``, its arrays read from ``npz``."""
+    key = meta["key"]
+    pre = TrackState(
+        track=track,
+        rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
+        trains_seen=meta["trains_seen"],
+        reservoir_g={lub: float.fromhex(v) for lub, v in meta["reservoir_g"].items()},
+        passages=meta["passages"],
+        ledger=Ledger(),
+        climate=TrackClimate.from_json(meta.get("climate")),
+        # before format 4: no top-of-rail arrays, a clean top of rail (twin.model)
+        tor_mg={
+            rail: np.array(npz[f"{key}/{TOR_PREFIX}{rail}"]) for rail in RAILS
+            if f"{key}/{TOR_PREFIX}{rail}" in npz.files
+        },
+        tor_ledger=Ledger.from_meta(meta["tor_ledger"]) if "tor_ledger" in meta else Ledger(),
+        # with the ensemble on (format 5); a pre-state without members is drawn around
+        members={
+            rail: np.array(npz[f"{key}/{ENSEMBLE_PREFIX}{rail}"], dtype=np.float64)
+            for rail in RAILS if f"{key}/{ENSEMBLE_PREFIX}{rail}" in npz.files
+        },
+    )
+    # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
+    pre.ledger = (
+        Ledger.from_meta(meta["ledger"]) if "ledger" in meta
+        else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
+    )
+    return pre
 
 
 def _dispense(data: dict[str, Any]) -> Dispense:

@@ -12,10 +12,12 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.alarms import AlarmThresholds
 from schemas.events import KEY_ID
+from schemas.parameters import MAX_ENSEMBLE_MEMBERS
 from services.bus.auth import CommandKey
 from services.bus.settings import ZenohSettings
 from services.core.device import CONFIRM_TIMEOUT_S
 from services.core.history import CHECKPOINT_EVERY, DEDUPE_HORIZON_S, MAX_CHECKPOINT_EVERY
+from services.core.reading_horizon import READING_HORIZON_S
 from services.daemon.journal import COMPACT_MAX_ROWS
 
 
@@ -42,12 +44,25 @@ class DaemonSettings(BaseSettings):
         "re-send is recognised as a duplicate (s). Default 7 days: longer than any plausible "
         "re-send (a wayside unit storing through a long weekend's outage); older ids expire.",
     )
+    ensemble_members: int | None = Field(
+        None, ge=0, le=MAX_ENSEMBLE_MEMBERS,
+        description="Assimilation ensemble members of every line (twin.ensemble; 0: off, "
+        "readings then only get residuals). None: the line config's parameters.ensemble."
+        "members where it sets one, else DAEMON_ENSEMBLE_MEMBERS (16).",
+    )
     checkpoint_every: int = Field(
         CHECKPOINT_EVERY, ge=1, le=MAX_CHECKPOINT_EVERY,
         description="Keep a track's full state for roll-back every this many history items "
         "(an engineering choice, services.core.history.CHECKPOINT_EVERY): the history's memory "
         "is about 1/K of a pre-state per item, a late event re-applies at most K - 1 items "
         "more. Every value gives the same result; 1 keeps a state on every item.",
+    )
+    reading_horizon_s: float = Field(
+        READING_HORIZON_S, ge=0.0, le=30 * 86_400.0,
+        description="Event time behind the watermark within which a late field reading is "
+        "predicted from the state as of its time (s; services.core.reading_horizon). Default "
+        "48 h: a campaign imported the same day or the next. Older: from the newest state, "
+        "marked as_of 'arrival' and counted. 0 keeps no horizon.",
     )
     confirm_timeout_s: float = Field(
         CONFIRM_TIMEOUT_S, ge=1.0, le=7 * 86_400.0,
@@ -134,6 +149,22 @@ class DaemonSettings(BaseSettings):
     liveliness_timeout_s: float = Field(
         1.0, gt=0.0, le=60.0,
         description="How long to look for another daemon owning a line at start (s).",
+    )
+    standby: bool = Field(
+        False,
+        description="Run as the hot standby of the line's leader (services.daemon.standby): "
+        "follow its events in its ack order, journal them, publish nothing; take over when "
+        "its liveliness token goes.",
+    )
+    standby_gap_s: float = Field(
+        2.0, gt=0.0, le=600.0,
+        description="How long a standby waits for the event of an ack before it loads the "
+        "leader's exact state instead, and at take-over for events the leader acked still in "
+        "flight (s). An engineering choice: loopback and LAN deliver within milliseconds.",
+    )
+    standby_wait_s: float = Field(
+        30.0, ge=0.0, le=3600.0,
+        description="How long a standby waits at start for a leader to follow (s), then exits.",
     )
     batch_max: int = Field(256, ge=1, le=100_000, description="Messages per journal commit.")
     log_dir: Path | None = Field(

@@ -16,6 +16,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import zenoh
 from pydantic import SecretStr, ValidationError
 from typing_extensions import override
@@ -73,7 +74,10 @@ class ZenohSource(TwinSource):
             if self.session is not None:
                 return
             lines = {c.id: LineModel(c) for c in self.configs}
-            for line in lines.values():
+            # the JIT is compiled once per process: one line warms it. The other lines'
+            # contact caches (about 0.8 MB per km of track) are built when first used, so an
+            # API of a whole network does not hold every line's before it is asked
+            for line in list(lines.values())[:1]:
                 warm_up(line)
             self.session = zenoh.open(self.zenoh_settings.zenoh_config())
             self._lines = lines
@@ -218,9 +222,11 @@ class ZenohSource(TwinSource):
         except BusClientError as exc:
             raise Unavailable(str(exc)) from None
         meta = values["mu"][0]
+        spread = values.get("mu_spread")
         return RailField(
             meta.seq, meta.event_time_ns, values["mu"][1], values["lubricant_mg"][1],
             values["adhesion_mu"][1],
+            None if spread is None else spread[1].astype(np.float64).reshape(3, -1),
         )
 
     @override
