@@ -179,7 +179,7 @@ def main() -> None:
             proc.wait(timeout=30)
     p50, p99 = np.percentile(lat, [50, 99])
     every = "default" if args.checkpoint_every is None else args.checkpoint_every
-    members = "16 (default)" if args.ensemble_members is None else args.ensemble_members
+    members = "0 (default)" if args.ensemble_members is None else args.ensemble_members
     print(f"daemon benchmark, demo line, journal on (SQLite WAL, synchronous=FULL), cpus={os.cpu_count()}, "
           f"checkpoint every {every}, ensemble members {members}")
     print(f"  latency publish passage -> mu field at {args.rate:g} passages/s over {len(lat)} passages:")

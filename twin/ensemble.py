@@ -48,8 +48,13 @@ QUANTILES = (0.1, 0.5, 0.9)
 its default linear interpolation between order statistics)."""
 
 
-DAEMON_ENSEMBLE_MEMBERS = 16
-"""Members the daemon runs on a line whose config sets none (``--ensemble-members``)."""
+DAEMON_ENSEMBLE_MEMBERS = 0
+"""Members the daemon runs on a line whose config sets none (``--ensemble-members``).
+
+0: assimilation is opt-in. With 16 members the daemon's passage -> mu p99 on this 2-core
+machine was 114 ms and its throughput 45 passages/s (0 members: 20.8 ms, 106/s;
+``benchmarks/daemon.py``), and the fleet and standby paths are not yet tested with members:
+turn it on per line (``parameters.ensemble.members``) or with ``--ensemble-members 16``."""
 
 
 def with_members(config: LineConfig, members: int | None) -> LineConfig:

@@ -63,7 +63,7 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.add_argument(
         "--ensemble-members", type=int, default=None, metavar="N",
         help="assimilation ensemble members per line, 0..64 (0: off; default: the line "
-        "config's parameters.ensemble.members if set, else 16; LUBTWIN_ENSEMBLE_MEMBERS)",
+        "config's parameters.ensemble.members if set, else 0: off; LUBTWIN_ENSEMBLE_MEMBERS)",
     )
     parser.add_argument(
         "--reorder-window", type=float, default=None, metavar="S",

@@ -48,7 +48,7 @@ class DaemonSettings(BaseSettings):
         None, ge=0, le=MAX_ENSEMBLE_MEMBERS,
         description="Assimilation ensemble members of every line (twin.ensemble; 0: off, "
         "readings then only get residuals). None: the line config's parameters.ensemble."
-        "members where it sets one, else DAEMON_ENSEMBLE_MEMBERS (16).",
+        "members where it sets one, else DAEMON_ENSEMBLE_MEMBERS (0: off).",
     )
     checkpoint_every: int = Field(
         CHECKPOINT_EVERY, ge=1, le=MAX_CHECKPOINT_EVERY,

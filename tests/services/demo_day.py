@@ -22,7 +22,7 @@ def demo_line() -> LineModel:
 
 @cache
 def daemon_line() -> LineModel:
-    """The demo line as a daemon runs it: with its default assimilation ensemble (16 members,
+    """The demo line as a daemon runs it: with its default assimilation ensemble (none by default,
     ``twin.ensemble.with_members``), so a reference handler's state equals the daemon's."""
     return LineModel(with_members(load_line("demo"), None))
 

@@ -11,15 +11,17 @@ nothing (``_correct_at_arrival``), and is counted.
 import json
 from functools import cache
 
+from schemas.loading import load_line
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.state_codec import restore_handler
 from tests.services.core.test_reading_horizon import day
 from tests.services.core.test_weather import event_time, feed
-from tests.services.demo_day import daemon_line
+from twin.ensemble import with_members
+from twin.line_model import LineModel
 from twin.model import TwinModel
 
 NS = 10**9
-LINE = daemon_line()  # the demo line with the daemon's 16-member ensemble
+LINE = LineModel(with_members(load_line("demo"), 16))  # the demo line, 16 members
 HOURS = 5.0
 
 
