@@ -36,6 +36,7 @@ def running(tmp_path: Path) -> Iterator[tuple[Daemon, zenoh.Session]]:
     port = free_port()
     settings = DaemonSettings(
         state_dir=tmp_path / "state", zenoh=listen_settings(port), command_key=DAEMON_KEY,
+        ensemble_members=16,  # the spread's encoding too (the ensemble is opt-in)
     )
     daemon = Daemon(settings, [load_line("demo")])
     daemon.start()
@@ -48,7 +49,7 @@ def running(tmp_path: Path) -> Iterator[tuple[Daemon, zenoh.Session]]:
 
 
 FIELD_PREFIXES = ("lubtwin/demo/friction/", "lubtwin/demo/lubricant/", "lubtwin/demo/adhesion/",
-                  "lubtwin/demo/friction_spread/")  # the ensemble's spread (daemon default)
+                  "lubtwin/demo/friction_spread/")  # the ensemble's spread (16 members here)
 
 
 def test_published_samples_and_query_replies_carry_their_encoding(
