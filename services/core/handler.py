@@ -344,20 +344,20 @@ class TwinHandler:
         update. Off (``EnsembleParameters.members`` 0) nothing changes (open loop).
         """
         reading = item.measurement
-        if reading is None or isinstance(reading, EnergyReading) or self.model.ensemble is None:
-            return
-        if assimilate(self.model, reading) is not None:
+        if reading is not None and self._reassimilate(self.model, track, reading):
             self._assimilated_tracks.add(track)
 
     @staticmethod
-    def _reassimilate(scratch: TwinModel, track: str, reading: Measurement) -> None:
-        """The reading horizon's re-apply of an assimilated reading on its scratch model.
+    def _reassimilate(model: TwinModel, track: str, reading: Measurement) -> bool:
+        """A reading's correction of ``model`` (with an ensemble); whether it changed it.
 
-        The horizon keeps a corrected reading as an item (``keep_readings``) and its
+        The live twin's (``_assimilate``) and the reading horizon's re-apply on its scratch
+        model: the horizon keeps a corrected reading as an item (``keep_readings``) and its
         pre-states carry the members, so the rebuilt state is corrected as the live one was.
         """
-        if not isinstance(reading, EnergyReading) and scratch.ensemble is not None:
-            assimilate(scratch, reading)
+        if isinstance(reading, EnergyReading) or model.ensemble is None:
+            return False
+        return assimilate(model, reading) is not None
 
     def _attribute_energy(self, track: str, reading: EnergyReading, model: TwinModel) -> None:
         """``P_rest`` of an energy reading attributed at the state it meets (kept, bounded).

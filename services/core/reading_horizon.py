@@ -65,7 +65,7 @@ handler snapshot's JSON header, which a restore accepts up to ``state_codec.MAX_
 (64 MiB); a quarter of it leaves the rest of the header its room. Over it, the oldest hour of
 any track goes first."""
 
-ReapplyReading = Callable[[TwinModel, str, Measurement], None]
+ReapplyReading = Callable[[TwinModel, str, Measurement], object]
 """Re-apply a reading's change of the state on a scratch model (assimilation only)."""
 
 

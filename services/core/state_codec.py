@@ -325,12 +325,7 @@ def encode_handler(handler: TwinHandler) -> bytes:
             pre_key = None
             if item.pre is not None:
                 pre_key = f"pre/{track}/{k}"
-                for rail, array in item.pre.rail_mg.items():
-                    arrays[f"{pre_key}/{rail}"] = array
-                for rail, array in item.pre.tor_mg.items():
-                    arrays[f"{pre_key}/{TOR_PREFIX}{rail}"] = array
-                for rail, array in item.pre.members.items():
-                    arrays[f"{pre_key}/{ENSEMBLE_PREFIX}{rail}"] = array
+                _pre_arrays(item.pre, pre_key, arrays)
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
@@ -430,12 +425,7 @@ def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) 
         segments = []
         for k, segment in enumerate(held.segments):
             key = f"horizon/{track}/{k}"
-            for rail, array in segment.pre.rail_mg.items():
-                arrays[f"{key}/{rail}"] = array
-            for rail, array in segment.pre.tor_mg.items():
-                arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
-            for rail, array in segment.pre.members.items():
-                arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
+            _pre_arrays(segment.pre, key, arrays)
             segments.append({"pre": _pre_meta(segment.pre, key), "items": [
                 {
                     "key": list(item.key),
@@ -495,6 +485,19 @@ def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any)
             held.segments.append(segment)
             held.held_bytes += segment.bytes()
             held.item_bytes += sum(item_bytes(i) for i in segment.items)
+
+
+def _pre_arrays(pre: TrackState, key: str, arrays: dict[str, npt.NDArray[Any]]) -> None:
+    """A pre-state's arrays into ``arrays`` under ``key`` (what ``_pre_state`` reads back).
+
+    The rails, the top of rail's and the ensemble members'.
+    """
+    for rail, array in pre.rail_mg.items():
+        arrays[f"{key}/{rail}"] = array
+    for rail, array in pre.tor_mg.items():
+        arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
+    for rail, array in pre.members.items():
+        arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
 
 
 def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:
