@@ -11,8 +11,13 @@ figures per reading:
    the corrected track's fields) and then the track's fields with the members' p10/p50/p90
    (``current_fields``): what the daemon publishes for it, the spread after the fields.
 
+With the parameter update on (the default ``parameters.ensemble.parameter_gain`` 0.2;
+``--parameter-gain 0`` turns it off), each reading also updates its track's members'
+parameters and rebuilds their kernels; the count of readings that moved them is printed.
+
 Target (issue 13): p95 <= 50 ms for assimilating one reading.
-Run: ``.venv/bin/python benchmarks/assimilation.py [--members 16] [--passages 150] [--readings 200]``.
+Run: ``.venv/bin/python benchmarks/assimilation.py [--members 16] [--passages 150] [--readings 200]
+[--parameter-gain G]``.
 """
 
 import argparse
@@ -28,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.workload import demo_traffic  # noqa: E402
+from schemas.line import LineConfig  # noqa: E402
 from schemas.loading import load_line  # noqa: E402
 from schemas.measurements import FrictionReading  # noqa: E402
 from services.core.handler import TwinHandler  # noqa: E402
@@ -56,15 +62,20 @@ def main() -> None:
     parser.add_argument("--members", type=int, default=16)
     parser.add_argument("--passages", type=int, default=150)
     parser.add_argument("--readings", type=int, default=200)
+    parser.add_argument("--parameter-gain", type=float, default=None,
+                        help="parameters.ensemble.parameter_gain (default: the config's, 0.2)")
     args = parser.parse_args()
-    line = LineModel(with_members(load_line("demo"), args.members))
+    raw = with_members(load_line("demo"), args.members).model_dump()
+    if args.parameter_gain is not None:
+        raw["parameters"]["ensemble"]["parameter_gain"] = args.parameter_gain
+    line = LineModel(LineConfig.model_validate(raw))
     handler = TwinHandler(TwinModel(line))
     for passage, dispenses in demo_traffic(args.passages):
         for payload in dispenses:
             handler.handle_raw("dispense", payload)
         handler.handle_raw("passage", passage_event(passage).model_dump_json().encode())
     rng = np.random.default_rng(1)
-    alone, whole, used = [], [], 0
+    alone, whole, used, moved = [], [], 0, 0
     for k, (track, rail, chainage) in enumerate(places(handler, rng, args.readings)):
         body = {
             "kind": "friction", "event_id": f"bench-{k}", "time_ns": handler.watermark_ns + 1,
@@ -75,8 +86,9 @@ def main() -> None:
         scratch = TwinModel.restore(line, handler.model.snapshot()) if k < 20 else None
         if scratch is not None:  # the update alone, on a copy (the handler's run stays as it is)
             start = time.perf_counter()
-            assimilate(scratch, reading)
+            analysis = assimilate(scratch, reading)
             alone.append(time.perf_counter() - start)
+            moved += analysis is not None and analysis.parameters_moved
         start = time.perf_counter()
         out = handler.handle_raw("measurement", json.dumps(body).encode())
         handler.current_fields(track)  # the spread, as the daemon publishes it after the fields
@@ -84,9 +96,12 @@ def main() -> None:
         used += bool(out.fields)
     a50, a95 = np.percentile(np.array(alone) * 1e3, [50, 95])
     w50, w95 = np.percentile(np.array(whole) * 1e3, [50, 95])
+    gain = line.params.ensemble.parameter_gain
     print(f"assimilation benchmark, demo line, {args.members} members, after {args.passages} "
-          f"passages, cpus={os.cpu_count()}")
-    print(f"  assimilate() alone over {len(alone)} readings: p50 {a50:.2f} ms   p95 {a95:.2f} ms")
+          f"passages, parameter update {'on, gain ' + str(gain) if gain > 0 else 'off'}, "
+          f"cpus={os.cpu_count()}, load {os.getloadavg()[0]:.1f}")
+    print(f"  assimilate() alone over {len(alone)} readings ({moved} moved the parameters): "
+          f"p50 {a50:.2f} ms   p95 {a95:.2f} ms")
     print(f"  handler answer and spread (parse .. residual .. update .. fields, p10/p50/p90) over "
           f"{len(whole)} readings ({used} corrected the state): p50 {w50:.2f} ms   "
           f"p95 {w95:.2f} ms   target p95 <= 50 ms: {'met' if w95 <= 50.0 else 'NOT met'}")

@@ -260,6 +260,9 @@ class TopOfRailParameters(ConfigModel):
         return self
 
 
+PerturbedName = Literal["k_consume_mg_per_j", "s_wheel", "c_per_mg", "mu_dry", "mu_lub"]
+"""A gauge-face parameter the ensemble perturbs (``twin.ensemble.PERTURBED``)."""
+
 MAX_ENSEMBLE_MEMBERS = 64
 """Most ensemble members a line may run (each is a full copy of the gauge-face rail state,
 advanced by the kernel at every passage: the cost grows linearly, ``benchmarks/daemon.py``)."""
@@ -319,6 +322,36 @@ class EnsembleParameters(ConfigModel):
         description="Gaspari-Cohn localisation half-width c along the chainage (m): a reading "
         "moves nothing beyond 2c (Gaspari & Cohn 1999, QJRMS 125:723, eq. 4.10); assumption "
         "(a curve's length).",
+    )
+    parameter_gain: float = Field(
+        0.2, ge=0.0, le=1.0,
+        description="Damping of the members' parameter update by a reading (-): the parameters "
+        "move by this share of the full Kalman step of the augmented state (Evensen 2009, IEEE "
+        "Control Syst. 29(3):83); 0: parameters are never updated. Assumption: 0.2, so one reading "
+        "moves them slowly and many readings are needed (twin.enkf.update_parameters).",
+    )
+    parameters_updated: list[PerturbedName] = Field(
+        default_factory=lambda: list[PerturbedName](["k_consume_mg_per_j", "s_wheel"]), max_length=5,
+        description="The perturbed parameters a reading updates (the others keep their draws). "
+        "Default: the consumption factor and the split, the two issue 13 calls the least known; "
+        "the friction law's c, mu_dry and mu_lub trade with the consumption along a valley a "
+        "friction reading cannot resolve (docs/model.md section 9) and stay as drawn.",
+    )
+    parameter_relaxation: float = Field(
+        0.5, ge=0.0, le=1.0,
+        description="Relaxation of the parameters' spread to its value before the update (-; "
+        "RTPS, Whitaker & Hamill 2012, MWR 140:3078, eq. 3: 0 none, 1 the spread never "
+        "shrinks). Assumption.",
+    )
+    parameter_spread_floor: float = Field(
+        0.2, ge=0.0, le=1.0,
+        description="Least spread of a parameter's members as a share of its prior spread (-), "
+        "so the spread never collapses and the parameters can follow a change. Assumption.",
+    )
+    parameter_bound_sd: float = Field(
+        4.0, gt=0.0, le=10.0,
+        description="How far a member's parameter may move from the line's value, in prior "
+        "standard deviations (-); inside the parameter's own range too. Assumption.",
     )
 
 

@@ -13,6 +13,7 @@ from pydantic import BaseModel, Field
 from schemas.alarms import AlarmMessage
 from schemas.lubricator import Controller
 from schemas.measurements import CurveResiduals
+from schemas.parameter_estimate import ParameterEstimateReport
 
 
 class ZoneSummary(BaseModel):
@@ -228,6 +229,11 @@ class SummaryMessage(BaseModel):
         default=None,
         description="The daemon's active alarms (schemas.alarms), by alarm_id; absent where "
         "no alarm monitor runs (offline replay, what-if).",
+    )
+    parameters: ParameterEstimateReport | None = Field(
+        default=None,
+        description="With the ensemble on: the members' parameter estimate (per track, the "
+        "line's, a config fragment; schemas.parameter_estimate); absent with it off.",
     )
     residuals: dict[str, dict[str, dict[str, CurveResiduals]]] | None = Field(
         default=None,

@@ -12,8 +12,13 @@ loss cause ``assimilated`` (negative: grease the reading added), so the mass bal
 Assimilated: friction readings of the gauge face (mu, sigma) and inspections of the gauge
 face that give a film (g/m, or a film class: the band's centre and width). Not assimilated:
 top-of-rail readings (the top of rail has no members), seen / not seen findings (a 0/1 value
-the filter's Gaussian update fits badly), energy readings. The parameters are not updated
-here: members keep their draws; a line's parameters change only by ``lubtwin calibrate``.
+the filter's Gaussian update fits badly), energy readings.
+
+The same reading updates the parameters of the track's members, slowly (state-parameter
+augmentation, ``twin.enkf.update_parameters``: damped gain, spread relaxed and floored,
+bounded), from the same prior predictions: the members' next passages run at them. The
+deterministic twin keeps the line's configured parameters; the members' estimate is published
+(``Ensemble.parameter_estimate``) for an operator to paste, as calibrate's.
 """
 
 from dataclasses import dataclass
@@ -22,7 +27,8 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.measurements import FrictionReading, Inspection
-from twin.enkf import distance_to_reading, gaspari_cohn, update_members
+from twin.enkf import distance_to_reading, gaspari_cohn, update_members, update_parameters
+from twin.ensemble import PERTURBED
 from twin.friction import friction_mu
 from twin.model import TwinModel
 from twin.observation import MG_PER_G, Reading, observe, reading_segments
@@ -45,6 +51,7 @@ class Analysis:
     prior_std: float  # the members' spread of that prediction (sd) before and after
     posterior_std: float
     added_mg: float  # to the deterministic rail (negative: removed)
+    parameters_moved: bool = False  # whether the members' parameters changed
 
 
 @dataclass(frozen=True)
@@ -104,7 +111,7 @@ def member_predictions(model: TwinModel, reading: Reading, states: FloatArray) -
         wet = model.wet(reading.track)
         here = None if wet is None else wet[first:end]
         values = np.empty_like(per_m)
-        for m, member in enumerate(ensemble.members):
+        for m, member in enumerate(ensemble.members_of(reading.track)):
             values[m] = friction_mu(per_m[m], member.kernel.friction)
             if here is not None and here.any():  # where it rains, the wet law (mu_field)
                 values[m, here] = friction_mu(per_m[m, here], member.kernel.friction_wet)
@@ -161,8 +168,41 @@ def assimilate(model: TwinModel, reading: Reading) -> Analysis | None:
     det_new = to_visible.backward(to_visible.forward(det) + increment, det)
     shift = np.where(moved, det_new - det, 0.0)
     added = model.shift_rail(track, rail, first, shift, ASSIMILATED)
+    moved_parameters = update_track_parameters(model, track, predicted, observation.measured,
+                                               observation.sigma)
     after = member_predictions(model, reading, states)
     return Analysis(
         track, rail, first, end, float(predicted.mean()), float(after.mean()),
-        float(predicted.std(ddof=1)), float(after.std(ddof=1)), added,
+        float(predicted.std(ddof=1)), float(after.std(ddof=1)), added, moved_parameters,
     )
+
+
+def parameter_floor(model: TwinModel) -> FloatArray:
+    """The least spread (sd of the normals) of each parameter: the floor share of the prior's."""
+    ensemble = model.ensemble
+    assert ensemble is not None
+    prior = ensemble.normals.std(axis=0, ddof=1) if ensemble.size > 1 else np.zeros(5)
+    return np.asarray(ensemble.params.parameter_spread_floor * prior, dtype=np.float64)
+
+
+def update_track_parameters(
+    model: TwinModel, track: str, predicted: FloatArray, measured: float, sigma: float
+) -> bool:
+    """The reading's update of ``track``'s members' parameters; whether they moved."""
+    ensemble = model.ensemble
+    assert ensemble is not None
+    params = ensemble.params
+    if not params.parameter_gain > 0.0:
+        return False
+    before = ensemble.track_normals[track]
+    low, high = ensemble.bounds
+    kept = [name not in params.parameters_updated for name in PERTURBED]
+    low, high = np.where(kept, 0.0, low), np.where(kept, 0.0, high)  # low == high: kept
+    after = update_parameters(
+        before, predicted, measured, sigma, gain=params.parameter_gain,
+        relaxation=params.parameter_relaxation, floor=parameter_floor(model), low=low, high=high,
+    )
+    if np.array_equal(after, before):
+        return False
+    ensemble.set_track_normals(track, after)
+    return True

@@ -21,6 +21,17 @@ Q. J. R. Meteorol. Soc. 125:723, eq. 4.10) of the distance along the chainage be
 segment's centre and the reading (a span: the nearest point of it, 0 inside), half-width
 ``c`` (``EnsembleParameters.localisation_radius_m``): 1 at the reading, 0 from 2c on.
 
+Parameters (``update_parameters``): the members' parameter normals ``z`` (members x p, the
+log or logit of each perturbed parameter in prior sd, ``twin.ensemble``) are the augmented
+part of the state (state-parameter augmentation, Evensen 2009, "The ensemble Kalman filter for
+combined state and parameter estimation", IEEE Control Syst. 29(3):83-104; Anderson 2001): the
+same innovation and ``var(y)``, the gain ``gamma cov(z, y) / (var(y) + R)``, ``gamma`` (
+``parameter_gain``) the damping that makes the update slow, no localisation (a parameter is the
+track's, not a segment's). After it the spread of each parameter is relaxed back towards its
+spread before (RTPS, Whitaker & Hamill 2012, MWR 140:3078, eq. 3) and kept at least
+``floor`` (so it cannot collapse after many readings: the filter would stop learning), and
+every member's ``z`` is clipped to its bounds (the parameter's physical range).
+
 The update itself is ``update_members`` (pure arithmetic, tested against a dense-matrix
 Kalman gain in tests/twin/test_enkf.py); ``twin.assimilation`` applies it to a model.
 """
@@ -83,3 +94,50 @@ def update_members(
     moved = rho > 0.0  # beyond 2c the states stay as they are, bit for bit
     out[:, moved] = (mean_a + x_dev - alpha * np.outer(y_dev, gain))[:, moved]
     return out
+
+
+def update_parameters(
+    normals: FloatArray,
+    predicted: FloatArray,
+    measured: float,
+    sigma: float,
+    *,
+    gain: float,
+    relaxation: float,
+    floor: FloatArray,
+    low: FloatArray,
+    high: FloatArray,
+) -> FloatArray:
+    """The damped square-root analysis of the members' parameter normals (members x p).
+
+    ``predicted``: each member's prediction of the reading (the same as the state's update);
+    ``gain``: the damping ``gamma`` (0: nothing moves); ``relaxation``: RTPS ``alpha``;
+    ``floor`` (p): the least spread (sd) of each column after the update; ``low``/``high``
+    (p): the bounds of each column (a column with ``low == high`` does not move). Returns the
+    analysis normals (members x p).
+    """
+    z = np.asarray(normals, dtype=np.float64)
+    y = np.asarray(predicted, dtype=np.float64)
+    n_members = z.shape[0]
+    if n_members < 2 or not gain > 0.0:
+        return z.copy()
+    y_dev = y - y.mean()
+    var_y = float(y_dev @ y_dev) / (n_members - 1)
+    if not var_y > 0.0:
+        return z.copy()
+    r = sigma * sigma
+    z_mean = z.mean(axis=0)
+    z_dev = z - z_mean
+    k = gain * (y_dev @ z_dev) / (n_members - 1) / (var_y + r)
+    alpha = 1.0 / (1.0 + np.sqrt(r / (var_y + r)))
+    mean_a = z_mean + k * (measured - float(y.mean()))
+    dev_a = z_dev - alpha * np.outer(y_dev, k)
+    before = z_dev.std(axis=0, ddof=1)
+    after = dev_a.std(axis=0, ddof=1)
+    # RTPS: sd_a <- (1 - alpha) sd_a + alpha sd_b, then at least the floor
+    target = np.maximum((1.0 - relaxation) * after + relaxation * before, floor)
+    scale = np.divide(target, after, out=np.ones_like(after), where=after > 0.0)
+    out = np.clip(mean_a + dev_a * scale, low, high)
+    fixed = ~(high > low)
+    out[:, fixed] = z[:, fixed]
+    return np.asarray(out, dtype=np.float64)

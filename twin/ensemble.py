@@ -9,6 +9,13 @@ deterministic wheels carry in), so the spread says how uncertain the rails are g
 traffic and grease the twin knows, not how uncertain the fleet's wheels are. The top of rail
 has no members (its spread is not published).
 
+Parameters are part of each track's state: ``track_normals[track]`` (members x 5) start at
+the line's draw and a reading on the track updates them (``twin.assimilation``, state-parameter
+augmentation), so a track's roll-back and re-apply, its pre-states and the snapshot carry them
+(``TrackState.member_normals``) and a late event gives the bits of in-order arrival. The
+estimate a track's members give (``parameter_estimate``) is published; the deterministic twin
+keeps the line's configured parameters (docs/model.md section 10 says why).
+
 Draws come from a numpy ``Generator`` seeded with the ensemble's seed and the line's
 identity, its geometry fingerprint (``twin.model.geometry_hash``: tracks, segments,
 lubricators) rather than its id, so a replay, a roll-back, a recovery and a day replayed
@@ -110,6 +117,136 @@ def member_transport(
     })
 
 
+_TRANSPORT_RANGE = {
+    # each perturbed parameter's own range (schemas.parameters.TransportParameters), the
+    # bounds ``member_transport`` keeps a member in
+    "k_consume_mg_per_j": (1e-9, 1.0), "s_wheel": (0.001, 0.999), "c_per_mg": (1e-9, 100.0),
+    "mu_dry": (1e-9, 1.0), "mu_lub": (0.001, 1.0),
+}
+
+
+def _to_space(name: str, value: float) -> float:
+    """A parameter in the space its members are normal in: log, or logit for ``s_wheel``."""
+    return math.log(value / (1.0 - value)) if name == "s_wheel" else math.log(value)
+
+
+def _from_space(name: str, x: float) -> float:
+    """Inverse of ``_to_space``."""
+    return 1.0 / (1.0 + math.exp(-x)) if name == "s_wheel" else math.exp(x)
+
+
+def spreads(params: EnsembleParameters) -> FloatArray:
+    """The prior spread of each ``PERTURBED`` parameter in its space (log or logit), (-)."""
+    return np.array([
+        params.k_consume_log_sigma, params.s_wheel_logit_sigma, params.c_per_mg_log_sigma,
+        params.mu_dry_log_sigma, params.mu_lub_log_sigma,
+    ])
+
+
+def normal_bounds(base: TransportParameters, params: EnsembleParameters) -> tuple[FloatArray, FloatArray]:
+    """The least and most normal ``z`` of each ``PERTURBED`` parameter a member may take.
+
+    Within ``parameter_bound_sd`` prior sd of the line's value and inside the parameter's own
+    range (``_TRANSPORT_RANGE``); a parameter without spread: 0 (it cannot move).
+    """
+    bound = params.parameter_bound_sd
+    low, high = np.zeros(len(PERTURBED)), np.zeros(len(PERTURBED))
+    for j, (name, sigma) in enumerate(zip(PERTURBED, spreads(params), strict=True)):
+        if sigma <= 0.0:
+            continue
+        at = _to_space(name, float(getattr(base, name)))
+        lo, hi = _TRANSPORT_RANGE[name]
+        low[j] = max(-bound, (_to_space(name, lo) - at) / sigma)
+        high[j] = min(bound, (_to_space(name, hi) - at) / sigma)
+    return low, high
+
+
+@dataclass(frozen=True)
+class ParameterEstimate:
+    """One parameter as a track's members give it: the value at their mean normal, its std.
+
+    ``value = T^-1(T(base) + sigma mean(z))`` (T: log, logit for ``s_wheel``), ``std`` by the
+    delta method (``value sigma std(z)``; ``s (1 - s) sigma std(z)``), ``[low, high]`` the
+    value at ``mean(z) -/+ 1.96 std(z)`` (calibrate's interval, ``services.tools.calibrate``).
+    """
+
+    name: str
+    value: float
+    std: float
+    low: float
+    high: float
+    prior: float  # the line's configured value
+
+    def to_json(self) -> dict[str, float]:
+        """The ``{"value", "std", "low", "high", "prior"}`` of calibrate's document."""
+        return {
+            "value": self.value, "std": self.std, "low": self.low, "high": self.high,
+            "prior": self.prior,
+        }
+
+
+def estimate_parameters(
+    base: TransportParameters, params: EnsembleParameters, normals: FloatArray
+) -> dict[str, ParameterEstimate]:
+    """The estimate of every perturbed parameter (with a spread) from members ``normals``."""
+    out: dict[str, ParameterEstimate] = {}
+    if normals.shape[0] < 2:
+        return out
+    mean = normals.mean(axis=0)
+    std = normals.std(axis=0, ddof=1)
+    for j, (name, sigma) in enumerate(zip(PERTURBED, spreads(params), strict=True)):
+        if sigma <= 0.0:
+            continue
+        prior = float(getattr(base, name))
+        at = _to_space(name, prior)
+        value = _from_space(name, at + sigma * mean[j])
+        slope = value * (1.0 - value) if name == "s_wheel" else value
+        width = 1.96 * sigma * std[j]
+        out[name] = ParameterEstimate(
+            name, value, slope * sigma * float(std[j]),
+            _from_space(name, at + sigma * mean[j] - width),
+            _from_space(name, at + sigma * mean[j] + width), prior,
+        )
+    return out
+
+
+def fuse_tracks(
+    base: TransportParameters, params: EnsembleParameters, prior: FloatArray,
+    tracks: dict[str, FloatArray],
+) -> dict[str, ParameterEstimate]:
+    """The line's estimate from its tracks' members (each track's parameters are its own).
+
+    Per parameter in its normal space: the tracks' Gaussian posteriors (mean and sd of their
+    members' ``z``) fused as independent evidence over the common prior (the line's draw,
+    ``prior``): precision ``1/s0^2 + sum_t max(0, 1/s_t^2 - 1/s0^2)``, mean ``(m0/s0^2 + sum_t
+    (m_t/s_t^2 - m0/s0^2)) / precision`` over the tracks that gained precision (the product
+    of the posteriors divided by the prior counted once too often). Assumption: the tracks'
+    readings are independent given the parameters; a track with no gain adds nothing.
+    """
+    if prior.shape[0] < 2 or not tracks:
+        return {}
+    m0, s0 = prior.mean(axis=0), prior.std(axis=0, ddof=1)
+    precision = np.where(s0 > 0.0, 1.0 / np.where(s0 > 0.0, s0, 1.0) ** 2, 0.0)
+    weighted = m0 * precision
+    total_p, total_w = precision.copy(), weighted.copy()
+    for z in tracks.values():
+        m, s = z.mean(axis=0), z.std(axis=0, ddof=1)
+        p = np.where(s > 0.0, 1.0 / np.where(s > 0.0, s, 1.0) ** 2, 0.0)
+        gained = p > precision
+        total_p += np.where(gained, p - precision, 0.0)
+        total_w += np.where(gained, m * p - weighted, 0.0)
+    mean = np.divide(total_w, total_p, out=m0.copy(), where=total_p > 0.0)
+    sd = np.divide(1.0, np.sqrt(total_p), out=np.zeros_like(m0), where=total_p > 0.0)
+    # members of exactly that mean and sd: two rows suffice for estimate_parameters
+    return estimate_parameters(base, params, np.stack([mean - sd / math.sqrt(2.0),
+                                                       mean + sd / math.sqrt(2.0)]))
+
+
+def parameters_fragment(estimates: dict[str, ParameterEstimate]) -> dict[str, object]:
+    """The estimates as a line config's ``parameters:`` block (calibrate's ``parameters.yaml``)."""
+    return {"parameters": {"transport": {n: e.value for n, e in estimates.items()}}}
+
+
 def spreads_from_calibration(path: Path, params: EnsembleParameters) -> EnsembleParameters:
     """The ensemble's spreads from a calibration (``lubtwin calibrate``'s ``calibration.json``).
 
@@ -186,21 +323,58 @@ class Ensemble:
             draw_normals(identity, self.params) if normals is None
             else np.array(normals, dtype=np.float64).reshape(-1, len(PERTURBED))
         )
-        wet = model_params.weather.wet_mu_dry
-        self.members: list[Member] = []
-        for z in self.normals:
-            transport = member_transport(model_params.transport, self.params, z)
-            self.members.append(Member(
-                transport, KernelParameters.from_params(transport, dx_m, wet),
-                FrictionLaw.from_params(transport),
-            ))
         self.model_params = model_params
+        self._dx_m = dx_m
+        self.members: list[Member] = self._build(self.normals)  # the line's draw (the prior)
+        # each track's members' normals and parameters: the line's until a reading moves them
+        self.track_normals: dict[str, FloatArray] = {}
+        self._track_members: dict[str, list[Member]] = {}
+        for track in dict.fromkeys(t for t, _ in rails):
+            self.track_normals[track] = self.normals.copy()
+            self._track_members[track] = self.members
+        self.bounds = normal_bounds(model_params.transport, self.params)
         self._states: dict[RailKey, FloatArray] = {
             key: np.zeros((self.size, n)) for key, n in rails.items()
         }
         # the members' work waits here until someone reads them (``flush``): a daemon
         # publishes the deterministic field first, then the spread (docs/model.md, section 10)
         self._pending: list[Callable[[], None]] = []
+
+    def _build(self, normals: FloatArray) -> list[Member]:
+        """The members of ``normals`` (one row each)."""
+        wet = self.model_params.weather.wet_mu_dry
+        out = []
+        for z in normals:
+            transport = member_transport(self.model_params.transport, self.params, z)
+            out.append(Member(
+                transport, KernelParameters.from_params(transport, self._dx_m, wet),
+                FrictionLaw.from_params(transport),
+            ))
+        return out
+
+    def members_of(self, track: str) -> list[Member]:
+        """The members of ``track`` at their current parameters."""
+        return self._track_members[track]
+
+    def set_track_normals(self, track: str, normals: FloatArray) -> None:
+        """Give ``track``'s members the parameters of ``normals`` (members x 5).
+
+        The waiting work is done first: it ran at the parameters it was queued under.
+        """
+        self.flush()
+        z = np.array(normals, dtype=np.float64).reshape(self.normals.shape)
+        self.track_normals[track] = z
+        self._track_members[track] = (
+            self.members if np.array_equal(z, self.normals) else self._build(z)
+        )
+
+    def parameter_estimate(self, track: str) -> dict[str, ParameterEstimate]:
+        """What ``track``'s members say of each perturbed parameter (``estimate_parameters``)."""
+        return estimate_parameters(self.model_params.transport, self.params, self.track_normals[track])
+
+    def line_estimate(self) -> dict[str, ParameterEstimate]:
+        """The line's estimate, its tracks' fused (``fuse_tracks``)."""
+        return fuse_tracks(self.model_params.transport, self.params, self.normals, self.track_normals)
 
     @property
     def rail_mg(self) -> dict[RailKey, FloatArray]:
@@ -284,7 +458,7 @@ class Ensemble:
         wet_mask = np.zeros(n_seg, np.bool_) if wet is None else np.ascontiguousarray(wet, np.bool_)
         no_edges = np.zeros(0, np.int64)
         out = RailPassageOutput.empty(carried.copy(), n_seg, 0, 0)  # scratch, not read
-        for m, member in enumerate(self.members):
+        for m, member in enumerate(self.members_of(track)):
             out.wheel_exit_mg[:] = carried
             travel = np.ascontiguousarray(states[m, ::-1]) if reverse else states[m]
             transport_rail_into(travel, q, area, contact.runs, segs, doses, no_record, out,
@@ -306,7 +480,7 @@ class Ensemble:
             return np.zeros((0, states.shape[1]))
         per_m = self.members[0].kernel.per_m
         out = np.empty_like(states)
-        for m, member in enumerate(self.members):
+        for m, member in enumerate(self.members_of(track)):
             per_metre = states[m] * per_m
             out[m] = friction_mu(per_metre, member.kernel.friction)
             if wet is not None:
@@ -324,11 +498,23 @@ class Ensemble:
         """Copies of a track's member rails (for its roll-back pre-states)."""
         return {rail: self.rail_mg[(track, rail)].copy() for rail in rails}
 
-    def restore_track(self, track: str, members: dict[str, FloatArray]) -> None:
-        """Put a track's member rails back (a pre-state of another size: drawn around it)."""
+    def restore_track(
+        self, track: str, members: dict[str, FloatArray], normals: FloatArray | None = None
+    ) -> None:
+        """Put a track's member rails and parameters back (``normals`` None: the line's).
+
+        None is a pre-state of format 5, before parameters were updated: the line's draw.
+        """
         states = self.rail_mg  # the waiting work first: it may be another track's
         for rail, array in members.items():
             states[(track, rail)][:] = array
+        self.restore_normals(track, normals)
+
+    def restore_normals(self, track: str, normals: FloatArray | None) -> None:
+        """Put a track's members' parameters back (None, or another shape: the line's draw)."""
+        if normals is None or normals.shape != self.normals.shape:
+            normals = self.normals
+        self.set_track_normals(track, normals)
 
     def draw_around(self, rail_mg: dict[RailKey, FloatArray]) -> None:
         """Members around a deterministic state: each rail times ``exp(sigma z)`` per member.

@@ -39,12 +39,16 @@ FloatArray = npt.NDArray[np.float64]
 RailKey = tuple[str, str]
 ItemKey = tuple[int, int]  # (event time ns, arrival order) of the passage that left a version
 
-SNAPSHOT_FORMAT = 5
+SNAPSHOT_FORMAT = 6
 """Version of ``TwinSnapshot.to_bytes``: 2 adds the fleet's wheels and the grease ledger
 (issue 11), 3 the per-zone ledgers (``ZoneLedger``), 4 the top of rail (issue 12: every
 rail's top-of-rail product, the wheels' top-of-rail loads, the top-of-rail ledgers), 5 the
 assimilation ensemble (issue 13: the members' normals ``ens_normals`` and their rails
-``ens_<i>``, absent when it is off). A snapshot without members opened by a model running
+``ens_<i>``, absent when it is off), 6 each track's members' parameter normals
+(``ens_track_normals``, tracks x members x 5, tracks in the header's ``ens_tracks``; a
+reading updates them, ``twin.assimilation``): a format-5 snapshot migrates exactly with
+every track at the line's draw (no parameter was updated before format 6). A snapshot
+without members opened by a model running
 an ensemble gets its members drawn around its rails (``Ensemble.draw_around``). A
 snapshot of format 1-3 opens with a clean top of rail (no product on any rail or wheel, its
 ledgers empty): a migration, not a refusal, which ``TwinSnapshot.migrated_from`` records and
@@ -315,6 +319,7 @@ class TwinSnapshot:
     migrated_from: int | None = None  # the format of a migrated snapshot (SNAPSHOT_FORMAT)
     ensemble_normals: FloatArray | None = None  # the members' draws (twin.ensemble); None: off
     members: dict[RailKey, FloatArray] = field(default_factory=dict)  # members x segments, mg
+    track_normals: dict[str, FloatArray] = field(default_factory=dict)  # members x 5 per track
 
     @property
     def passages_applied(self) -> int:
@@ -348,6 +353,9 @@ class TwinSnapshot:
             arrays["ens_normals"] = self.ensemble_normals
             for i, key in enumerate(self.rail_mg):
                 arrays[f"ens_{i}"] = self.members[key]
+            if self.track_normals:
+                meta["ens_tracks"] = list(self.track_normals)
+                arrays["ens_track_normals"] = np.stack(list(self.track_normals.values()))
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
         return buffer.getvalue()
 
@@ -357,10 +365,10 @@ class TwinSnapshot:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             meta = json.loads(npz["meta"].tobytes().decode())
             version = meta.get("format", 1)
-            if version not in (1, 2, 3, 4, SNAPSHOT_FORMAT):
+            if version not in (1, 2, 3, 4, 5, SNAPSHOT_FORMAT):
                 raise TwinError(
                     f"twin snapshot of format {version!r}, expected format {SNAPSHOT_FORMAT} "
-                    "(or 1 to 4, which are migrated): it was written by another version of "
+                    "(or 1 to 5, which are migrated): it was written by another version of "
                     "lubtwin"
                 )
             rails = {
@@ -382,6 +390,11 @@ class TwinSnapshot:
             members = {} if normals is None else {
                 (track, rail): np.array(npz[f"ens_{i}"], dtype=np.float64)
                 for i, (track, rail) in enumerate(meta["rails"])
+            }
+            # format 6; before it every track's members ran at the line's draw (restore)
+            track_normals = {} if "ens_track_normals" not in npz.files else {
+                str(track): np.array(z, dtype=np.float64)
+                for track, z in zip(meta["ens_tracks"], npz["ens_track_normals"], strict=True)
             }
         if version < 4:
             logger.info(
@@ -415,6 +428,7 @@ class TwinSnapshot:
             migrated_from=None if version == SNAPSHOT_FORMAT else int(version),
             ensemble_normals=normals,
             members=members,
+            track_normals=track_normals,
         )
 
 
@@ -433,6 +447,9 @@ class TrackState:
     tor_ledger: Ledger = field(default_factory=Ledger)
     members: dict[str, FloatArray] = field(default_factory=dict)
     """Per rail the ensemble members' lubricant (members x segments, mg); empty: no ensemble."""
+    member_normals: FloatArray | None = None
+    """The track's members' parameter normals (members x 5); None: no ensemble, or the
+    line's draw (a pre-state of format 5)."""
 
 
 def geometry_hash(line: LineModel) -> str:
@@ -694,6 +711,9 @@ class TwinModel:
             members={} if self.ensemble is None else {
                 k: a.copy() for k, a in self.ensemble.rail_mg.items()
             },
+            track_normals={} if self.ensemble is None else {
+                t: z.copy() for t, z in self.ensemble.track_normals.items()
+            },
         )
 
     @classmethod
@@ -749,6 +769,8 @@ class TwinModel:
         ):
             for key, array in snapshot.members.items():
                 self.ensemble.rail_mg[key][:] = array
+            for track in self.ensemble.track_normals:  # format 5: the line's draw
+                self.ensemble.restore_normals(track, snapshot.track_normals.get(track))
             return
         logger.info(
             "twin snapshot without this line's ensemble (%s members): members drawn around "
@@ -770,6 +792,9 @@ class TwinModel:
             tor_mg={rail: self._tor_mg[(track, rail)].copy() for rail in RAILS},
             tor_ledger=self.tor_ledgers[track].copy(),
             members={} if self.ensemble is None else self.ensemble.track_members(track, RAILS),
+            member_normals=(
+                None if self.ensemble is None else self.ensemble.track_normals[track].copy()
+            ),
         )
 
     def restore_track_state(self, state: "TrackState") -> None:
@@ -795,9 +820,10 @@ class TwinModel:
                 a.shape == self.ensemble.rail_mg[(state.track, r)].shape
                 for r, a in state.members.items()
             ) and len(state.members) == len(RAILS):
-                self.ensemble.restore_track(state.track, state.members)
+                self.ensemble.restore_track(state.track, state.members, state.member_normals)
             else:  # a pre-state without (these) members: drawn around its rails
                 self.ensemble.draw_around({(state.track, r): state.rail_mg[r] for r in RAILS})
+                self.ensemble.restore_normals(state.track, state.member_normals)
 
     def _open_zones(
         self, track: str, ledger: Ledger, rail_mg: dict[str, FloatArray], *, tor: bool = False

@@ -45,6 +45,7 @@ from services.api.routers import (
     lubricators,
     metrics,
     optimise,
+    parameters,
     residuals,
     state,
     whatif,
@@ -170,8 +171,8 @@ def create_app(
     )
     _add_docs(app)
     for module in (
-        health, metrics, lines, state, alarms, residuals, lubricators, audit, whatif, optimise,
-        live,
+        health, metrics, lines, state, alarms, residuals, parameters, lubricators, audit, whatif,
+        optimise, live,
     ):
         app.include_router(module.router)
     live.mount_page(app)

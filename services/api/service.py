@@ -46,6 +46,7 @@ from schemas.api import (
 )
 from schemas.events import FieldMeta, LubricatorCommand
 from schemas.lubricator import Lubricator
+from schemas.parameter_estimate import ParameterEstimateReport
 from schemas.summary import LubricatorHealthReport, LubricatorSettingsReport, SummaryMessage
 from services.api.audit import AuditEntry, AuditTrail, key_id
 from services.api.errors import (
@@ -207,6 +208,20 @@ class TwinService:
         """The line summary: per track curves and zones, lubricator health, counters."""
         self._line(line)
         return SummaryMessage.model_validate(self.source.summary(line))
+
+    def parameters(self, line: str) -> ParameterEstimateReport:
+        """The assimilation's parameter estimate (the summary's ``parameters``).
+
+        404 where the line runs no ensemble (``parameters.ensemble.members`` 0): its
+        parameters are the config's, which readings do not move.
+        """
+        report = self.state(line).parameters
+        if report is None:
+            raise NotFound(
+                f"line {line} runs no assimilation ensemble, so readings update no parameter "
+                "(start the daemon with --ensemble-members 16 or set parameters.ensemble.members)"
+            )
+        return report
 
     def alarms(self, line: str) -> AlarmState:
         """The active alarms and the thresholds (``schemas.alarms``)."""

@@ -122,7 +122,13 @@ TOR_PREFIX = "tor_"
 ENSEMBLE_PREFIX = "ens_"
 """A pre-state's ensemble members of rail ``r`` (members x segments) are
 ``pre/<track>/<k>/ens_<r>`` (format 5, ``twin.ensemble``; absent with the ensemble off)."""
-_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
+PARAMETERS_MEMBER = ENSEMBLE_PREFIX + "parameters"
+"""A pre-state's members' parameter normals (members x 5): ``pre/<track>/<k>/ens_parameters``
+(format 6, ``TrackState.member_normals``; absent: the line's draw)."""
+_PRE_MEMBERS = (
+    *RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS),
+    PARAMETERS_MEMBER,
+)
 
 
 def _check_npz(
@@ -243,6 +249,8 @@ def _check_model(data: bytes, line: LineModel) -> None:
             return MAX_META_BYTES + NPY_HEADER_MAX
         if name == "ens_normals.npy":
             return NORMALS_MOST
+        if name == "ens_track_normals.npy":
+            return NORMALS_MOST * len(line.geometry)
         found = _RAIL.match(name) or _ENSEMBLE.match(name)
         if found is None or int(found.group(1)) >= len(rails):
             return None
@@ -498,6 +506,8 @@ def _pre_arrays(pre: TrackState, key: str, arrays: dict[str, npt.NDArray[Any]]) 
         arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
     for rail, array in pre.members.items():
         arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
+    if pre.member_normals is not None:
+        arrays[f"{key}/{PARAMETERS_MEMBER}"] = pre.member_normals
 
 
 def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:
@@ -548,6 +558,10 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
             rail: np.array(npz[f"{key}/{ENSEMBLE_PREFIX}{rail}"], dtype=np.float64)
             for rail in RAILS if f"{key}/{ENSEMBLE_PREFIX}{rail}" in npz.files
         },
+        member_normals=(
+            np.array(npz[f"{key}/{PARAMETERS_MEMBER}"], dtype=np.float64)
+            if f"{key}/{PARAMETERS_MEMBER}" in npz.files else None
+        ),
     )
     # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
     pre.ledger = (

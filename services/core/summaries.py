@@ -6,6 +6,7 @@ from typing import Any
 from schemas.measurements import MAX_RESIDUALS_ANSWER, ResidualsState
 from services.core.alarms import AlarmMonitor
 from services.core.handler import TwinHandler
+from services.core.parameter_report import parameter_report
 from twin.summary import (
     curve_summaries,
     grease_balance,
@@ -65,6 +66,8 @@ def line_summary(
         summary["alarms"] = [m.model_dump(mode="json") for m in alarms.state(handler).active]
     if len(handler.residuals):  # from the first field reading on (summaries before keep their form)
         summary["residuals"] = residuals_by_curve(handler)
+    if handler.model.ensemble is not None:  # the members' parameter estimate (issue 13 item 4)
+        summary["parameters"] = parameter_report(handler.model)
     return summary
 
 
