@@ -6,6 +6,8 @@ innovation, the estimate's value, std and interval, and the tracks' fusion. A mo
 track normals survive its snapshot and a format-5 snapshot migrates to the line's draw.
 """
 
+import io
+import json
 import math
 
 import numpy as np
@@ -23,6 +25,19 @@ from twin.ensemble import (
 from twin.model import TwinModel, TwinSnapshot
 
 WIDE = np.full(5, -50.0), np.full(5, 50.0)
+
+
+def format_5(data: bytes) -> bytes:
+    """A format-6 snapshot as format 5 wrote it: no ``ens_track_normals``, no ``ens_tracks``."""
+    with np.load(io.BytesIO(data)) as npz:
+        arrays = {k: npz[k] for k in npz.files if k != "ens_track_normals"}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    meta.pop("ens_tracks")
+    meta["format"] = 5
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
 def linear_members(seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -162,8 +177,8 @@ def test_track_normals_are_in_the_snapshot_and_format_5_migrates() -> None:
     assert [m.transport for m in back.ensemble.members_of("T1")] == [
         m.transport for m in model.ensemble.members_of("T1")
     ]
-    old = TwinSnapshot.from_bytes(data)
-    old.track_normals = {}  # what a format-5 snapshot holds
+    old = TwinSnapshot.from_bytes(format_5(data))  # as format 5 wrote it: no track normals
+    assert old.migrated_from == 5 and old.track_normals == {}
     migrated = TwinModel.restore(model.line, old)
     assert migrated.ensemble is not None
     assert migrated.ensemble.track_normals["T1"].tobytes() == model.ensemble.normals.tobytes()

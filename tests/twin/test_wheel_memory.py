@@ -162,7 +162,7 @@ def test_snapshot_round_trip_keeps_the_wheels_and_refuses_an_unknown_format() ->
         assert a.rails[rail].wheel_in_mg > 0.0
         assert np.array_equal(a.rails[rail].wheel_exit, b.rails[rail].wheel_exit)
     tampered = rewrite_meta(data, lambda meta: {**meta, "format": 7})
-    with pytest.raises(TwinError, match="format 7, expected format 5"):
+    with pytest.raises(TwinError, match="format 7, expected format 6"):
         TwinSnapshot.from_bytes(tampered)
 
 
