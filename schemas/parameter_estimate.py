@@ -20,7 +20,7 @@ class ParameterValue(BaseModel):
     std: float = Field(ge=0.0, description="By the delta method from the members' spread.")
     low: float = Field(description="At the mean normal - 1.96 sd.")
     high: float = Field(description="At the mean normal + 1.96 sd.")
-    prior: float = Field(description="The line config's value (the deterministic twin's).")
+    prior: float = Field(description="The line config's value.")
 
 
 class ParameterEstimateReport(BaseModel):
@@ -36,5 +36,5 @@ class ParameterEstimateReport(BaseModel):
     )
     fragment: dict[str, Any] = Field(
         description="The line estimate as a line config 'parameters:' block (calibrate's "
-        "parameters.yaml form); the deterministic twin runs the config's values until pasted.",
+        "parameters.yaml form): pasted, it becomes every track's prior.",
     )

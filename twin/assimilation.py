@@ -16,8 +16,9 @@ the filter's Gaussian update fits badly), energy readings.
 
 The same reading updates the parameters of the track's members, slowly (state-parameter
 augmentation, ``twin.enkf.update_parameters``: damped gain, spread relaxed and floored,
-bounded), from the same prior predictions: the members' next passages run at them. The
-deterministic twin keeps the line's configured parameters; the members' estimate is published
+bounded), from the same prior predictions: the members' next passages run at them, and so does
+the deterministic twin of that track (``TwinModel.kernel_params``, the config's values moved by
+the members' mean shift, ``Ensemble.corrected_transport``). The estimate is published
 (``Ensemble.parameter_estimate``) for an operator to paste, as calibrate's.
 """
 
@@ -73,10 +74,10 @@ class VisibleLubricant:
     saturation_mg_per_m: float  # the line's law: above it mu is exactly mu_lub
 
     @classmethod
-    def of(cls, model: TwinModel) -> "VisibleLubricant":
-        """The transform at the line's friction law and segment length."""
-        law = model._kernel_params.friction
-        return cls(law.c_per_mg, model._kernel_params.per_m, law.saturation_mg)
+    def of(cls, model: TwinModel, track: str) -> "VisibleLubricant":
+        """The transform at the track's friction law (the deterministic twin's) and dx."""
+        kernel = model.kernel_params(track)
+        return cls(kernel.friction.c_per_mg, kernel.per_m, kernel.friction.saturation_mg)
 
     def forward(self, mg: FloatArray) -> FloatArray:
         """``exp(-c v)`` of rail lubricant ``mg`` per segment."""
@@ -157,7 +158,7 @@ def assimilate(model: TwinModel, reading: Reading) -> Analysis | None:
     end = min(geometry.n_segments, int(np.ceil((high + 2.0 * half_width) / geometry.dx_m)))
     rho = gaspari_cohn(distance_to_reading(geometry.centres_m[first:end], low, high), half_width)
     moved = rho > 0.0
-    to_visible = VisibleLubricant.of(model)
+    to_visible = VisibleLubricant.of(model, track)
     window = states[:, first:end]
     visible = to_visible.forward(window)
     analysis = update_members(visible, predicted, observation.measured, observation.sigma, rho)

@@ -13,8 +13,9 @@ Parameters are part of each track's state: ``track_normals[track]`` (members x 5
 the line's draw and a reading on the track updates them (``twin.assimilation``, state-parameter
 augmentation), so a track's roll-back and re-apply, its pre-states and the snapshot carry them
 (``TrackState.member_normals``) and a late event gives the bits of in-order arrival. The
-estimate a track's members give (``parameter_estimate``) is published; the deterministic twin
-keeps the line's configured parameters (docs/model.md section 10 says why).
+estimate a track's members give (``parameter_estimate``) is published, and the deterministic
+twin of the track runs at the config's values moved by the members' mean shift
+(``corrected_transport``; docs/model.md section 10).
 
 Draws come from a numpy ``Generator`` seeded with the ensemble's seed and the line's
 identity, its geometry fingerprint (``twin.model.geometry_hash``: tracks, segments,
@@ -333,6 +334,7 @@ class Ensemble:
             self.track_normals[track] = self.normals.copy()
             self._track_members[track] = self.members
         self.bounds = normal_bounds(model_params.transport, self.params)
+        self._deterministic: dict[str, KernelParameters] = {}  # per moved track (cache)
         self._states: dict[RailKey, FloatArray] = {
             key: np.zeros((self.size, n)) for key, n in rails.items()
         }
@@ -367,6 +369,44 @@ class Ensemble:
         self._track_members[track] = (
             self.members if np.array_equal(z, self.normals) else self._build(z)
         )
+        self._deterministic.pop(track, None)
+
+    def corrected_transport(self, track: str) -> TransportParameters:
+        """The deterministic twin's parameters on ``track``: the config's, corrected.
+
+        Each updated parameter (``parameters_updated``) moved by the shift of its members'
+        mean normal since the line's draw: ``T^-1(T(config) + sigma (mean z_track - mean
+        z_line))`` (T: log, logit for ``s_wheel``), inside the parameter's range. Before any
+        update (the line's draw) exactly the config's.
+        """
+        base = self.model_params.transport
+        z = self.track_normals[track]
+        if np.array_equal(z, self.normals):
+            return base
+        shift = z.mean(axis=0) - self.normals.mean(axis=0)
+        update: dict[str, float] = {}
+        for j, (name, sigma) in enumerate(zip(PERTURBED, spreads(self.params), strict=True)):
+            if name not in self.params.parameters_updated or sigma <= 0.0:
+                continue
+            lo, hi = _TRANSPORT_RANGE[name]
+            value = _from_space(name, _to_space(name, float(getattr(base, name))) + sigma * shift[j])
+            update[name] = min(hi, max(lo, value))
+        if "mu_lub" in update or "mu_dry" in update:  # lubricant lowers friction (the schema's rule)
+            mu_dry = update.get("mu_dry", base.mu_dry)
+            update["mu_lub"] = min(update.get("mu_lub", base.mu_lub), 0.9 * mu_dry)
+        return base.model_copy(update=update)
+
+    def deterministic_kernel(self, track: str, line_kernel: KernelParameters) -> KernelParameters:
+        """The kernel of the deterministic twin on ``track`` (``line_kernel`` before any update)."""
+        if np.array_equal(self.track_normals[track], self.normals):
+            return line_kernel
+        found = self._deterministic.get(track)
+        if found is None:
+            found = KernelParameters.from_params(
+                self.corrected_transport(track), self._dx_m, self.model_params.weather.wet_mu_dry
+            )
+            self._deterministic[track] = found
+        return found
 
     def parameter_estimate(self, track: str) -> dict[str, ParameterEstimate]:
         """What ``track``'s members say of each perturbed parameter (``estimate_parameters``)."""

@@ -563,17 +563,28 @@ class TwinModel:
         """
         return tor_mu_field(self._tor_mg[(track, rail)] * self._kernel_params.per_m, self._tor_law)
 
+    def kernel_params(self, track: str) -> KernelParameters:
+        """The gauge face's kernel parameters on ``track``.
+
+        The line's; with the ensemble's parameter update, their correction on that track
+        (``Ensemble.deterministic_kernel``).
+        """
+        if self.ensemble is None:
+            return self._kernel_params
+        return self.ensemble.deterministic_kernel(track, self._kernel_params)
+
     def mu_field(self, track: str, rail: str) -> FloatArray:
         """Published friction field: mu of the rail's own lubricant, what a clean flange meets.
 
         The law takes lubricant per metre (mg/m; docs/transport.md): a segment's ``rail_mg``
         times ``1 m / dx``, the kernel's own product (``rail_mg`` itself at dx = 1 m).
         """
-        per_m = self._rail_mg[(track, rail)] * self._kernel_params.per_m
-        mu = friction_mu(per_m, self._kernel_params.friction)
+        kernel = self.kernel_params(track)
+        per_m = self._rail_mg[(track, rail)] * kernel.per_m
+        mu = friction_mu(per_m, kernel.friction)
         wet = self.wet(track)
         if wet is not None:  # where it rains, the wet law (docs/model.md)
-            mu[wet] = friction_mu(per_m[wet], self._kernel_params.friction_wet)
+            mu[wet] = friction_mu(per_m[wet], kernel.friction_wet)
         return mu
 
     def wet(self, track: str) -> npt.NDArray[np.bool_] | None:
@@ -1257,7 +1268,7 @@ class TwinModel:
         out = self._transport(
             travel_state,
             rail_contact.q_max_j,
-            self._kernel_params,
+            self.kernel_params(passage.track),
             area_mm2=rail_contact.area_mm2,
             runs=rail_contact.runs,
             dose_seg=dose_seg,

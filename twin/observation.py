@@ -42,7 +42,6 @@ from schemas.measurements import (
 from twin.climate import settle_segments
 from twin.friction import friction_mu, tor_law, tor_mu_field
 from twin.geometry import RAILS
-from twin.kernel import KernelParameters
 from twin.model import TwinError, TwinModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -159,9 +158,7 @@ def _segment_values(model: TwinModel, reading: Reading, first: int, end: int) ->
     line = model.line
     tor = reading.interface == "top_of_rail"
     aged = _aged_rail(model, track, rail, reading.time_ns, tor=tor)
-    kernel = KernelParameters.from_params(
-        line.params.transport, line.dx_m, line.params.weather.wet_mu_dry
-    )
+    kernel = model.kernel_params(track)  # the track's (corrected by the parameter update)
     per_m = aged[first:end] * kernel.per_m  # mg/m
     if isinstance(reading, Inspection):
         return per_m / MG_PER_G

@@ -3,8 +3,8 @@
 ``schemas.parameter_estimate.ParameterEstimateReport`` of a model running the ensemble: per
 track its members' estimate (``twin.ensemble.Ensemble.parameter_estimate``), the line's (the
 tracks fused, ``Ensemble.line_estimate``) and the fragment to paste into the line config. Only
-the parameters readings update (``EnsembleParameters.parameters_updated``) are listed; the
-deterministic twin runs the config's values (docs/model.md section 10).
+the parameters readings update (``EnsembleParameters.parameters_updated``) are listed; each
+track's deterministic twin runs at its corrected values (docs/model.md section 10).
 """
 
 from collections.abc import Sequence

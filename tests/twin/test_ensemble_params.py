@@ -183,3 +183,21 @@ def test_track_normals_are_in_the_snapshot_and_format_5_migrates() -> None:
     assert migrated.ensemble is not None
     assert migrated.ensemble.track_normals["T1"].tobytes() == model.ensemble.normals.tobytes()
     assert len(PERTURBED) == moved.shape[1]
+
+
+def test_the_deterministic_twin_runs_at_the_mean_shift_of_its_tracks_members() -> None:
+    model = TwinModel(line(8))
+    assert model.ensemble is not None
+    base = model.line.params.transport
+    assert model.ensemble.corrected_transport("T1") is base  # no update: exactly the config's
+    assert model.kernel_params("T1") is model._kernel_params
+    moved = model.ensemble.normals.copy()
+    moved[:, 0] += 0.4  # the consumption's mean normal shifted by 0.4 prior sd
+    moved[:, 2] += 1.0  # c is not updated by default: it must not follow
+    model.ensemble.set_track_normals("T1", moved)
+    corrected = model.ensemble.corrected_transport("T1")
+    assert abs(corrected.k_consume_mg_per_j - 0.003 * math.exp(0.5 * 0.4)) < 1e-15
+    assert corrected.c_per_mg == base.c_per_mg and corrected.s_wheel == base.s_wheel
+    assert model.kernel_params("T1") is not model._kernel_params
+    model.ensemble.set_track_normals("T1", model.ensemble.normals)  # back to the draw: the config's
+    assert model.kernel_params("T1") is model._kernel_params

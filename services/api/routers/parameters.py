@@ -18,7 +18,7 @@ def get_parameters(line: str, service: ServiceDep) -> ParameterEstimateReport:
 
     Per track and for the line (the tracks fused): each updated parameter's value, std and
     95 % interval beside the config's value (``prior``), and ``fragment``, a ``parameters:``
-    block to paste into the line config. The published deterministic field runs the config's
-    values until that is done (docs/model.md section 10). 404 without an ensemble.
+    block to paste into the line config. Each track's published deterministic field already
+    runs at its corrected values (docs/model.md section 10). 404 without an ensemble.
     """
     return service.parameters(line)

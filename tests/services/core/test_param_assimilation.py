@@ -32,6 +32,7 @@ from tests.services.core.test_weather import event_time, feed
 from tests.services.demo_day import controlled_day
 from tests.twin.test_climate import line_with
 from twin.geometry import RAILS
+from twin.kernel import KernelParameters
 from twin.line_model import LineModel
 from twin.model import TwinModel
 
@@ -89,8 +90,8 @@ def test_the_estimate_moves_to_a_truth_of_another_consumption_and_covers_it() ->
     """Truth: k_consume 0.006 mg/J (config 0.003); 120 passages, 1760 readings, sigma 0.02.
 
     Quoted (16 members, gain 0.2): per track the estimate before and after with its std,
-    and the RMS of mu against the truth: open loop (deterministic), the members' median with
-    the state update alone, and with the parameters updated too.
+    and the RMS of mu against the truth: open loop, then the published deterministic field
+    and the members' median, each with the state update alone and with the parameters too.
     """
     truth, events = synthetic_day(line_with(transport={"k_consume_mg_per_j": K_TRUE}), 120)
     learning, state_only, open_loop = handler(), handler(STATE_ONLY), handler(OPEN)
@@ -111,11 +112,16 @@ def test_the_estimate_moves_to_a_truth_of_another_consumption_and_covers_it() ->
     print(f"line k_consume {line_k.value:.5f} +- {line_k.std:.5f}")
     assert abs(line_k.value - K_TRUE) <= 2.0 * line_k.std
     rms_open = rms_to(truth, open_loop.model)
-    rms_state, rms_both = p50_rms(truth, state_only.model), p50_rms(truth, learning.model)
-    print(f"RMS mu: open loop {rms_open:.4f}, members' median state only {rms_state:.4f}, "
-          f"with parameters {rms_both:.4f}; deterministic {rms_to(truth, state_only.model):.4f} "
-          f"/ {rms_to(truth, learning.model):.4f}")
-    assert rms_both < 0.9 * rms_state < rms_open
+    det_state, det_both = rms_to(truth, state_only.model), rms_to(truth, learning.model)
+    p50_state, p50_both = p50_rms(truth, state_only.model), p50_rms(truth, learning.model)
+    print(f"RMS mu: open loop {rms_open:.4f}; published (deterministic) field: state update "
+          f"alone {det_state:.4f}, with parameters {det_both:.4f}; members' median {p50_state:.4f} "
+          f"/ {p50_both:.4f}")
+    assert det_both < 0.95 * det_state < rms_open  # the corrected parameters help the field
+    assert p50_both < p50_state < rms_open
+    for track in ("T1", "T2"):  # the deterministic twin runs at the track's corrected values
+        corrected = learning.model.ensemble.corrected_transport(track).k_consume_mg_per_j
+        assert abs(corrected - K_TRUE) < abs(0.003 - K_TRUE)
 
 
 def test_late_arrivals_give_the_parameters_of_in_order_arrival() -> None:
@@ -141,6 +147,14 @@ def test_late_arrivals_give_the_parameters_of_in_order_arrival() -> None:
     for other in (b, c):
         same_parameters(a.model, other.model)
         same_state(a.model, other.model)
+    for h in (a, b, c):  # each deterministic track runs at its members' current correction
+        assert h.model.ensemble is not None
+        for track in h.model.line.geometry:
+            corrected = h.model.ensemble.corrected_transport(track)
+            assert h.model.kernel_params(track) == KernelParameters.from_params(
+                corrected, LINE.dx_m, LINE.params.weather.wet_mu_dry
+            )
+    assert a.model.kernel_params("T1").k_consume_mg_per_j != LINE.params.transport.k_consume_mg_per_j
 
 
 def test_two_runs_and_a_recovery_give_the_same_bytes_with_parameters_moved() -> None:
