@@ -4,7 +4,7 @@ A daemon process with 16 members (``LUBTWIN_ENSEMBLE_MEMBERS``) on loopback: pas
 tribometer readings where the members disagree, each acked and journaled; the summary
 (``state/summary``) publishes the parameter estimate, moved from the prior, equal to the one
 of an in-process handler fed the same events; after a SIGKILL the restarted daemon (snapshot
-and journal tail) publishes the same estimate.
+and journal tail) publishes the same estimate and holds that handler's model bit for bit.
 """
 
 import json
@@ -19,6 +19,7 @@ from schemas.summary import SummaryMessage
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.parameter_report import parameter_report
+from services.core.state_codec import restore_handler
 from tests.services.daemon.test_crash import end, journaled_ids, start_daemon
 from tests.services.daemon.test_measurements import send_until_acked
 from tests.services.demo_day import event_stream
@@ -92,6 +93,12 @@ def test_readings_move_the_published_parameters_and_a_sigkill_keeps_them(tmp_pat
         proc = start_daemon(port, state_dir, ENV)
         try:
             again = summary_of(session).parameters
+            [reply] = [r.ok for r in session.get("lubtwin/demo/state/snapshot", timeout=10.0) if r.ok]
+            snapshot = reply.payload.to_bytes()
         finally:
             end(proc, signal.SIGTERM)
     assert again is not None and again.model_dump() == expected  # snapshot + journal tail
+    # the whole model, members, their parameters and the corrected deterministic rails: exact
+    recovered = restore_handler(line, snapshot).model
+    assert recovered.snapshot().to_bytes() == reference.model.snapshot().to_bytes()
+    assert recovered.kernel_params("T1") == reference.model.kernel_params("T1")
