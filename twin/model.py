@@ -231,6 +231,16 @@ class ZoneLedger(_Ledgered):
     carried_in_mg: float = 0.0
     carried_out_mg: float = 0.0
 
+    def copy(self) -> "ZoneLedger":
+        """An independent copy: ``_Ledgered.copy`` spelt out, for speed.
+
+        A track's pre-state (roll-back history) copies every zone of its rails per item.
+        """
+        return ZoneLedger(
+            self.opening_mg, self.dispensed_mg, self.consumed_mg, dict(self.lost_mg),
+            self.carried_in_mg, self.carried_out_mg,
+        )
+
 
 @dataclass
 class Ledger(_Ledgered):
@@ -260,6 +270,15 @@ class Ledger(_Ledgered):
     zones: dict[str, ZoneLedger] = field(default_factory=dict)
     wheels_in_mg: float = 0.0
     wheels_out_mg: float = 0.0
+
+    def copy(self) -> "Ledger":
+        """An independent copy, its zones' too (``ZoneLedger.copy``)."""
+        return Ledger(
+            self.opening_mg, self.dispensed_mg, self.consumed_mg, dict(self.lost_mg),
+            self.from_wheels_mg, self.to_wheels_mg,
+            {key: zone.copy() for key, zone in self.zones.items()},
+            self.wheels_in_mg, self.wheels_out_mg,
+        )
 
 
 
@@ -506,6 +525,9 @@ class TwinModel:
         self.tor_wheels_forgotten_mg = 0.0  # the same on their treads (top of rail)
         self._forget_checked_ns = -(2**63)  # no train's newest exit is before this (ns)
         self._names: dict[tuple[str, str, str], dict[str, list[str]]] = {}
+        self._spreads: dict[tuple[str, float], tuple[int, int, FloatArray, float]] = {}
+        self._track_lubricators: dict[str, list[str]] = {}  # lubricator ids per track
+        self._clean: dict[int, FloatArray] = {}  # read-only zeros per length (_copy_or_clean)
         # the assimilation ensemble (twin.ensemble): members of the gauge face, or None
         self.ensemble: Ensemble | None = None
         if line.params.ensemble.members > 0:
@@ -557,6 +579,20 @@ class TwinModel:
         wet = self.wet(track)
         if wet is not None:  # where it rains, the wet law (docs/model.md)
             mu[wet] = friction_mu(per_m[wet], self._kernel_params.friction_wet)
+        return mu
+
+    def mu_at(self, track: str, rail: str, segments: npt.NDArray[np.intp] | slice) -> FloatArray:
+        """``mu_field(track, rail)[segments]``, bit for bit, computing only those segments.
+
+        The law is applied segment by segment, so the field of some segments is those
+        segments of the field (``tests/twin/test_offline_shortcuts.py``).
+        """
+        per_m = self._rail_mg[(track, rail)][segments] * self._kernel_params.per_m
+        mu = friction_mu(per_m, self._kernel_params.friction)
+        wet = self.wet(track)
+        if wet is not None:
+            here = wet[segments]
+            mu[here] = friction_mu(per_m[here], self._kernel_params.friction_wet)
         return mu
 
     def wet(self, track: str) -> npt.NDArray[np.bool_] | None:
@@ -758,7 +794,11 @@ class TwinModel:
 
     def track_state(self, track: str) -> "TrackState":
         """A copy of everything a passage on ``track`` can change (for roll-back)."""
-        lubs = [lub for lub, s in self.settings.items() if s.track == track]
+        lubs = self._track_lubricators.get(track)
+        if lubs is None:
+            lubs = self._track_lubricators[track] = [
+                lub for lub, s in self.settings.items() if s.track == track
+            ]
         return TrackState(
             track=track,
             rail_mg={rail: self._rail_mg[(track, rail)].copy() for rail in RAILS},
@@ -767,10 +807,24 @@ class TwinModel:
             passages=self.track_passages[track],
             ledger=self.ledgers[track].copy(),
             climate=self.climate[track],
-            tor_mg={rail: self._tor_mg[(track, rail)].copy() for rail in RAILS},
+            tor_mg={rail: self._copy_or_clean(self._tor_mg[(track, rail)]) for rail in RAILS},
             tor_ledger=self.tor_ledgers[track].copy(),
             members={} if self.ensemble is None else self.ensemble.track_members(track, RAILS),
         )
+
+    def _copy_or_clean(self, array: FloatArray) -> FloatArray:
+        """A copy of ``array``, or a shared read-only one of zeros where every bit is 0.
+
+        A clean top of rail (most lines have no top-of-rail unit) is all +0.0: its pre-states
+        share one array of the same bytes instead of copying the track each item.
+        """
+        if array.view(np.uint64).any():
+            return array.copy()
+        zeros = self._clean.get(array.shape[0])
+        if zeros is None:
+            zeros = self._clean[array.shape[0]] = np.zeros(array.shape[0])
+            zeros.flags.writeable = False
+        return zeros
 
     def restore_track_state(self, state: "TrackState") -> None:
         """Put a track back to ``state`` (other tracks untouched)."""
@@ -1159,6 +1213,21 @@ class TwinModel:
         return profile
 
     def _spread(self, lub: Lubricator, mass_mg: float, length_m: float) -> FloatArray:
+        first, end, overlap, total = self._spread_shape(lub, length_m)
+        profile = np.zeros(self.line.geometry[lub.track].n_segments)
+        profile[first:end] = mass_mg * overlap / total
+        return profile
+
+    def _spread_shape(self, lub: Lubricator, length_m: float) -> tuple[int, int, FloatArray, float]:
+        """(first, end, overlap per segment, its sum) of an applicator: geometry, kept once.
+
+        A line's geometry does not change, so every shot of a unit spreads over the same
+        overlaps; the shot's profile is then ``mass * overlap / sum`` as before.
+        """
+        key = (lub.id, length_m)
+        found = self._spreads.get(key)
+        if found is not None:
+            return found
         geometry = self.line.geometry[lub.track]
         dx = geometry.dx_m
         first = self.line.lubricator_segment(lub)
@@ -1170,9 +1239,9 @@ class TwinModel:
         overlap[overlap < 1e-9 * dx] = 0.0  # slivers of rounded segment edges
         if not overlap.sum() > 0.0:  # the applicator sits at the track's very end
             overlap[-1] = 1.0
-        profile = np.zeros(geometry.n_segments)
-        profile[first:end] = mass_mg * overlap / overlap.sum()
-        return profile
+        overlap.flags.writeable = False
+        found = self._spreads[key] = (first, end, overlap, overlap.sum())
+        return found
 
     def _doses_on_rail(
         self, passage: Passage, dispenses: list[Dispense], rail: str, contact: RailContact

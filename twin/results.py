@@ -108,17 +108,26 @@ class TrackResults:
             self.area_length_mm2_m[curve_id] += area
 
     def add_lengths(
-        self, line: LineModel, exit_time_ns: int, mu_fields: Mapping[str, FloatArray]
+        self, line: LineModel, exit_time_ns: int, fields: Mapping[str, FloatArray] | TwinModel
     ) -> None:
-        """Record each curve's lubricated length (m) in ``mu_fields`` (per rail) at a time."""
+        """Record each curve's lubricated length (m) in ``fields`` (per rail) at a time.
+
+        ``fields`` a model: its published field now, of the curves' segments only
+        (``TwinModel.mu_at``: every curve of a rail at once), not of the whole track.
+        """
         params = line.params.transport
-        self.timeline.append((exit_time_ns, {
-            curve.id: lubricated_length_m(
-                mu_fields[curve.outer_rail], params, line.dx_m, curve.first_segment,
-                curve.end_segment,
-            )
-            for curve in line.curves(self.track)
-        }))
+        curves = line.curves(self.track)
+        segments = _curve_segments(line, self.track)
+        mu = {
+            rail: fields.mu_at(self.track, rail, index) if isinstance(fields, TwinModel)
+            else np.asarray(fields[rail])[index]
+            for rail, (index, _) in segments.items()
+        }
+        lengths = {}
+        for curve in curves:
+            lo, hi = segments[curve.outer_rail][1][curve.id]
+            lengths[curve.id] = lubricated_length_m(mu[curve.outer_rail][lo:hi], params, line.dx_m)
+        self.timeline.append((exit_time_ns, lengths))
 
     def add_published_field(self, rail: str, mu: npt.NDArray[np.floating], mu_mid: float) -> None:
         """Add a rail's published field after a passage (any float dtype) to the sums."""
@@ -445,3 +454,29 @@ def run_totals(runs: Sequence[RunResults], interfaces: Mapping[str, str]) -> Run
         tor_dry_energy_j=tor_dry,
         tor_energy_saving_j=tor_dry - tor_energy,
     )
+
+
+_CURVE_SEGMENTS: "weakref.WeakKeyDictionary[LineModel, dict[str, CurveSegments]]" = (
+    weakref.WeakKeyDictionary()
+)
+CurveSegments = dict[str, tuple[npt.NDArray[np.intp], dict[str, tuple[int, int]]]]
+"""Per outer rail: the segments of its curves end to end, and each curve's ``[lo, hi)`` there."""
+
+
+def _curve_segments(line: LineModel, track: str) -> CurveSegments:
+    """The segments of a track's curves per outer rail (``TrackResults.add_lengths``), kept."""
+    per_track = _CURVE_SEGMENTS.setdefault(line, {})
+    found = per_track.get(track)
+    if found is None:
+        parts: dict[str, list[npt.NDArray[np.intp]]] = {}
+        where: dict[str, dict[str, tuple[int, int]]] = {}
+        for curve in line.curves(track):
+            rail = curve.outer_rail
+            lo = sum(len(p) for p in parts.get(rail, []))
+            parts.setdefault(rail, []).append(np.arange(curve.first_segment, curve.end_segment))
+            where.setdefault(rail, {})[curve.id] = (lo, lo + curve.end_segment - curve.first_segment)
+        found = per_track[track] = {
+            rail: (np.concatenate(chunks).astype(np.intp), where[rail])
+            for rail, chunks in parts.items()
+        }
+    return found

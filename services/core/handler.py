@@ -120,6 +120,10 @@ class TwinHandler:
         self._assimilated_tracks: set[str] = set()  # tracks a reading corrected meanwhile
         self.energy: dict[str, EnergyAttributionReport] = {}  # energy readings, by event id
         self._new_energy: list[EnergyAttributionReport] = []
+        # the changed tracks' fields in every event's outputs: a daemon publishes them; an
+        # offline replay reads the state at the end and turns this off (whole-track mu
+        # fields per event that nobody reads)
+        self.fields_in_outputs = True
 
     @property
     def line_id(self) -> str:
@@ -191,7 +195,7 @@ class TwinHandler:
         self.seq += 1
         out.changed_tracks |= self._assimilated_tracks  # a reading corrected their fields
         self._assimilated_tracks = set()
-        for track in sorted(out.changed_tracks):
+        for track in sorted(out.changed_tracks) if self.fields_in_outputs else ():
             # the deterministic fields at once; the ensemble's spread when asked for
             # (current_fields): a daemon publishes it after them (docs/model.md, section 10)
             out.fields.extend(self.current_fields(track, spread=False))

@@ -164,6 +164,9 @@ class History:
     cut_keys: dict[str, tuple[int, int]] = field(default_factory=dict)
     # earliest time among the waiting dispenses, or None (not known: the next call finds it)
     _next_expiry_ns: int | None = None
+    # dispenses waiting per lubricator, or None (not known: the next call counts them); the
+    # bound of ``wait_for_train`` reads it on every dispense
+    _waiting: dict[str, int] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def empty(cls, tracks: Iterable[str]) -> "History":
@@ -224,10 +227,11 @@ class History:
         False, and not kept, if its lubricator has ``MAX_WAITING_PER_LUBRICATOR`` waiting.
         """
         assert dispense.train_id is not None
-        waiting = sum(d.lubricator == dispense.lubricator for ds in self.pending.values() for d in ds)
-        if waiting >= MAX_WAITING_PER_LUBRICATOR:
+        waiting = self._waiting_counts()
+        if waiting.get(dispense.lubricator, 0) >= MAX_WAITING_PER_LUBRICATOR:
             return False
         self.pending.setdefault(dispense.train_id, []).append(dispense)
+        waiting[dispense.lubricator] = waiting.get(dispense.lubricator, 0) + 1
         if self._next_expiry_ns is not None:
             self._next_expiry_ns = min(self._next_expiry_ns, dispense.time_ns)
         return True
@@ -239,6 +243,7 @@ class History:
         others = [d for d in waiting if d not in mine]
         if others:
             self.pending[train_id] = others
+        self._no_longer_waiting(mine)
         return mine
 
     def take_expired(self, deadline_ns: int) -> list[Dispense]:
@@ -257,7 +262,22 @@ class History:
         self._next_expiry_ns = min(
             (d.time_ns for ds in self.pending.values() for d in ds), default=_NONE_WAITING
         )
+        self._no_longer_waiting(expired)
         return expired
+
+    def _waiting_counts(self) -> dict[str, int]:
+        """Dispenses waiting per lubricator (counted once, then kept up to date)."""
+        if self._waiting is None:
+            self._waiting = {}
+            for dispenses in self.pending.values():
+                for d in dispenses:
+                    self._waiting[d.lubricator] = self._waiting.get(d.lubricator, 0) + 1
+        return self._waiting
+
+    def _no_longer_waiting(self, dispenses: list[Dispense]) -> None:
+        if self._waiting is not None:
+            for d in dispenses:
+                self._waiting[d.lubricator] -= 1
 
     # ----- forgetting ------------------------------------------------------------------------
     def prune(

@@ -42,7 +42,6 @@ from services.log.reader import DayLog
 from services.log.records import InputRecord
 from services.tools.replay.day import NS, Selection, file_line, replay_config, start_handler
 from twin.controllers import fire_lubricators
-from twin.geometry import RAILS
 from twin.line_model import LineModel
 from twin.model import PassageResult, TwinError
 from twin.results import CurveAreas, RunResults, passage_top_of_rail
@@ -142,6 +141,22 @@ def replay_offline(
     lost_before = model.losses_mg()
     areas = CurveAreas(line)
     source = file_line(day)
+    handler.fields_in_outputs = False  # nobody reads an event's fields here: the end state
+    try:
+        _feed(day, run, handler, source, selection, overridden, areas, progress)
+    finally:
+        handler.fields_in_outputs = True
+    run.results.add_losses_between(lost_before, model.losses_mg())
+    run.elapsed_s = time.perf_counter() - started
+    log.info("replayed %d inputs of %s offline in %.2f s", run.fed, day.path, run.elapsed_s)
+    return run
+
+
+def _feed(
+    day: DayLog, run: DayRun, handler: TwinHandler, source: str, selection: Selection | None,
+    overridden: set[str], areas: CurveAreas, progress: Callable[[], None] | None,
+) -> None:
+    """Every selected input of the file through the handler (``replay_offline``)."""
     for record in (selection or Selection()).select(day.inputs(), source):
         event = _parse(record)
         if overridden and not _keep(event, overridden, run):
@@ -154,17 +169,17 @@ def replay_offline(
         if record.kind not in INPUT_KINDS:
             handler.reject(record.topic, f"unknown kind of event {record.kind!r}", record.payload)
             continue
-        out = handler.handle_raw(record.kind, record.payload, record.topic)
+        out = (
+            handler.handle_raw(record.kind, record.payload, record.topic) if event is None
+            # parsed once: handle_raw would parse the same payload again
+            else handler.handle(event, topic=record.topic, payload=record.payload)
+        )
         if out.accepted and isinstance(event, DispenseEvent):
             _count_grease(run, handler, event)
         if out.accepted and isinstance(event, PassageEvent):
             _accumulate(run, handler, event, areas)
         if progress is not None:
             progress()
-    run.results.add_losses_between(lost_before, model.losses_mg())
-    run.elapsed_s = time.perf_counter() - started
-    log.info("replayed %d inputs of %s offline in %.2f s", run.fed, day.path, run.elapsed_s)
-    return run
 
 
 def _parse(record: InputRecord) -> Event | None:
@@ -219,7 +234,5 @@ def _accumulate(run: DayRun, handler: TwinHandler, event: PassageEvent, areas: C
     track = run.results.tracks[event.track]
     track.add_passage(result, areas.of(model.passage_contact(result.passage), event.track),
                       passage_top_of_rail(model, result))
-    track.add_lengths(
-        run.line, event.exit_time_ns, {rail: model.mu_field(event.track, rail) for rail in RAILS}
-    )
+    track.add_lengths(run.line, event.exit_time_ns, model)
 

@@ -222,19 +222,21 @@ def write_state_npz(run: DayRun, path: Path) -> Path:
 
 
 def write_offline_outputs(
-    run: DayRun, out_dir: Path, *, baseline: DayRun | None = None, figures: bool = True
+    run: DayRun, out_dir: Path, *, baseline: DayRun | None = None, figures: bool = True,
+    snapshot_bytes: bytes | None = None,
 ) -> list[Path]:
     """Write the outputs of an offline replay to ``out_dir``; the files written.
 
     ``state.npz`` (``write_state_npz``), ``snapshot.npz`` (the exact end state, for
-    ``restore_handler`` or ``lubtwin traffic --state``), ``summary.json``
-    (``summary_document``) and the figures (``write_day_figures``).
+    ``restore_handler`` or ``lubtwin traffic --state``; ``snapshot_bytes`` if the caller
+    already took it, ``run.handler.snapshot()``), ``summary.json`` (``summary_document``)
+    and the figures (``write_day_figures``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = [write_state_npz(run, out_dir / "state.npz")]
     snapshot = out_dir / "snapshot.npz"
-    snapshot.write_bytes(run.handler.snapshot())
+    snapshot.write_bytes(run.handler.snapshot() if snapshot_bytes is None else snapshot_bytes)
     files.append(snapshot)
     summary = out_dir / "summary.json"
     summary.write_text(

@@ -50,6 +50,15 @@ MAX_FILES = 10_000
 MAX_JOBS = 256
 """Most worker processes asked for (more than any machine here has cores)."""
 
+OFFLINE_CONTACT_CACHE_BYTES = 2 << 30
+"""The contact cache's cap of a line replayed offline (bytes; ``twin.contact_cache``).
+
+A line's day reaches some 15 speed bins per passage type (measured speeds); at about
+0.6 MB per km of track each, the longest generated line (79 km) holds about 1 GB of them.
+With the daemon's 64 MiB a long line evicts and estimates again almost every off-nominal
+passage (109 estimates for 16 bins on n10 of the seed-18 network: a third of its CPU); a
+replay is a batch job on its own core, so it keeps them all (identical values either way)."""
+
 
 @dataclass(frozen=True)
 class LineReplay:
@@ -194,14 +203,16 @@ def replay_line(path: Path, out: Path | None = None, overrides: Path | None = No
 
     started, cpu = time.perf_counter(), time.process_time()
     day = open_day(path)
-    line_model = LineModel(day.config())
+    line_model = LineModel(day.config(), contact_cache_bytes=OFFLINE_CONTACT_CACHE_BYTES)
     changed = None if overrides is None else load_overrides(overrides, line_model)
     run = replay_offline(day, line=line_model, overrides=changed)
     baseline = None if changed is None else replay_offline(day, line=line_model)
     snapshot = run.handler.snapshot()
     written: list[Path] = []
     if out is not None:
-        written = write_offline_outputs(run, out / run.line.id, baseline=baseline, figures=False)
+        written = write_offline_outputs(
+            run, out / run.line.id, baseline=baseline, figures=False, snapshot_bytes=snapshot
+        )
     counters = run.handler.counters
     line = run.line
     return LineReplay(

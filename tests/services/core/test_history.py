@@ -61,3 +61,37 @@ def test_a_train_remembered_again_is_not_forgotten_by_its_older_entry() -> None:
     memory.remember_train("a", 500 * NS)  # the same train id ran again
     memory.prune(window_start_ns=0, forget_before_ns=200 * NS)
     assert memory.past_trains == {"a": 500 * NS}
+
+
+def naive_waiting(memory: History, lubricator: str) -> int:
+    return sum(d.lubricator == lubricator for ds in memory.pending.values() for d in ds)
+
+
+def test_the_waiting_bound_counts_per_lubricator_as_a_scan_of_every_waiting_shot() -> None:
+    from services.core.history import MAX_WAITING_PER_LUBRICATOR as most
+
+    memory = History.empty(["T1"])
+    for k in range(most):
+        assert memory.wait_for_train(shot(f"a{k}", "L1", k, f"t{k % 3}"))
+    assert memory.wait_for_train(shot("b", "L2", 1, "t0"))  # another unit has its own bound
+    assert not memory.wait_for_train(shot("over", "L1", 99, "t9"))  # L1 holds the most
+    assert naive_waiting(memory, "L1") == most and "over" not in str(memory.pending)
+    taken = memory.take_waiting("t0", lambda d: d.lubricator == "L1")
+    assert len(taken) == (most + 2) // 3 and naive_waiting(memory, "L1") == most - len(taken)
+    assert memory.wait_for_train(shot("again", "L1", 100, "t9"))  # room again, as counted
+    expired = memory.take_expired(10 * NS)
+    assert expired and naive_waiting(memory, "L1") == most - len(taken) + 1 - sum(
+        d.lubricator == "L1" for d in expired)
+    while naive_waiting(memory, "L1") < most:
+        assert memory.wait_for_train(shot(f"c{naive_waiting(memory, 'L1')}", "L1", 200, "t5"))
+    assert not memory.wait_for_train(shot("over2", "L1", 300, "t9"))
+
+
+def test_a_restored_history_counts_its_waiting_shots_when_first_asked() -> None:
+    from services.core.history import MAX_WAITING_PER_LUBRICATOR as most
+
+    shots = [shot(f"a{k}", "L1", k, "x") for k in range(most)]
+    memory = History({"T1": []}, pending={"x": list(shots)})  # as the state codec builds it
+    assert not memory.wait_for_train(shot("over", "L1", 99, "y"))
+    assert memory.take_waiting("x", lambda d: True) == shots
+    assert memory.wait_for_train(shot("now", "L1", 100, "y"))
