@@ -88,16 +88,23 @@ def test_the_ledgers_own_copy_is_the_generic_copy_and_independent() -> None:
     ledger = model.ledgers["T1"]
     ledger.lose("washed", 0.25)  # losses by cause, in the ledger and a zone: copied too
     next(iter(ledger.zones.values())).lose("aged", 0.5)
+    for k, f in enumerate(dataclasses.fields(ledger)):  # every float its own value
+        if isinstance(getattr(ledger, f.name), float):
+            setattr(ledger, f.name, getattr(ledger, f.name) + 0.125 * (k + 1))
+    for k, zone in enumerate(ledger.zones.values()):
+        zone.carried_in_mg, zone.carried_out_mg = 1.0 + k, 2.0 + k
     assert ledger.zones and ledger.lost_mg
     for original in (ledger, model.tor_ledgers["T1"], next(iter(ledger.zones.values()))):
         copied = original.copy()
         assert type(copied) is type(original)
         assert copied.to_meta() == generic_copy(original).to_meta() == original.to_meta()
+    before = ledger.to_meta()
     copied = ledger.copy()
     copied.lose("aged", 1.0)
-    next(iter(copied.zones.values())).dispensed_mg += 1.0
-    assert ledger.to_meta() != copied.to_meta()
-    assert ledger.to_meta() == generic_copy(ledger).to_meta()
+    zone = next(iter(copied.zones.values()))
+    zone.dispensed_mg += 1.0
+    zone.lose("washed", 1.0)
+    assert ledger.to_meta() == before != copied.to_meta()  # the original is not touched
     assert isinstance(ledger, Ledger) and all(isinstance(z, ZoneLedger) for z in ledger.zones.values())
 
 
@@ -160,3 +167,14 @@ def test_curve_lengths_from_the_curves_segments_are_those_of_the_whole_field() -
     }
     assert results.timeline == [(123, naive)]
     assert len(naive) == 3 and naive["C1"] > 0.0
+    # fields of any values: every segment of every curve counts, none of a neighbour's
+    rng = np.random.default_rng(5)
+    mu_mid = params.mu_mid
+    for k in range(3):
+        fields = {rail: mu_mid + rng.choice([-0.01, 0.01], size=1000) for rail in ("left", "right")}
+        results.add_lengths(line, k, fields)
+        assert results.timeline[-1] == (k, {
+            c.id: lubricated_length_m(fields[c.outer_rail], params, line.dx_m, c.first_segment,
+                                      c.end_segment)
+            for c in line.curves("T1")
+        })
