@@ -251,17 +251,20 @@ class History:
         if self._next_expiry_ns is not None and deadline_ns < self._next_expiry_ns:
             return []  # nothing is due: no scan (this runs on every event)
         expired: list[Dispense] = []
+        next_expiry_ns = _NONE_WAITING  # of the shots that wait on, found in the same pass
         for train_id in list(self.pending):
             keep: list[Dispense] = []
             for dispense in self.pending[train_id]:
-                (expired if dispense.time_ns <= deadline_ns else keep).append(dispense)
+                if dispense.time_ns <= deadline_ns:
+                    expired.append(dispense)
+                else:
+                    keep.append(dispense)
+                    next_expiry_ns = min(next_expiry_ns, dispense.time_ns)
             if keep:
                 self.pending[train_id] = keep
             else:
                 del self.pending[train_id]
-        self._next_expiry_ns = min(
-            (d.time_ns for ds in self.pending.values() for d in ds), default=_NONE_WAITING
-        )
+        self._next_expiry_ns = next_expiry_ns
         self._no_longer_waiting(expired)
         return expired
 
