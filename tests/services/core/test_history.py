@@ -95,3 +95,14 @@ def test_a_restored_history_counts_its_waiting_shots_when_first_asked() -> None:
     assert not memory.wait_for_train(shot("over", "L1", 99, "y"))
     assert memory.take_waiting("x", lambda d: True) == shots
     assert memory.wait_for_train(shot("now", "L1", 100, "y"))
+
+
+def test_a_shot_left_waiting_expires_at_its_own_time_after_an_earlier_expiry() -> None:
+    memory = History.empty(["T1"])
+    a, b, c = shot("a", "L1", 10, "x"), shot("b", "L1", 50, "x"), shot("c", "L2", 30, "y")
+    for d in (a, b, c):
+        memory.wait_for_train(d)
+    assert memory.take_expired(20 * NS) == [a]
+    assert memory.take_expired(29 * NS) == []  # the next one due is c, at 30 s
+    assert memory.take_expired(30 * NS) == [c]
+    assert memory.take_expired(50 * NS) == [b] and memory.pending == {}
