@@ -99,10 +99,10 @@ def test_a_restored_history_counts_its_waiting_shots_when_first_asked() -> None:
 
 def test_a_shot_left_waiting_expires_at_its_own_time_after_an_earlier_expiry() -> None:
     memory = History.empty(["T1"])
-    a, b, c = shot("a", "L1", 10, "x"), shot("b", "L1", 50, "x"), shot("c", "L2", 30, "y")
+    a, b, c = shot("a", "L1", 10, "x"), shot("b", "L1", 40, "x"), shot("c", "L2", 60, "y")
     for d in (a, b, c):
         memory.wait_for_train(d)
     assert memory.take_expired(20 * NS) == [a]
-    assert memory.take_expired(29 * NS) == []  # the next one due is c, at 30 s
-    assert memory.take_expired(30 * NS) == [c]
-    assert memory.take_expired(50 * NS) == [b] and memory.pending == {}
+    assert memory.take_expired(39 * NS) == []  # the next one due is b, at 40 s
+    assert memory.take_expired(40 * NS) == [b]
+    assert memory.take_expired(60 * NS) == [c] and memory.pending == {}
