@@ -124,6 +124,11 @@ def test_a_clean_top_of_rail_is_shared_in_pre_states_and_a_dirty_one_copied() ->
     assert not model.tor_mg[("T1", "left")].any()
     model.deposit(Dispense("tor2", "fm", int(1001e9), 2.8, target="rail"))
     assert first.tor_mg["left"].tobytes() == np.zeros(1000).tobytes()  # not written through
+    # "clean" is bitwise: a -0.0 is kept as it is (a value test would share +0.0 for it)
+    model.restore_track_state(first)
+    model._tor_mg[("T1", "right")][5] = -0.0
+    signed = model.track_state("T1").tor_mg["right"]
+    assert np.signbit(signed[5]) and signed is not first.tor_mg["right"]
 
 
 def naive_spread(model: TwinModel, lub_id: str, mass_mg: float) -> np.ndarray:
