@@ -53,11 +53,13 @@ def _children_cpu_s() -> float:
 
 def run_cli(
     csv_path: Path, config_path: Path, out: Path, jobs: int, params: str | None,
+    posterior: bool = True,
 ) -> tuple[float, float]:
     """Wall time and CPU time (its workers included) of one ``lubtwin calibrate`` process (s)."""
     cpu_before = _children_cpu_s()
     started = time.perf_counter()
-    extra = [] if params is None else ["--params", params]
+    extra = ([] if params is None else ["--params", params]) + (
+        [] if posterior else ["--no-posterior"])
     done = subprocess.run(
         [sys.executable, "-m", "services.cli", "calibrate", str(DEMO_DAY), "--measurements",
          str(csv_path), "--out", str(out), "--config", str(config_path), "--jobs", str(jobs),
@@ -70,41 +72,62 @@ def run_cli(
     return wall, _children_cpu_s() - cpu_before
 
 
-def bench(name: str, work: Path, params: str | None) -> bool:
+def bench(
+    name: str, work: Path, params: str | None, posterior: bool = True,
+    jobs_list: tuple[int, ...] = (2, 1),
+) -> bool:
     """One campaign on 2 and 1 workers; prints its figures; True if both wrote the same JSON."""
     times = CAMPAIGNS[name]
     per_time = 50 // len(times)
     campaign = synthetic_campaign(work, TRUTH, times, per_time, 0.01, seed=1)
     runs = {
-        jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs, params)
-        for jobs in (2, 1)
+        jobs: run_cli(campaign.csv_path, campaign.config_path, work / f"out{jobs}", jobs, params,
+                      posterior)
+        for jobs in jobs_list
     }
     walls = {jobs: wall for jobs, (wall, _) in runs.items()}
     cpus = {jobs: cpu for jobs, (_, cpu) in runs.items()}
     texts = {jobs: (work / f"out{jobs}" / "calibration.json").read_text() for jobs in walls}
-    document = json.loads(texts[2])
+    first = jobs_list[0]
+    document = json.loads(texts[first])
     meta = document["meta"]
     load = os.getloadavg()[0]
     print(f"campaign {name}: {meta['readings']} readings at {len(times)} times, "
           f"{len(document['parameters'])} parameters (load average {load:.1f} on "
           f"{os.cpu_count()} cores: other work shares them)")
-    print(f"  wall, 2 workers: {walls[2]:.1f} s (target <= {TARGET_S:.0f} s: "
-          f"{'met' if walls[2] <= TARGET_S else 'NOT met'})")
-    print(f"  wall, 1 worker:  {walls[1]:.1f} s; ratio 1/2 workers {walls[1] / walls[2]:.2f}")
-    print(f"  CPU time (process and workers): {cpus[2]:.1f} s with 2 workers, {cpus[1]:.1f} s "
-          f"with 1; on 2 idle cores the 2-worker wall would be about "
-          f"{max(cpus[2] / 2, cpus[1] * 0.5):.0f}-{cpus[1]:.0f} s")
+    for jobs in jobs_list:
+        target = (f" (target <= {TARGET_S:.0f} s: {'met' if walls[jobs] <= TARGET_S else 'NOT met'})"
+                  if jobs == 2 else "")
+        print(f"  wall, {jobs} worker(s): {walls[jobs]:.1f} s{target}; CPU time (process and "
+              f"workers) {cpus[jobs]:.1f} s")
+    if 1 in walls and 2 in walls:
+        print(f"  ratio 1/2 workers {walls[1] / walls[2]:.2f}")
     print(f"  model runs {meta['optimiser']['model_runs']}, optimiser nfev "
           f"{meta['optimiser']['nfev']}, njev {meta['optimiser']['njev']}: "
           f"{meta['optimiser']['message']}")
     for label in ("before", "after"):
         r = document["residuals"][label]
         print(f"  RMS {label}: {r['rms']:.4f} (normalised {r['rms_normalised']:.2f})")
+    posterior = meta["posterior"]
+    if posterior is not None:
+        print(f"  posterior: {posterior['model_runs']} model runs in {posterior['rounds']} rounds, "
+              f"validated {posterior['validated']} (importance share "
+              f"{posterior['importance_share']}); value = median, [low, high] = "
+              f"{posterior['interval']}")
+    defaults = meta["start"]
     for pname, p in document["parameters"].items():
         std = "not identifiable" if p["std"] is None else f"± {p['std']:.3g}"
-        print(f"  {pname}: {p['value']:.5g} {std} (truth {TRUTH.get(pname, 'default')})")
-    same = texts[1] == texts[2]
-    print(f"  calibration.json identical for 1 and 2 workers: {same}")
+        truth = TRUTH.get(pname, defaults[pname])
+        held = p["low"] is not None and p["low"] <= truth <= p["high"]
+        interval = "" if p["low"] is None else f" [{p['low']:.5g}, {p['high']:.5g}]"
+        ls = meta["least_squares"][pname]
+        ls_std = "" if ls["std"] is None else f" ± {ls['std']:.2g}"
+        print(f"  {pname}: {p['value']:.5g} {std}{interval} (truth {truth:.5g}: "
+              f"{'inside' if held else 'OUTSIDE'}; least squares {ls['value']:.5g}{ls_std})")
+    if len(texts) < 2:
+        return True
+    same = len(set(texts.values())) == 1
+    print(f"  calibration.json identical for {' and '.join(map(str, jobs_list))} workers: {same}")
     return same
 
 
@@ -113,12 +136,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--campaign", choices=(*CAMPAIGNS, "both"), default="both")
     parser.add_argument("--params", default=None, help="NAME,... to fit (default: the default set)")
+    parser.add_argument("--no-posterior", action="store_true",
+                        help="least squares only (the Jacobian's std), as before the posterior")
+    parser.add_argument("--jobs", default="2,1", help="worker counts to run, e.g. 2 (default 2,1)")
     args = parser.parse_args()
     names = list(CAMPAIGNS) if args.campaign == "both" else [args.campaign]
     ok = True
     for name in names:
         with tempfile.TemporaryDirectory(prefix=f"calibrate-{name}-") as work:
-            ok = bench(name, Path(work), args.params) and ok
+            ok = bench(name, Path(work), args.params, not args.no_posterior,
+                       tuple(int(j) for j in args.jobs.split(","))) and ok
     return 0 if ok else 1
 
 

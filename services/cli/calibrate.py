@@ -55,6 +55,16 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
                         "the result does not depend on it)")
     parser.add_argument("--max-nfev", type=int, default=None, metavar="N",
                         help="at most this many optimiser steps (default scipy's, 100 per parameter)")
+    parser.add_argument(
+        "--no-posterior", dest="posterior", action="store_false",
+        help="report the least-squares optimum and its Jacobian std instead of sampling the "
+        "posterior (faster; the std can be far too small when parameters trade along a "
+        "curved valley, docs/model.md §9)",
+    )
+    parser.add_argument(
+        "--posterior-runs", type=int, default=None, metavar="N",
+        help="at most this many model runs for the posterior (default 32 per fitted parameter)",
+    )
     parser.set_defaults(run=command)
 
 
@@ -62,11 +72,15 @@ def command(args: argparse.Namespace) -> int:
     """``lubtwin calibrate``."""
     if args.jobs < 1:
         return fail("calibrate", f"--jobs {args.jobs}: expected 1 or more worker processes")
+    if args.posterior_runs is not None and args.posterior_runs < 1:
+        return fail("calibrate", f"--posterior-runs {args.posterior_runs}: expected 1 or more "
+                    "model runs (or --no-posterior)")
     try:
         config = None if args.config is None else load_line(resolve_line_path(args.config))
         run = calibrate(
             args.days, args.measurements, args.out, params=args.params, config=config,
-            loss=args.loss, jobs=args.jobs, max_nfev=args.max_nfev,
+            loss=args.loss, jobs=args.jobs, max_nfev=args.max_nfev, posterior=args.posterior,
+            posterior_runs=args.posterior_runs,
         )
     except (ReadingsError, ParameterError, CalibrationError, ReplayError, ConfigError, OSError) as exc:
         return fail("calibrate", exc)
@@ -81,6 +95,10 @@ def _report(document: dict[str, Any], elapsed_s: float) -> None:
     print(f"lubtwin calibrate: {meta['readings']} readings over {', '.join(meta['days'])}; "
           f"{meta['optimiser']['model_runs']} model runs in {elapsed_s:.1f} s "
           f"({meta['optimiser']['message']})")
+    posterior = meta["posterior"]
+    if posterior is not None:
+        print(f"  posterior median ± std [{posterior['interval']}], {posterior['model_runs']} "
+              f"model runs in {posterior['rounds']} rounds:")
     for name, p in document["parameters"].items():
         start = meta["start"][name]
         if p["std"] is None:
@@ -89,6 +107,11 @@ def _report(document: dict[str, Any], elapsed_s: float) -> None:
         else:
             print(f"  {name:34s} {p['value']:.6g} ± {p['std']:.2g} "
                   f"[{p['low']:.6g}, {p['high']:.6g}] (from {start:.6g})")
+    if posterior is not None and not posterior["validated"]:
+        print(f"  warning: the model runs at the posterior's draws did not confirm its "
+              f"surrogate (importance share {posterior['importance_share']}, crowded edges "
+              f"{posterior['crowded_edges'] or 'none'}): the intervals are not to be trusted; "
+              "allow more --posterior-runs")
     if meta["ill_conditioned"]:
         print(f"  warning: the fit is ill-conditioned (condition number "
               f"{meta['condition_number']}): the readings do not determine every parameter")

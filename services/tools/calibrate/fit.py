@@ -114,15 +114,21 @@ class FitResult:
     evaluations: int
     """Model runs in all (residual points and Jacobian columns)."""
     refused: int
+    """Trial points refused without a run: they broke a cross-check (``mu_lub < mu_dry``)."""
     stages: int
     """Optimiser runs: 2 when the plateaus were held in a first stage (``PLATEAUS``)."""
-    """Trial points refused without a run: they broke a cross-check (``mu_lub < mu_dry``)."""
     cost_before: float
     cost_after: float
     s2: float
     condition: float
     ill_conditioned: bool
     loss: Loss
+    z_opt: FloatArray
+    """The optimum in ``z = ln(value / start)``."""
+    std_z: tuple[float | None, ...]
+    """The Laplace (Jacobian) standard deviation of each ``z`` (None: not identifiable)."""
+    runs: dict[bytes, FloatArray]
+    """Every model run of the fit: predictions by ``z.tobytes()`` (the posterior reuses them)."""
 
 
 def loss_terms(loss: Loss, f: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -290,6 +296,11 @@ def fit(
         condition=condition,
         ill_conditioned=ill,
         loss=loss,
+        z_opt=z,
+        std_z=tuple(
+            None if e.std is None else e.std / e.value for e in estimates.values()
+        ),
+        runs=dict(residuals.predicted),
     )
 
 

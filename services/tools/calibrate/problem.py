@@ -39,6 +39,7 @@ import numpy.typing as npt
 
 from schemas.line import LineConfig
 from schemas.measurements import FrictionReading
+from services.core.handler import HandlerSettings
 from services.core.inputs import Event, InputError, parse_event
 from services.log.reader import DayLog
 from services.tools.calibrate.fit import CalibrationError
@@ -52,6 +53,11 @@ NS = 1_000_000_000
 RECORDED_READINGS = "measurement"
 """Inputs of this kind in a day file (readings a daemon logged) are not fed: the readings a
 calibration fits are those of its readings file (open loop they change no state anyway)."""
+NO_HORIZON = HandlerSettings(reading_horizon_s=0.0)
+"""The trial runs keep no reading horizon (pre-states for readings later than the roll-back
+window): a reading is merged before the first input with a later event time, so no input
+before it in the run is later than it and it is always placed inside the window. The
+horizon's copies cost about a fifth of a run (measured on the all-day campaign)."""
 MAX_AFTER_DAY_S = 86_400.0
 """A reading up to this long after a day file's last input still belongs to it (s)."""
 
@@ -183,7 +189,7 @@ class Problem:
         line = _FittedLine(with_values(self.spec.config, values), self.base_line)
         predicted = np.full(len(self.readings), np.nan)
         for day in self.days:
-            handler = start_handler(day.log, line)
+            handler = start_handler(day.log, line, NO_HORIZON)
             for item in day.inputs:
                 if isinstance(item, int):
                     reading = self.readings[item]

@@ -199,3 +199,45 @@ def _describe(bound: Bound) -> str:
     low = "" if bound.low is None else f"{bound.low} {'<' if bound.strict_low else '<='} "
     high = "" if bound.high is None else f" {'<' if bound.strict_high else '<='} {bound.high}"
     return f"{low}value{high}"
+
+
+ORDERED_PAIRS: tuple[tuple[str, str], ...] = (
+    ("transport.mu_lub", "transport.mu_dry"),
+    ("top_of_rail.mu_fm", "top_of_rail.mu_dry"),
+    ("transport.mu_lub", "weather.wet_mu_dry"),
+)
+"""The schema's cross-checks among fittable parameters (``schemas.parameters``): the first of
+each pair must be below the second (``mu_lub < mu_dry``, ``mu_fm < mu_dry``, ``mu_lub <
+wet_mu_dry`` where the line has a wet value)."""
+
+
+def cross_checks_hold(space: ParameterSpace, z: FloatArray) -> npt.NDArray[np.bool_]:
+    """Per row of ``z``, whether the schema's cross-checks hold.
+
+    ``ParameterSpace.check``'s answer on them without validating a config per point: the
+    sampler asks it at every step.
+    """
+    z = np.atleast_2d(z)
+    ok = np.ones(len(z), dtype=bool)
+    for below, above in ORDERED_PAIRS:
+        if below not in space.names and above not in space.names:
+            continue
+        sides = []
+        for name in (below, above):
+            if name in space.names:
+                j = space.names.index(name)
+                sides.append(space.start[j] * np.exp(z[:, j]))
+            else:
+                value = _fixed_value(space.config, name)
+                if value is None:
+                    break
+                sides.append(np.full(len(z), value))
+        if len(sides) == 2:
+            ok &= sides[0] < sides[1]
+    return ok
+
+
+def _fixed_value(config: LineConfig, name: str) -> float | None:
+    group, field = name.split(".", 1)
+    value = getattr(getattr(config.parameters, group), field)
+    return None if value is None else float(value)
