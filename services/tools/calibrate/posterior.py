@@ -14,7 +14,9 @@ posterior; they never narrow it).
 
 **Sampler**: ``emcee.EnsembleSampler`` (Foreman-Mackey et al. 2013, the affine-invariant
 stretch move of Goodman & Weare 2010), ``WALKERS_PER_PARAMETER`` walkers per parameter,
-started in a small ball at the least-squares optimum, ``STEPS`` steps of which the first
+started in a small ball (1 % of the box) at the best model run so far (the least-squares
+optimum, or a design point better than it when the fit stuck far off), kept 5 % of the box
+inside its edges, ``STEPS`` steps of which the first
 ``BURN`` are dropped, seeded: the same samples in every run. Its likelihood is computed on
 the surrogate (``services.tools.calibrate.surrogate``), built from model runs in a box
 around the optimum.
@@ -178,8 +180,12 @@ def sample_posterior(
     while True:
         rounds += 1
         surrogate = Surrogate(box, np.array(points), np.array(predictions))
-        samples, logl, acceptance = _sample(surrogate, box, space, measured, sigma, loss, temperature,
-                                      z_opt, rng)
+        # the walkers start at the best model run so far: the optimum, or a point of the
+        # design better than it (a fit stuck on a plateau: the design spans the prior there)
+        exact = log_likelihood((measured - np.array(predictions)) / sigma, loss, temperature)
+        best = np.array(points[int(np.argmax(exact))])
+        samples, logl, acceptance = _sample(surrogate, box, space, measured, sigma, loss,
+                                            temperature, best, rng)
         budget = max_runs - runs
         count = min(DRAWS_PER_PARAMETER * n, len(samples), budget)
         if count <= 0:
@@ -250,8 +256,9 @@ def _sample(
             out[ok] = log_likelihood(f, loss, temperature)
         return out
 
-    ball = 0.01 * (high - low)
-    start = np.clip(z_opt + ball * rng.standard_normal((walkers, n)), low, high)
+    width = high - low
+    centre = np.clip(z_opt, low + 0.05 * width, high - 0.05 * width)  # 5 sd from every edge
+    start = np.clip(centre + 0.01 * width * rng.standard_normal((walkers, n)), low, high)
     sampler = emcee.EnsembleSampler(walkers, n, log_prob, vectorize=True)
     sampler.random_state = np.random.RandomState(int(rng.integers(2**31))).get_state()
     sampler.run_mcmc(start, STEPS, progress=False)

@@ -11,10 +11,11 @@ posterior and compares (importance weights, the surrogate's error in sigma), and
 become points of the next surrogate.
 
 **The box** ``Box``: per fitted parameter the range in ``z`` the posterior is sampled in,
-centred on the least-squares optimum. Its half-width starts at ``START_HALF_WIDTH`` Laplace
-standard deviations (the Jacobian's, which the curved valley makes too small: docs/model.md
-§9), at least ``MIN_HALF_WIDTH`` and never beyond the prior (``PRIOR_FACTOR``, the schema's
-bounds). A coordinate whose draws crowd an edge is widened by ``WIDEN`` (``Box.widen``).
+centred on the least-squares optimum (moved into the prior if it lies outside). Its
+half-width starts at ``START_HALF_WIDTH`` Laplace standard deviations (the Jacobian's,
+which the curved valley makes too small: docs/model.md §9), at least ``MIN_HALF_WIDTH`` and
+never beyond the prior (``PRIOR_FACTOR``, the schema's bounds). A coordinate whose draws
+crowd an edge is widened by ``WIDEN`` (``Box.widen``).
 """
 
 import math
@@ -71,7 +72,9 @@ class Box:
             span if s is None or not math.isfinite(s) else max(START_HALF_WIDTH * s, MIN_HALF_WIDTH)
             for s in std_z
         ])
-        return cls(np.array(z_opt, dtype=np.float64), half, prior_low, prior_high)
+        # an optimum outside the prior (a fit stuck on a plateau far off) centres it at its edge
+        centre = np.clip(np.array(z_opt, dtype=np.float64), prior_low, prior_high)
+        return cls(centre, half, prior_low, prior_high)
 
     @property
     def low(self) -> FloatArray:

@@ -81,6 +81,12 @@ def test_the_sampler_matches_a_grid_on_a_curved_valley() -> None:
         assert abs(got[1] - median) < 0.1 * std, (j, got, median, std)
         assert abs(got[0] - low) < 0.3 * std and abs(got[2] - high) < 0.3 * std, (j, got, low, high)
         assert abs(float(np.std(sample)) - std) < 0.1 * std
+        # the reported marginal: median and central 95 % interval, in the parameter's unit
+        marginal_out = posterior.marginals[NAMES[j]]
+        start = space.start[j]
+        for reported, expected in ((marginal_out.low, low), (marginal_out.median, median),
+                                   (marginal_out.high, high)):
+            assert abs(math.log(reported / start) - expected) < 0.3 * std, (j, reported, expected)
     # the valley is curved and correlated: the sample says so
     za, zb = np.meshgrid(a, b, indexing="ij")
     mean_a, mean_b = float(np.sum(za * p)), float(np.sum(zb * p))
