@@ -112,7 +112,8 @@ def bench(
     if posterior is not None:
         print(f"  posterior: {posterior['model_runs']} model runs in {posterior['rounds']} rounds, "
               f"validated {posterior['validated']} (importance share "
-              f"{posterior['importance_share']}); value = median, [low, high] = "
+              f"{posterior['importance_share']}, best draw {posterior['best_draw_rms_normalised']} "
+              f"sigma RMS); value = median, [low, high] = "
               f"{posterior['interval']}")
     defaults = meta["start"]
     for pname, p in document["parameters"].items():

@@ -109,8 +109,10 @@ def _report(document: dict[str, Any], elapsed_s: float) -> None:
                   f"[{p['low']:.6g}, {p['high']:.6g}] (from {start:.6g})")
     if posterior is not None and not posterior["validated"]:
         print(f"  warning: the model runs at the posterior's draws did not confirm its "
-              f"surrogate (importance share {posterior['importance_share']}, crowded edges "
-              f"{posterior['crowded_edges'] or 'none'}): the intervals are not to be trusted; "
+              f"surrogate, or its best draw does not fit the readings (importance share "
+              f"{posterior['importance_share']}, crowded edges "
+              f"{posterior['crowded_edges'] or 'none'}, best draw "
+              f"{posterior['best_draw_rms_normalised']} sigma RMS): the intervals are not to be trusted; "
               "allow more --posterior-runs")
     if meta["ill_conditioned"]:
         print(f"  warning: the fit is ill-conditioned (condition number "

@@ -117,6 +117,7 @@ def posterior_meta(posterior: PosteriorResult) -> dict[str, Any]:
         "importance_share": _finite(posterior.ess_share),
         "surrogate_max_error_sigma": _finite(posterior.max_error_sigma),
         "crowded_edges": list(posterior.crowded),
+        "best_draw_rms_normalised": _finite(posterior.best_rms_normalised),
         "model_runs": posterior.model_runs,
         "rounds": posterior.rounds,
         "samples": len(posterior.samples_z),

@@ -28,8 +28,9 @@ and the model is run at ``DRAWS_PER_PARAMETER`` draws per parameter of that samp
 draws check the surrogate: importance weights ``w = L_model / L_surrogate`` (self-normalised;
 the prior cancels), their effective share ``(sum w)^2 / (N sum w^2)``, and the surrogate's
 largest error at the draws in sigma. The posterior is **validated** when that share is at
-least ``ESS_SHARE``, no coordinate's draws crowd an edge of the box, and at least
-``MIN_ROUNDS`` rounds ran; otherwise the draws
+least ``ESS_SHARE``, no coordinate's draws crowd an edge of the box, at least
+``MIN_ROUNDS`` rounds ran, and the best of the draws fits the readings within
+``MISFIT_RMS`` sigma (RMS); otherwise the draws
 join the runs, a crowded coordinate's box is widened, and another round starts. The last
 round's sample is reported, validated or not (``meta.posterior.validated`` says which, and
 the command warns).
@@ -77,6 +78,12 @@ MIN_ROUNDS = 2
 box; its draws, added as points, make the second accurate where the posterior is (on a toy
 with a grid's answer, ``test_calibrate_posterior.py``, the first passed the check with the
 median 0.24 posterior std off; the second's error at its draws was 0.002 sigma)."""
+MISFIT_RMS = 3.0
+"""Largest RMS of the normalised residuals, at the best model run among a round's draws, of a
+posterior that counts as validated (-; the command's warning threshold for a poor fit). The
+importance weights check the surrogate only where it puts mass: a sample around a side
+valley that fits the readings no better than 3 sigma is not the posterior of a model that
+fits them (the all-day campaign of ``benchmarks/calibrate.py``)."""
 LEVEL = 0.95
 """The credible interval's probability: central, from the 2.5 and 97.5 % quantiles."""
 SEED = 20261224
@@ -118,6 +125,8 @@ class PosteriorResult:
     """The surrogate's largest error at the last round's draws, in sigma of the reading."""
     crowded: tuple[str, ...]
     """Parameters whose draws crowded an edge of the box in the last round."""
+    best_rms_normalised: float
+    """RMS of the normalised residuals of the best model run at the last round's draws."""
     acceptance: float
     temperature: float
     box_low: FloatArray
@@ -190,7 +199,8 @@ def sample_posterior(
         count = min(DRAWS_PER_PARAMETER * n, len(samples), budget)
         if count <= 0:
             result = _result(space, samples, logl, box, runs, rounds, acceptance, temperature,
-                             validated=False, ess=math.nan, error=math.nan, crowded=())
+                             validated=False, ess=math.nan, error=math.nan, crowded=(),
+                             fit_rms=math.nan)
             break
         chosen = samples[rng.choice(len(samples), size=count, replace=False)]
         truth = np.array(run(list(chosen)))
@@ -201,13 +211,15 @@ def sample_posterior(
         ess = float(np.sum(w) ** 2 / (len(w) * np.sum(w * w)))
         error = float(np.max(np.abs(truth - guess) / sigma))
         crowded = box.crowded(samples)
-        validated = ess >= ESS_SHARE and not crowded and rounds >= MIN_ROUNDS
+        fit_rms = float(np.min(np.sqrt(np.mean(((measured - truth) / sigma) ** 2, axis=1))))
+        validated = (ess >= ESS_SHARE and not crowded and rounds >= MIN_ROUNDS
+                     and fit_rms <= MISFIT_RMS)
         log.info("posterior round %d: %d model runs so far, importance share %.2f, surrogate "
-                 "error up to %.2f sigma, crowded %s", rounds, runs, ess, error,
-                 [space.names[j] for j in crowded])
+                 "error up to %.2f sigma, crowded %s, best draw %.2f sigma RMS", rounds, runs,
+                 ess, error, [space.names[j] for j in crowded], fit_rms)
         result = _result(space, samples, logl, box, runs, rounds, acceptance, temperature,
                          validated=validated, ess=ess, error=error,
-                         crowded=tuple(space.names[j] for j in crowded))
+                         crowded=tuple(space.names[j] for j in crowded), fit_rms=fit_rms)
         if validated or max_runs - runs <= 0:
             break
         points += list(chosen)
@@ -271,7 +283,7 @@ def _sample(
 def _result(
     space: ParameterSpace, samples: FloatArray, logl: FloatArray, box: Box, runs: int, rounds: int,
     acceptance: float, temperature: float, *, validated: bool, ess: float, error: float,
-    crowded: tuple[str, ...],
+    crowded: tuple[str, ...], fit_rms: float,
 ) -> PosteriorResult:
     tail = (1.0 - LEVEL) / 2.0
     marginals = {}
@@ -284,6 +296,7 @@ def _result(
         names=space.names, start=space.start, marginals=marginals, correlation=correlation, samples_z=samples,
         log_likelihood=logl,
         model_runs=runs, rounds=rounds, validated=validated, ess_share=ess,
-        max_error_sigma=error, crowded=crowded, acceptance=acceptance,
+        max_error_sigma=error, crowded=crowded, best_rms_normalised=fit_rms,
+        acceptance=acceptance,
         temperature=temperature, box_low=box.low, box_high=box.high,
     )

@@ -119,3 +119,29 @@ def test_a_crowded_edge_widens_and_the_prior_caps_it() -> None:
     box.widen([0])
     assert box.half_width[0] == pytest.approx(0.24)
     assert box.crowded(draws) == []
+
+
+def test_a_posterior_whose_best_draw_misfits_is_not_validated() -> None:
+    """Readings the model cannot match (a bias of 6 sigma on every one): the surrogate may be
+    exact, but a sample none of whose draws fits is not called validated."""
+    config = open_day(DEMO_DAY).config()
+    space = ParameterSpace.of(config, NAMES)
+    x = np.linspace(0.05, 0.95, 30)
+    sigma = 0.05
+
+    def predict(z: np.ndarray) -> np.ndarray:
+        return np.asarray(np.exp(z[0]) * x + 3.0 * z[1] * (1.0 - x) * x, dtype=float)
+
+    measured = predict(np.zeros(2)) + 6.0 * sigma * np.where(x > 0.5, 1.0, -1.0)
+
+    def evaluate(batch: Sequence[Mapping[str, float]]) -> list[np.ndarray]:
+        return [predict(np.log(np.array([v[n] for n in NAMES]) / np.array(space.start)))
+                for v in batch]
+
+    posterior = sample_posterior(
+        space, measured, np.full(len(x), sigma), evaluate, np.zeros(2), (0.02, 0.02),
+        loss="linear", s2=1.0, max_runs=60,
+    )
+    assert posterior.best_rms_normalised > 3.0
+    assert not posterior.validated
+    assert posterior.model_runs <= 60
