@@ -243,8 +243,15 @@ def fit(
     *,
     loss: Loss = "soft_l1",
     max_nfev: int | None = None,
+    z_init: FloatArray | None = None,
+    known: dict[bytes, FloatArray] | None = None,
 ) -> FitResult:
-    """Fit ``space``'s parameters to the readings (module docs); deterministic."""
+    """Fit ``space``'s parameters to the readings (module docs); deterministic.
+
+    The optimiser starts at ``z_init`` (default the start values, ``z = 0``); the residuals
+    "before" are always the start values'. ``known``: predictions already run, by
+    ``z.tobytes()`` (not run again).
+    """
     m, n = len(measured), len(space.names)
     if m <= n:
         raise CalibrationError(
@@ -252,6 +259,9 @@ def fit(
             f"readings than parameters (or fewer --params)"
         )
     residuals = _Residuals(space, measured, sigma, evaluate)
+    for key, predicted in (known or {}).items():
+        residuals.predicted[key] = predicted
+        residuals.cache[key] = (measured - predicted) / sigma
     z0 = space.z_start()
     f0 = residuals.f(z0)
     residuals.penalty = 10.0 * (float(np.max(np.abs(f0))) + 1.0)
@@ -259,7 +269,7 @@ def fit(
     everything = list(range(n))
     fronts = [j for j, name in enumerate(space.names) if name not in PLATEAUS]
     stages = [fronts, everything] if 0 < len(fronts) < n else [everything]
-    z, nfev, njev = z0, 0, 0
+    z, nfev, njev = (z0 if z_init is None else np.array(z_init, dtype=np.float64)), 0, 0
     for free in stages:
         z, solution = residuals.solve(z, free, loss, max_nfev)
         nfev += int(solution.nfev)

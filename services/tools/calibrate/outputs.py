@@ -52,6 +52,7 @@ from services.tools.calibrate.posterior import (  # noqa: E402
     WALKERS_PER_PARAMETER,
     PosteriorResult,
 )
+from services.tools.calibrate.restart import Restart  # noqa: E402
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -61,6 +62,7 @@ INTERFACE_TITLES = {"gauge_face": "gauge face (flange)", "top_of_rail": "top of 
 def calibration_json(
     fit: FitResult, start: dict[str, float], before: dict[str, Any], after: dict[str, Any],
     days: list[str], readings: int, other_rows: int, posterior: PosteriorResult | None = None,
+    restarted: Restart | None = None,
 ) -> dict[str, Any]:
     """The document of ``calibration.json`` (module docs)."""
     least_squares = {
@@ -96,6 +98,12 @@ def calibration_json(
                 "status": fit.status, "message": fit.message,
                 "nfev": fit.nfev, "njev": fit.njev, "model_runs": fit.evaluations,
                 "refused_points": fit.refused, "stages": fit.stages,
+                "restart": None if restarted is None else {
+                    "why": "the readings stayed more than 3 sigma off (RMS) after the first fit",
+                    "design_runs": restarted.design_runs, "best_design_cost": restarted.best_cost,
+                    "first_fit_runs": restarted.first_runs,
+                    "first_fit_cost": restarted.first_cost, "kept": restarted.kept,
+                },
             },
             "days": days,
             "readings": readings,
@@ -118,6 +126,7 @@ def posterior_meta(posterior: PosteriorResult) -> dict[str, Any]:
         "surrogate_max_error_sigma": _finite(posterior.max_error_sigma),
         "crowded_edges": list(posterior.crowded),
         "best_draw_rms_normalised": _finite(posterior.best_rms_normalised),
+        "fitting_runs_elsewhere": posterior.fitting_elsewhere,
         "model_runs": posterior.model_runs,
         "rounds": posterior.rounds,
         "samples": len(posterior.samples_z),

@@ -29,8 +29,9 @@ draws check the surrogate: importance weights ``w = L_model / L_surrogate`` (sel
 the prior cancels), their effective share ``(sum w)^2 / (N sum w^2)``, and the surrogate's
 largest error at the draws in sigma. The posterior is **validated** when that share is at
 least ``ESS_SHARE``, no coordinate's draws crowd an edge of the box, at least
-``MIN_ROUNDS`` rounds ran, and the best of the draws fits the readings within
-``MISFIT_RMS`` sigma (RMS); otherwise the draws
+``MIN_ROUNDS`` rounds ran, the best of the draws fits the readings within ``MISFIT_RMS``
+sigma (RMS), and no model run outside the sample's range is as likely as the sample's least
+likely draw (another valley, which the walkers did not visit); otherwise the draws
 join the runs, a crowded coordinate's box is widened, and another round starts. The last
 round's sample is reported, validated or not (``meta.posterior.validated`` says which, and
 the command warns).
@@ -127,6 +128,9 @@ class PosteriorResult:
     """Parameters whose draws crowded an edge of the box in the last round."""
     best_rms_normalised: float
     """RMS of the normalised residuals of the best model run at the last round's draws."""
+    fitting_elsewhere: int
+    """Model runs outside the sample's range (any parameter) as likely as its least likely
+    draw: evidence of another valley the sampler did not visit."""
     acceptance: float
     temperature: float
     box_low: FloatArray
@@ -200,7 +204,7 @@ def sample_posterior(
         if count <= 0:
             result = _result(space, samples, logl, box, runs, rounds, acceptance, temperature,
                              validated=False, ess=math.nan, error=math.nan, crowded=(),
-                             fit_rms=math.nan)
+                             fit_rms=math.nan, elsewhere=0)
             break
         chosen = samples[rng.choice(len(samples), size=count, replace=False)]
         truth = np.array(run(list(chosen)))
@@ -212,14 +216,17 @@ def sample_posterior(
         error = float(np.max(np.abs(truth - guess) / sigma))
         crowded = box.crowded(samples)
         fit_rms = float(np.min(np.sqrt(np.mean(((measured - truth) / sigma) ** 2, axis=1))))
+        elsewhere = _fitting_elsewhere(np.array(points), np.array(predictions), samples, logl,
+                                       measured, sigma, loss, temperature)
         validated = (ess >= ESS_SHARE and not crowded and rounds >= MIN_ROUNDS
-                     and fit_rms <= MISFIT_RMS)
+                     and fit_rms <= MISFIT_RMS and elsewhere == 0)
         log.info("posterior round %d: %d model runs so far, importance share %.2f, surrogate "
                  "error up to %.2f sigma, crowded %s, best draw %.2f sigma RMS", rounds, runs,
                  ess, error, [space.names[j] for j in crowded], fit_rms)
         result = _result(space, samples, logl, box, runs, rounds, acceptance, temperature,
                          validated=validated, ess=ess, error=error,
-                         crowded=tuple(space.names[j] for j in crowded), fit_rms=fit_rms)
+                         crowded=tuple(space.names[j] for j in crowded), fit_rms=fit_rms,
+                         elsewhere=elsewhere)
         if validated or max_runs - runs <= 0:
             break
         points += list(chosen)
@@ -231,6 +238,22 @@ def sample_posterior(
             predictions += run(extra)
             points += extra
     return result
+
+
+def _fitting_elsewhere(
+    points: FloatArray, predictions: FloatArray, samples: FloatArray, logl: FloatArray,
+    measured: FloatArray, sigma: FloatArray, loss: Loss, temperature: float,
+) -> int:
+    """Count model runs outside the sample's range as likely as its least likely draw.
+
+    Outside in any parameter, with a likelihood at least that of the sample's least likely
+    draw: a region as probable as the sample's, which the walkers did not visit (a valley).
+    """
+    if len(points) == 0:
+        return 0
+    outside = np.any((points < samples.min(axis=0)) | (points > samples.max(axis=0)), axis=1)
+    exact = log_likelihood((measured - predictions) / sigma, loss, temperature)
+    return int(np.sum(outside & (exact >= float(np.min(logl)))))
 
 
 def _far_from(z: FloatArray, points: list[FloatArray], box: Box) -> bool:
@@ -283,7 +306,7 @@ def _sample(
 def _result(
     space: ParameterSpace, samples: FloatArray, logl: FloatArray, box: Box, runs: int, rounds: int,
     acceptance: float, temperature: float, *, validated: bool, ess: float, error: float,
-    crowded: tuple[str, ...], fit_rms: float,
+    crowded: tuple[str, ...], fit_rms: float, elsewhere: int,
 ) -> PosteriorResult:
     tail = (1.0 - LEVEL) / 2.0
     marginals = {}
@@ -297,6 +320,7 @@ def _result(
         log_likelihood=logl,
         model_runs=runs, rounds=rounds, validated=validated, ess_share=ess,
         max_error_sigma=error, crowded=crowded, best_rms_normalised=fit_rms,
+        fitting_elsewhere=elsewhere,
         acceptance=acceptance,
         temperature=temperature, box_low=box.low, box_high=box.high,
     )

@@ -16,6 +16,7 @@ from services.tools.calibrate.pool import Evaluator
 from services.tools.calibrate.posterior import PosteriorResult, default_max_runs, sample_posterior
 from services.tools.calibrate.problem import ProblemSpec, assign_days
 from services.tools.calibrate.readings import read_readings
+from services.tools.calibrate.restart import restart
 from services.tools.calibrate.space import ParameterSpace, parse_names
 from services.tools.calibrate.stats import residual_stats
 from services.tools.replay.day import open_day
@@ -72,6 +73,8 @@ def calibrate(
     sigma = np.array([r.sigma for r in readings], dtype=np.float64)
     with Evaluator(spec, jobs, start) as evaluate:
         result = fit(space, measured, sigma, evaluate, loss=loss, max_nfev=max_nfev)
+        result, restarted = restart(space, measured, sigma, evaluate, result, loss=loss,
+                                    max_nfev=max_nfev)
         sampled = None
         if posterior:
             sampled = sample_posterior(
@@ -85,7 +88,7 @@ def calibrate(
         result, start,
         residual_stats(readings, curves, result.predicted_before),
         residual_stats(readings, curves, result.predicted_after),
-        [Path(p).name for p in days], len(readings), found.other, sampled,
+        [Path(p).name for p in days], len(readings), found.other, sampled, restarted,
     )
     paths = write_outputs(Path(out), document, readings, result, sampled)
     return CalibrationRun(document, paths, result, sampled, time.perf_counter() - started)
