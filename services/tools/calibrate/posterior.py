@@ -30,8 +30,8 @@ the prior cancels), their effective share ``(sum w)^2 / (N sum w^2)``, and the s
 largest error at the draws in sigma. The posterior is **validated** when that share is at
 least ``ESS_SHARE``, no coordinate's draws crowd an edge of the box, at least
 ``MIN_ROUNDS`` rounds ran, the best of the draws fits the readings within ``MISFIT_RMS``
-sigma (RMS), and no model run outside the sample's range is as likely as the sample's least
-likely draw (another valley, which the walkers did not visit); otherwise the draws
+sigma (RMS), and no model run outside the sample's range is as likely as the sample's
+median draw (another valley, which the walkers did not visit); otherwise the draws
 join the runs, a crowded coordinate's box is widened, and another round starts. The last
 round's sample is reported, validated or not (``meta.posterior.validated`` says which, and
 the command warns).
@@ -129,8 +129,8 @@ class PosteriorResult:
     best_rms_normalised: float
     """RMS of the normalised residuals of the best model run at the last round's draws."""
     fitting_elsewhere: int
-    """Model runs outside the sample's range (any parameter) as likely as its least likely
-    draw: evidence of another valley the sampler did not visit."""
+    """Model runs outside the sample's range (any parameter) as likely as its median draw:
+    evidence of another valley the sampler did not visit."""
     acceptance: float
     temperature: float
     box_low: FloatArray
@@ -244,16 +244,18 @@ def _fitting_elsewhere(
     points: FloatArray, predictions: FloatArray, samples: FloatArray, logl: FloatArray,
     measured: FloatArray, sigma: FloatArray, loss: Loss, temperature: float,
 ) -> int:
-    """Count model runs outside the sample's range as likely as its least likely draw.
+    """Count model runs outside the sample's range as likely as its typical draw.
 
-    Outside in any parameter, with a likelihood at least that of the sample's least likely
-    draw: a region as probable as the sample's, which the walkers did not visit (a valley).
+    Outside in any parameter, with a likelihood at least the sample's median: a region as
+    probable as the sample's bulk, which the walkers did not visit (another valley). (The
+    least likely draw was tried as the bar: on the five-parameter morning campaign a run just
+    past the sample's tail passed it, a false alarm.)
     """
     if len(points) == 0:
         return 0
     outside = np.any((points < samples.min(axis=0)) | (points > samples.max(axis=0)), axis=1)
     exact = log_likelihood((measured - predictions) / sigma, loss, temperature)
-    return int(np.sum(outside & (exact >= float(np.min(logl)))))
+    return int(np.sum(outside & (exact >= float(np.median(logl)))))
 
 
 def _far_from(z: FloatArray, points: list[FloatArray], box: Box) -> bool:
