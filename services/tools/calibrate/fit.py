@@ -114,15 +114,21 @@ class FitResult:
     evaluations: int
     """Model runs in all (residual points and Jacobian columns)."""
     refused: int
+    """Trial points refused without a run: they broke a cross-check (``mu_lub < mu_dry``)."""
     stages: int
     """Optimiser runs: 2 when the plateaus were held in a first stage (``PLATEAUS``)."""
-    """Trial points refused without a run: they broke a cross-check (``mu_lub < mu_dry``)."""
     cost_before: float
     cost_after: float
     s2: float
     condition: float
     ill_conditioned: bool
     loss: Loss
+    z_opt: FloatArray
+    """The optimum in ``z = ln(value / start)``."""
+    std_z: tuple[float | None, ...]
+    """The Laplace (Jacobian) standard deviation of each ``z`` (None: not identifiable)."""
+    runs: dict[bytes, FloatArray]
+    """Every model run of the fit: predictions by ``z.tobytes()`` (the posterior reuses them)."""
 
 
 def loss_terms(loss: Loss, f: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -237,8 +243,15 @@ def fit(
     *,
     loss: Loss = "soft_l1",
     max_nfev: int | None = None,
+    z_init: FloatArray | None = None,
+    known: dict[bytes, FloatArray] | None = None,
 ) -> FitResult:
-    """Fit ``space``'s parameters to the readings (module docs); deterministic."""
+    """Fit ``space``'s parameters to the readings (module docs); deterministic.
+
+    The optimiser starts at ``z_init`` (default the start values, ``z = 0``); the residuals
+    "before" are always the start values'. ``known``: predictions already run, by
+    ``z.tobytes()`` (not run again).
+    """
     m, n = len(measured), len(space.names)
     if m <= n:
         raise CalibrationError(
@@ -246,6 +259,9 @@ def fit(
             f"readings than parameters (or fewer --params)"
         )
     residuals = _Residuals(space, measured, sigma, evaluate)
+    for key, predicted in (known or {}).items():
+        residuals.predicted[key] = predicted
+        residuals.cache[key] = (measured - predicted) / sigma
     z0 = space.z_start()
     f0 = residuals.f(z0)
     residuals.penalty = 10.0 * (float(np.max(np.abs(f0))) + 1.0)
@@ -253,7 +269,7 @@ def fit(
     everything = list(range(n))
     fronts = [j for j, name in enumerate(space.names) if name not in PLATEAUS]
     stages = [fronts, everything] if 0 < len(fronts) < n else [everything]
-    z, nfev, njev = z0, 0, 0
+    z, nfev, njev = (z0 if z_init is None else np.array(z_init, dtype=np.float64)), 0, 0
     for free in stages:
         z, solution = residuals.solve(z, free, loss, max_nfev)
         nfev += int(solution.nfev)
@@ -290,6 +306,11 @@ def fit(
         condition=condition,
         ill_conditioned=ill,
         loss=loss,
+        z_opt=z,
+        std_z=tuple(
+            None if e.std is None else e.std / e.value for e in estimates.values()
+        ),
+        runs=dict(residuals.predicted),
     )
 
 
