@@ -826,7 +826,11 @@ class TwinModel:
         self.ensemble.draw_around({k: a for k, a in self._rail_mg.items()})
 
     def track_state(self, track: str) -> "TrackState":
-        """A copy of everything a passage on ``track`` can change (for roll-back)."""
+        """A copy of everything a passage on ``track`` can change (for roll-back).
+
+        A clean top of rail is one shared read-only array of zeros (``_copy_or_clean``): replace
+        a rail's array in the returned state rather than write into it.
+        """
         lubs = self._track_lubricators.get(track)
         if lubs is None:
             lubs = self._track_lubricators[track] = [

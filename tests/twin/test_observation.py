@@ -38,7 +38,8 @@ def model_with(line_model: LineModel, right_mg: np.ndarray, *, tor: bool = False
     model = TwinModel(line_model)
     model.settle("T1", T0)
     state = model.track_state("T1")
-    (state.tor_mg if tor else state.rail_mg)["right"][:] = right_mg
+    # a clean top of rail comes back as shared read-only zeros (TwinModel.track_state)
+    (state.tor_mg if tor else state.rail_mg)["right"] = np.array(right_mg, dtype=float)
     model.restore_track_state(state)
     return model
 
