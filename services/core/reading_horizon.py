@@ -101,6 +101,9 @@ class HorizonSegment:
 
     pre: TrackState
     items: list[HorizonItem] = field(default_factory=list)
+    item_meta: list[str] = field(default_factory=list, compare=False, repr=False)
+    """The JSON texts of ``items[:len(item_meta)]``, made by the state codec as it first
+    encodes them (a kept change never changes; ``services.core.state_codec``)."""
 
     @property
     def start_key(self) -> ItemKey:

@@ -27,9 +27,11 @@ of a newer model is always refused.
 import io
 import json
 import re
+import threading
+import weakref
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -122,7 +124,15 @@ TOR_PREFIX = "tor_"
 ENSEMBLE_PREFIX = "ens_"
 """A pre-state's ensemble members of rail ``r`` (members x segments) are
 ``pre/<track>/<k>/ens_<r>`` (format 5, ``twin.ensemble``; absent with the ensemble off)."""
-_PRE_MEMBERS = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
+_PRE_NAMES = (*RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS))
+"""The arrays of a pre-state, by name."""
+BITS_SUFFIX = ".bits"
+"""A packed pre-state array ``<name>`` (``pack_array``) is ``<key>/<name>.bits`` (which elements
+are not +0.0, a bit each) and ``<key>/<name>.nz`` (their values); its shape is in the
+pre-state's meta (``packed``). States before packing hold ``<key>/<name>`` plainly."""
+NONZERO_SUFFIX = ".nz"
+_PRE_MEMBERS = (*_PRE_NAMES, *(n + BITS_SUFFIX for n in _PRE_NAMES),
+                *(n + NONZERO_SUFFIX for n in _PRE_NAMES))
 
 
 def _check_npz(
@@ -226,8 +236,10 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
 
     def pre_segments(name: str) -> int | None:
         found = _PRE.match(name)
-        if found is None or found.group(3).startswith(ENSEMBLE_PREFIX):
-            return None  # members x segments: sized by the limit, shaped when restored
+        if found is None or found.group(3).startswith(ENSEMBLE_PREFIX) or found.group(3).endswith(
+            (BITS_SUFFIX, NONZERO_SUFFIX)
+        ):
+            return None  # members x segments, or packed: sized by the limit, shaped when restored
         return line.geometry[found.group(1)].n_segments
 
     _check_npz(data, this_line, "the state", line, pre_segments)
@@ -314,9 +326,44 @@ def _untouched(handler: TwinHandler) -> bool:
 
 def encode_handler(handler: TwinHandler) -> bytes:
     """The exact full state of ``handler`` as ``.npz`` bytes (module docstring)."""
-    arrays: dict[str, npt.NDArray[Any]] = {
-        "model": np.frombuffer(handler.model.snapshot().to_bytes(), dtype=np.uint8),
-    }
+    return capture_handler(handler).to_bytes()
+
+
+@dataclass(frozen=True)
+class CapturedState:
+    """A handler's state taken at one instant, not yet encoded (``capture_handler``).
+
+    It shares nothing the handler changes afterwards: the model is a copy, the pre-states are
+    the history's and the horizon's own (never changed in place: a roll-back or a new
+    checkpoint puts a new one in their place), and the header holds fresh containers of
+    values that do not change. So ``to_bytes`` may run on another thread while the handler
+    goes on (the daemon's snapshots, ``services.daemon.daemon``).
+    """
+
+    model: TwinSnapshot
+    pre_states: tuple[tuple[str, TrackState], ...]
+    meta: dict[str, Any]
+    horizon_text: str
+    """The header's last entry, ``horizon``, as JSON text (``_horizon_text``)."""
+
+    def to_bytes(self) -> bytes:
+        """The ``.npz`` bytes ``encode_handler`` gives for the captured state."""
+        arrays: dict[str, npt.NDArray[Any]] = {
+            "model": np.frombuffer(self.model.to_bytes(), dtype=np.uint8),
+        }
+        for key, pre in self.pre_states:
+            for name, array in _packed_arrays(pre).items():
+                arrays[f"{key}/{name}"] = array
+        header = json.dumps(self.meta)[:-1] + ', "horizon": ' + self.horizon_text + "}"
+        arrays["meta"] = np.frombuffer(header.encode(), dtype=np.uint8)
+        buffer = io.BytesIO()
+        np.savez(buffer, allow_pickle=False, **arrays)
+        return buffer.getvalue()
+
+
+def capture_handler(handler: TwinHandler) -> CapturedState:
+    """The state of ``handler`` now, to encode later (``CapturedState.to_bytes``)."""
+    pre_states: list[tuple[str, TrackState]] = []
     memory = handler.history
     history = {}
     for track, items in memory.tracks.items():
@@ -325,7 +372,7 @@ def encode_handler(handler: TwinHandler) -> bytes:
             pre_key = None
             if item.pre is not None:
                 pre_key = f"pre/{track}/{k}"
-                _pre_arrays(item.pre, pre_key, arrays)
+                pre_states.append((pre_key, item.pre))
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
@@ -353,9 +400,9 @@ def encode_handler(handler: TwinHandler) -> bytes:
             for train, (track, item) in memory.applied_trains.items()
             if item in memory.tracks[track]
         },
-        "past_trains": memory.past_trains,
+        "past_trains": dict(memory.past_trains),
         # only once a cap cut a track's history (states without it keep their bytes)
-        **({"history_cut": memory.cut_keys} if memory.cut_keys else {}),
+        **({"history_cut": dict(memory.cut_keys)} if memory.cut_keys else {}),
         "health": {lub: list(h.trains) for lub, h in handler.health.lubricators.items()},
         "reported_reservoir": sorted(handler.health.reported_reservoir),
         "device": handler.device.to_meta(),
@@ -364,14 +411,12 @@ def encode_handler(handler: TwinHandler) -> bytes:
         **({"residuals": handler.residuals.to_meta()} if len(handler.residuals) else {}),
         **({"energy": [r.model_dump(mode="json") for r in handler.energy.values()]}
            if handler.energy else {}),
-        # the reading horizon (services.core.reading_horizon); always written, so a state
-        # without one is known to be older than the horizon (its forgotten changes are gone)
-        "horizon": _horizon_meta(handler.horizon, arrays),
     }
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    buffer = io.BytesIO()
-    np.savez(buffer, allow_pickle=False, **arrays)
-    return buffer.getvalue()
+    # the reading horizon (services.core.reading_horizon), the header's last entry; always
+    # written, so a state without one is known to be older than the horizon (its forgotten
+    # changes are gone)
+    horizon = _horizon_text(handler.horizon, pre_states)
+    return CapturedState(handler.model.snapshot(), tuple(pre_states), meta, horizon)
 
 
 def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> TwinHandler:
@@ -385,7 +430,8 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
         for track, rows in meta["history"].items():
             if track not in memory.tracks:
                 raise KeyError(f"history of track {track!r}, which the line does not have")
-            memory.tracks[track] = [_item(track, row, npz) for row in rows]
+            segments = line.geometry[track].n_segments
+            memory.tracks[track] = [_item(track, row, npz, segments) for row in rows]
         _restore_horizon(handler, meta, npz)
     handler.seq = meta["seq"]
     handler.timeline.watermark_ns = meta["watermark_ns"]
@@ -416,34 +462,46 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
     return handler
 
 
-def _horizon_meta(horizon: ReadingHorizon, arrays: dict[str, npt.NDArray[Any]]) -> dict[str, Any]:
-    """The horizon's JSON form; its pre-states' arrays go into ``arrays`` (``horizon/...``)."""
-    out: dict[str, Any] = {}
+def _horizon_text(horizon: ReadingHorizon, pre_states: list[tuple[str, TrackState]]) -> str:
+    """The horizon's JSON text; its pre-states go into ``pre_states`` (``horizon/...``).
+
+    The text is what ``json.dumps`` gives for the horizon's JSON form, made of pieces made
+    once: a kept change never changes (its text is cached, ``HorizonSegment.item_meta``), nor
+    does a kept pre-state (``_cached``). So a snapshot spends little on the horizon (it is
+    most of the header), and nothing long under the GIL (the daemon's snapshot thread).
+    """
+    out: list[str] = []
     for track, held in horizon.tracks.items():
         if not held.segments and held.floor_key is None:
             continue
         segments = []
         for k, segment in enumerate(held.segments):
             key = f"horizon/{track}/{k}"
-            _pre_arrays(segment.pre, key, arrays)
-            segments.append({"pre": _pre_meta(segment.pre, key), "items": [
-                {
-                    "key": list(item.key),
-                    "passage": None if item.passage is None else asdict(item.passage),
-                    "dispenses": [asdict(d) for d in item.dispenses],
-                    "weather": None if item.weather is None else asdict(item.weather),
-                    "wheels_in": None if item.wheels_in is None
-                    else wheels_to_meta({"": [item.wheels_in]})[""][0],
-                    **({"measurement": item.measurement.model_dump(mode="json")}
-                       if item.measurement is not None else {}),
-                }
-                for item in segment.items
-            ]})
-        out[track] = {
-            "floor_key": None if held.floor_key is None else list(held.floor_key),
-            "segments": segments,
-        }
-    return out
+            pre_states.append((key, segment.pre))
+            cached = segment.item_meta
+            cached.extend(
+                json.dumps(_horizon_item_meta(item)) for item in segment.items[len(cached):]
+            )
+            segments.append('{"pre": ' + _pre_meta_text(segment.pre, key) + ', "items": ['
+                            + ", ".join(cached[:len(segment.items)]) + "]}")
+        floor = None if held.floor_key is None else list(held.floor_key)
+        out.append(json.dumps(track) + ': {"floor_key": ' + json.dumps(floor)
+                   + ', "segments": [' + ", ".join(segments) + "]}")
+    return "{" + ", ".join(out) + "}"
+
+
+def _horizon_item_meta(item: HorizonItem) -> dict[str, Any]:
+    """A kept change's JSON form (``_restore_horizon`` reads it back)."""
+    return {
+        "key": list(item.key),
+        "passage": None if item.passage is None else asdict(item.passage),
+        "dispenses": [asdict(d) for d in item.dispenses],
+        "weather": None if item.weather is None else asdict(item.weather),
+        "wheels_in": None if item.wheels_in is None
+        else wheels_to_meta({"": [item.wheels_in]})[""][0],
+        **({"measurement": item.measurement.model_dump(mode="json")}
+           if item.measurement is not None else {}),
+    }
 
 
 def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any) -> None:
@@ -468,7 +526,8 @@ def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any)
         floor = row["floor_key"]
         held.floor_key = None if floor is None else (int(floor[0]), int(floor[1]))
         for segment_row in row["segments"]:
-            segment = HorizonSegment(_pre_state(track, segment_row["pre"], npz))
+            segments = handler.model.line.geometry[track].n_segments
+            segment = HorizonSegment(_pre_state(track, segment_row["pre"], npz, segments))
             for item in segment_row["items"]:
                 wheels = item["wheels_in"]
                 segment.items.append(HorizonItem(
@@ -487,34 +546,119 @@ def _restore_horizon(handler: TwinHandler, state_meta: dict[str, Any], npz: Any)
             held.item_bytes += sum(item_bytes(i) for i in segment.items)
 
 
-def _pre_arrays(pre: TrackState, key: str, arrays: dict[str, npt.NDArray[Any]]) -> None:
-    """A pre-state's arrays into ``arrays`` under ``key`` (what ``_pre_state`` reads back).
+def _pre_named_arrays(pre: TrackState) -> dict[str, npt.NDArray[Any]]:
+    """A pre-state's arrays by member name: the rails, the top of rail's, the members'."""
+    return {
+        **pre.rail_mg,
+        **{TOR_PREFIX + rail: array for rail, array in pre.tor_mg.items()},
+        **{ENSEMBLE_PREFIX + rail: array for rail, array in pre.members.items()},
+    }
 
-    The rails, the top of rail's and the ensemble members'.
+
+_PRE_CACHE: dict[int, tuple["weakref.ref[TrackState]", dict[str, Any]]] = {}
+"""What was made of each pre-state alive (by ``id``): its packed arrays, JSON form and text."""
+_PRE_CACHE_LOCK = threading.Lock()
+
+
+def _cached(pre: TrackState, what: str, make: Callable[[], Any]) -> Any:
+    """``make()`` for ``pre``, made once while ``pre`` lives (by ``what``).
+
+    A pre-state never changes once kept (``CapturedState``), so what is made of it holds as
+    long as it lives; most of a snapshot are the reading horizon's pre-states, which stay two
+    days. Thread-safe (the daemon encodes on its snapshot thread).
     """
-    for rail, array in pre.rail_mg.items():
-        arrays[f"{key}/{rail}"] = array
-    for rail, array in pre.tor_mg.items():
-        arrays[f"{key}/{TOR_PREFIX}{rail}"] = array
-    for rail, array in pre.members.items():
-        arrays[f"{key}/{ENSEMBLE_PREFIX}{rail}"] = array
+    key = id(pre)
+    with _PRE_CACHE_LOCK:
+        found = _PRE_CACHE.get(key)
+        if found is not None and found[0]() is pre and what in found[1]:
+            return found[1][what]
+    value = make()
+
+    def forget(_: object) -> None:
+        with _PRE_CACHE_LOCK:
+            if key in _PRE_CACHE and _PRE_CACHE[key][0]() is None:
+                del _PRE_CACHE[key]
+
+    with _PRE_CACHE_LOCK:
+        found = _PRE_CACHE.get(key)
+        if found is None or found[0]() is not pre:
+            found = (weakref.ref(pre, forget), {})
+            _PRE_CACHE[key] = found
+        found[1][what] = value
+    return value
+
+
+def _packed_arrays(pre: TrackState) -> dict[str, npt.NDArray[Any]]:
+    """A pre-state's arrays packed (``pack_array``), by member name (``<name>.bits``/``.nz``)."""
+    def make() -> dict[str, npt.NDArray[Any]]:
+        packed: dict[str, npt.NDArray[Any]] = {}
+        for name, array in _pre_named_arrays(pre).items():
+            bits, nonzero = pack_array(array)
+            packed[name + BITS_SUFFIX] = bits
+            packed[name + NONZERO_SUFFIX] = nonzero
+        return packed
+
+    packed: dict[str, npt.NDArray[Any]] = _cached(pre, "packed", make)
+    return packed
+
+
+def pack_array(array: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
+    """(bits, nonzero) of a float64 array: which elements are not +0.0, and their values.
+
+    Exact: a value is kept by its bits (-0.0 and NaN are values), every other element is
+    +0.0. Most of a rail is clean (three quarters of the demo line's elements after a day),
+    so a pre-state packs to about a third of its bytes.
+    """
+    flat = np.ascontiguousarray(array, dtype=np.float64).reshape(-1)
+    kept = flat.view(np.uint64) != 0
+    return np.packbits(kept), flat[kept]
+
+
+def unpack_array(
+    bits: npt.NDArray[Any], nonzero: npt.NDArray[Any], shape: tuple[int, ...], what: str,
+) -> npt.NDArray[np.float64]:
+    """The array ``pack_array`` packed; ``ValueError`` (saying ``what``) if they do not fit."""
+    size = int(np.prod(shape, dtype=np.int64))
+    if bits.dtype != np.uint8 or bits.shape != ((size + 7) // 8,):
+        raise ValueError(f"{what}: bits are {bits.dtype} {bits.shape}, expected uint8 "
+                         f"({(size + 7) // 8},) for {shape}")
+    if np.unpackbits(bits)[size:].any():
+        raise ValueError(f"{what}: bits set past its {size} elements")
+    kept = np.unpackbits(bits, count=size).astype(bool)
+    if nonzero.dtype != np.dtype("<f8") or nonzero.shape != (int(kept.sum()),):
+        raise ValueError(f"{what}: {nonzero.dtype} {nonzero.shape} values for {int(kept.sum())} "
+                         "elements marked")
+    out = np.zeros(size, dtype=np.float64)
+    out[kept] = nonzero
+    return out.reshape(shape)
 
 
 def _pre_meta(pre: TrackState, key: str) -> dict[str, Any]:
     """A pre-state's JSON form, its arrays stored under ``key`` (exact floats)."""
+    return {"key": key, **_cached(pre, "meta", lambda: _pre_meta_of(pre))}
+
+
+def _pre_meta_text(pre: TrackState, key: str) -> str:
+    """``json.dumps(_pre_meta(pre, key))``, its bulk made once."""
+    rest: str = _cached(pre, "text", lambda: json.dumps(_cached(pre, "meta", lambda: _pre_meta_of(pre))))
+    return '{"key": ' + json.dumps(key) + ", " + rest[1:]
+
+
+def _pre_meta_of(pre: TrackState) -> dict[str, Any]:
     return {
-        "key": key,
         "trains_seen": pre.trains_seen,
         "reservoir_g": {lub: v.hex() for lub, v in pre.reservoir_g.items()},
         "passages": pre.passages,
         "ledger": pre.ledger.to_meta(),
         "climate": pre.climate.to_json(),
         "tor_ledger": pre.tor_ledger.to_meta(),
+        # packed arrays (``pack_array``) and their shapes; a state before them: plain arrays
+        "packed": {name: list(array.shape) for name, array in _pre_named_arrays(pre).items()},
     }
 
 
-def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
-    pre = None if row["pre"] is None else _pre_state(track, row["pre"], npz)
+def _item(track: str, row: dict[str, Any], npz: Any, segments: int) -> AppliedItem:
+    pre = None if row["pre"] is None else _pre_state(track, row["pre"], npz, segments)
     return AppliedItem(
         row["time_ns"], row["order"],
         None if row["passage"] is None else Passage(**row["passage"]),
@@ -526,27 +670,24 @@ def _item(track: str, row: dict[str, Any], npz: Any) -> AppliedItem:
     )
 
 
-def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
-    """The pre-state of ``_pre_meta``, its arrays read from ``npz``."""
-    key = meta["key"]
+def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> TrackState:
+    """The pre-state of ``_pre_meta``, its arrays read from ``npz`` (``segments``: its track's)."""
+    arrays = _pre_state_arrays(meta, npz, segments)
     pre = TrackState(
         track=track,
-        rail_mg={rail: np.array(npz[f"{key}/{rail}"]) for rail in RAILS},
+        rail_mg={rail: arrays[rail] for rail in RAILS},
         trains_seen=meta["trains_seen"],
         reservoir_g={lub: float.fromhex(v) for lub, v in meta["reservoir_g"].items()},
         passages=meta["passages"],
         ledger=Ledger(),
         climate=TrackClimate.from_json(meta.get("climate")),
         # before format 4: no top-of-rail arrays, a clean top of rail (twin.model)
-        tor_mg={
-            rail: np.array(npz[f"{key}/{TOR_PREFIX}{rail}"]) for rail in RAILS
-            if f"{key}/{TOR_PREFIX}{rail}" in npz.files
-        },
+        tor_mg={rail: arrays[TOR_PREFIX + rail] for rail in RAILS if TOR_PREFIX + rail in arrays},
         tor_ledger=Ledger.from_meta(meta["tor_ledger"]) if "tor_ledger" in meta else Ledger(),
         # with the ensemble on (format 5); a pre-state without members is drawn around
         members={
-            rail: np.array(npz[f"{key}/{ENSEMBLE_PREFIX}{rail}"], dtype=np.float64)
-            for rail in RAILS if f"{key}/{ENSEMBLE_PREFIX}{rail}" in npz.files
+            rail: arrays[ENSEMBLE_PREFIX + rail] for rail in RAILS
+            if ENSEMBLE_PREFIX + rail in arrays
         },
     )
     # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
@@ -555,6 +696,34 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any) -> TrackState:
         else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
     )
     return pre
+
+
+def _pre_state_arrays(meta: dict[str, Any], npz: Any, segments: int) -> dict[str, npt.NDArray[Any]]:
+    """A pre-state's arrays by member name: packed (``packed`` in its meta), else plain."""
+    key = meta["key"]
+    packed = meta.get("packed")
+    if packed is None:  # written before packing (format 5 and older): plain float64 arrays
+        return {
+            name: np.array(npz[f"{key}/{name}"], dtype=np.float64)
+            for name in _PRE_NAMES if name in RAILS or f"{key}/{name}" in npz.files
+        }
+    out: dict[str, npt.NDArray[Any]] = {}
+    for name, dims in packed.items():
+        shape = tuple(int(n) for n in dims)
+        fits = (
+            len(shape) == 2 and 1 <= shape[0] <= MAX_ENSEMBLE_MEMBERS
+            if name.startswith(ENSEMBLE_PREFIX) else len(shape) == 1
+        )
+        if name not in _PRE_NAMES or not fits or shape[-1] != segments:
+            raise ValueError(f"pre-state {key}: {name} of shape {shape} does not fit its track "
+                             f"({segments} segments)")
+        out[name] = unpack_array(
+            npz[f"{key}/{name}{BITS_SUFFIX}"], npz[f"{key}/{name}{NONZERO_SUFFIX}"], shape,
+            f"pre-state {key}/{name}",
+        )
+    if any(rail not in out for rail in RAILS):
+        raise ValueError(f"pre-state {key}: its rails are missing")
+    return out
 
 
 def _dispense(data: dict[str, Any]) -> Dispense:
