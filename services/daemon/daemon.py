@@ -38,7 +38,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
 
@@ -77,10 +77,11 @@ from services.core.inputs import (
     parse_event,
 )
 from services.core.outputs import Outputs
+from services.core.state_codec import capture_handler
 from services.core.summaries import line_summary, residuals_state, track_summary
 from services.daemon.journal import Journal, StorageFull
 from services.daemon.retention import retain
-from services.daemon.settings import DaemonSettings
+from services.daemon.settings import STANDBY_MAX_MESSAGE_BYTES, DaemonSettings
 from services.daemon.standby import Standby, StandbyError
 from services.daemon.startup import StartError, load_line_state
 from services.daemon.state_lock import StateLock
@@ -140,6 +141,8 @@ class LineRuntime:
     journal_pos: int = 0
     log: McapDayLog | None = None
     alarms: AlarmMonitor | None = None
+    snapshot_job: "Future[None] | None" = None
+    """The snapshot being encoded and stored off the worker (``Daemon._snapshot``)."""
 
     @property
     def keys(self) -> LineKeys:
@@ -190,6 +193,8 @@ class Daemon:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        # snapshots are encoded and stored here, off the worker's passage path (_snapshot)
+        self._snapshotter = ThreadPoolExecutor(1, thread_name_prefix="lubtwin-snapshot")
         self._declared: list[Any] = []
         self._owns_session = True
         # one owner per state directory, before the journal or any MCAP file is touched
@@ -228,11 +233,11 @@ class Daemon:
         and closes it after ``stop``.
         """
         self._owns_session = session is None
-        # timestamped: the advanced publishers of the fields order their caches by it
+        # timestamped: the advanced publishers of the fields order their caches by it; a
+        # standby takes the leader's whole state as one message
+        largest = DAEMON_MAX_MESSAGE_BYTES if self.standby is None else STANDBY_MAX_MESSAGE_BYTES
         self.session = session if session is not None else zenoh.open(
-            self.settings.zenoh.zenoh_config(
-                timestamping=True, max_message_bytes=DAEMON_MAX_MESSAGE_BYTES
-            )
+            self.settings.zenoh.zenoh_config(timestamping=True, max_message_bytes=largest)
         )
         try:
             for config in self.configs:
@@ -306,9 +311,10 @@ class Daemon:
             self._worker.join(timeout=30.0)
         with self._lock:
             for runtime in self.lines.values():
-                self._snapshot(runtime)
+                self._snapshot(runtime, wait=True)
                 if runtime.log is not None:
                     runtime.log.close()
+        self._snapshotter.shutdown(wait=True)
         self._close_session()
         self.journal.close()
         self._release_state_dir()
@@ -664,6 +670,7 @@ class Daemon:
                 first = self._queue.get(timeout=0.05)
             except queue.Empty:
                 self._flush_logs()
+                self._collect_snapshots()
                 continue
             batch = [first]
             while len(batch) < self.settings.batch_max:
@@ -797,6 +804,8 @@ class Daemon:
                 runtime.log.log_output(runtime.keys.summary, summary)
             if runtime.since_snapshot >= self.settings.snapshot_every:
                 self._snapshot(runtime)
+        for runtime in self.lines.values():
+            self._collect_snapshot(runtime)
 
     def _not_stored(
         self, accepted: list[tuple[_Inbound, LineRuntime, Event | None, Outputs | None, str]],
@@ -935,15 +944,52 @@ class Daemon:
             time.sleep(0.3)
             os.kill(os.getpid(), signal.SIGKILL)
 
-    def _snapshot(self, runtime: LineRuntime) -> None:
+    def _snapshot(self, runtime: LineRuntime, *, wait: bool = False) -> None:
+        """Snapshot the line: its state taken now, encoded and stored on the snapshot thread.
+
+        The worker only takes the state (``capture_handler``: a copy of the model, references
+        to the pre-states, which never change); encoding and the journal's write (tens of MB
+        with the ensemble on) run off the passage path. The snapshot claims the journal
+        position of the last event applied, which is committed already (events are journaled
+        before they are applied), so a crash mid-write leaves the older snapshots and the
+        whole journal. One snapshot per line at a time: while one is being written the next
+        waits for a later batch. ``wait``: until this one is stored (``stop``).
+        """
+        self._collect_snapshot(runtime, wait=wait)
+        if runtime.snapshot_job is not None:
+            return
+        captured = capture_handler(runtime.handler)
+        name, pos, keep = runtime.name, runtime.journal_pos, self.settings.snapshots_keep
+        runtime.snapshot_job = self._snapshotter.submit(
+            lambda: self.journal.save_snapshot(name, pos, captured.to_bytes(), keep=keep)
+        )
+        runtime.since_snapshot = 0
+        if wait:
+            self._collect_snapshot(runtime, wait=True)
+
+    def _collect_snapshots(self) -> None:
+        """Finish every line's stored snapshot (retention, storage faults): the idle worker."""
+        if any(r.snapshot_job is not None and r.snapshot_job.done() for r in self.lines.values()):
+            with self._lock:
+                for runtime in self.lines.values():
+                    self._collect_snapshot(runtime)
+
+    def _collect_snapshot(self, runtime: LineRuntime, *, wait: bool = False) -> None:
+        """Once the line's snapshot is stored (or failed), what follows it, on the worker.
+
+        Stored: retention (journal compaction, day logs). Not stored: the storage fault is
+        reported, and the next batch tries again; the journal holds every event meanwhile.
+        """
+        job = runtime.snapshot_job
+        if job is None or not (wait or job.done()):
+            return
+        runtime.snapshot_job = None
         try:
-            self.journal.save_snapshot(
-                runtime.name, runtime.journal_pos, runtime.handler.snapshot(),
-                keep=self.settings.snapshots_keep,
-            )
+            job.result()
         except StorageFull as exc:
             # the journal still holds every event: no loss, a longer replay; tried again at
             # the next batch
+            runtime.since_snapshot = max(runtime.since_snapshot, self.settings.snapshot_every)
             if "save_snapshot" not in self._storage_faults:
                 log.error("storage fault: snapshot of line %s: %s", runtime.name, exc)
                 self._publish_errors(runtime, [error_report(
@@ -952,8 +998,11 @@ class Daemon:
                 )])
             self._storage_faults["save_snapshot"] = f"snapshots cannot be saved: {exc}"
             return
+        except Exception:  # noqa: BLE001 - a failed snapshot must not stop the twin
+            runtime.since_snapshot = max(runtime.since_snapshot, self.settings.snapshot_every)
+            log.exception("snapshot of line %s failed; tried again at the next batch", runtime.name)
+            return
         self._storage_recovered("save_snapshot")
-        runtime.since_snapshot = 0
         self._retain(runtime)
 
     def _retain(self, runtime: LineRuntime) -> None:

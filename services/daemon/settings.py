@@ -20,6 +20,14 @@ from services.core.history import CHECKPOINT_EVERY, DEDUPE_HORIZON_S, MAX_CHECKP
 from services.core.reading_horizon import READING_HORIZON_S
 from services.daemon.journal import COMPACT_MAX_ROWS
 
+STANDBY_MAX_MESSAGE_BYTES = 256 << 20
+"""The largest message a standby daemon takes (bytes): the leader's exact state, which it
+loads at start and on a gap (``state/snapshot``), is one message; the daemon's own limit
+(``DAEMON_MAX_MESSAGE_BYTES``, 1 MiB) dropped it once a state grew past it (the reading
+horizon makes a day's demo state 7 MB, the ensemble's members more). An engineering bound,
+not a measurement: four times the packed state of a demo line after two days with 16 members
+(``benchmarks/daemon.py`` prints the snapshot size), room for a longer line."""
+
 
 class DaemonSettings(BaseSettings):
     """Settings of the twin daemon."""

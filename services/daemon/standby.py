@@ -333,7 +333,7 @@ class Standby:
                 runtime.track_summaries[track] = track_summary(handler, track)
             # this journal restarts from the leader's state: it supersedes every entry so far
             runtime.journal_pos = daemon.journal.last_pos(self.name)
-            daemon._snapshot(runtime)
+            daemon._snapshot(runtime, wait=True)  # stored before anything follows it
         with self._cond:
             for event_id in [e for e in self._held if e in handler.seen_ids]:
                 self._release(event_id)
