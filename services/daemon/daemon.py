@@ -292,7 +292,7 @@ class Daemon:
         """
         if self.settings.mcap_log:
             with self._lock:
-                runtime.log = McapDayLog(self.settings.mcap_dir, runtime.line.config, runtime.handler)
+                runtime.log = self._day_log(runtime.line.config, runtime.handler)
         self._declare_outputs(runtime)
         self._declare_serving(runtime)
         self._serve(runtime)
@@ -394,7 +394,7 @@ class Daemon:
                               journal_pos=loaded.journal_pos)
         if self.settings.mcap_log and self.standby is None:  # a standby's starts at take-over
             # recovers unfinished files of an earlier crash; new files start from this state
-            runtime.log = McapDayLog(self.settings.mcap_dir, config, loaded.handler)
+            runtime.log = self._day_log(config, loaded.handler)
         for track in line.geometry:
             runtime.track_summaries[track] = track_summary(loaded.handler, track)
         runtime.alarms = AlarmMonitor(config.id, self.settings.alarm_thresholds(config.alarms))
@@ -966,6 +966,13 @@ class Daemon:
         runtime.since_snapshot = 0
         if wait:
             self._collect_snapshot(runtime, wait=True)
+
+    def _day_log(self, config: LineConfig, handler: TwinHandler) -> McapDayLog:
+        """A line's day log; a new day's file starts on the snapshot thread (its start state)."""
+        return McapDayLog(
+            self.settings.mcap_dir, config, handler,
+            capture=lambda: capture_handler(handler).to_bytes, executor=self._snapshotter,
+        )
 
     def _collect_snapshots(self) -> None:
         """Finish every line's stored snapshot (retention, storage faults): the idle worker."""

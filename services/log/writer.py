@@ -9,6 +9,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from pathlib import Path
 from typing import IO, Protocol
 
@@ -63,6 +64,14 @@ class McapDayLog:
     ``state`` gives the snapshot a new file starts from (the daemon's ``TwinHandler``);
     ``line`` is the namespace of the keys (default ``config.id``); ``clock`` gives wall-clock
     ns (``log_time``, flush intervals).
+
+    ``capture`` and ``executor`` (both or neither) start a new file off the caller's thread:
+    ``capture()`` takes the state at once and returns what encodes it (``state.snapshot()``'s
+    bytes, later); ``executor`` encodes it, writes the start snapshot and makes the file's
+    start durable, while the messages logged meanwhile are held in memory and written after
+    it, in order. The file's bytes are those of a start in line (only the wall-clock times
+    differ); ``flush`` and ``close`` wait for the start. Tens of MB of state with the ensemble
+    on would otherwise stop the caller (the daemon's worker) at every new day.
     """
 
     def __init__(
@@ -77,7 +86,14 @@ class McapDayLog:
         retry_after_s: float = 30.0,
         clock: Callable[[], int] = time.time_ns,
         recover: bool = True,
+        capture: Callable[[], Callable[[], bytes | None]] | None = None,
+        executor: Executor | None = None,
     ) -> None:
+        if (capture is None) != (executor is None):
+            raise ValueError("capture and executor go together (a start off the caller's thread)")
+        self._capture, self._executor = capture, executor
+        self._starting: Future[None] | None = None  # the start being written (executor)
+        self._held: list[tuple[ChannelSpec, int, int, bytes]] = []  # logged meanwhile
         self.line = line or config.id
         self.directory = Path(directory)
         self.line_dir = self.directory / self.line
@@ -158,14 +174,53 @@ class McapDayLog:
         now = self._clock()
         state_ns = self._state.watermark_ns
         self._add(config_channel(self.line), self._day_start_ns, now, self._config_json.encode())
+        seq, start_ns = self._state.seq, self._day_start_ns
+        if self._capture is not None and self._executor is not None:
+            encode = self._capture()
+
+            def start() -> None:  # on the executor; nothing else touches the file meanwhile
+                data = encode()
+                if data is not None:
+                    day_file.add(snapshot_channel(self.line), start_ns, now,
+                                 snapshot_message(StartSnapshot(seq, state_ns, data)))
+                day_file.flush()
+                os.fsync(file.fileno())
+                fsync_dir(self.line_dir)
+
+            self._starting = self._executor.submit(start)
+            log.info("day log %s starting (state seq %d)", path, seq)
+            return path
         data = self._state.snapshot()
         if data is not None:
-            snapshot = snapshot_message(StartSnapshot(self._state.seq, state_ns, data))
-            self._add(snapshot_channel(self.line), self._day_start_ns, now, snapshot)
+            snapshot = snapshot_message(StartSnapshot(seq, state_ns, data))
+            self._add(snapshot_channel(self.line), start_ns, now, snapshot)
         self.flush(durable=True)
         fsync_dir(self.line_dir)
-        log.info("day log %s started (state seq %d)", path, self._state.seq)
+        log.info("day log %s started (state seq %d)", path, seq)
         return path
+
+    def _started(self, *, wait: bool) -> bool:
+        """Whether the file's start is written (``wait``: once it is); held messages follow it.
+
+        A start that failed fails the file like any write (``_fail``); its held messages
+        are counted as dropped.
+        """
+        job = self._starting
+        if job is None:
+            return True
+        if not wait and not job.done():
+            return False
+        self._starting = None
+        held, self._held = self._held, []
+        try:
+            job.result()
+        except OSError as exc:
+            self.dropped += len(held)
+            self._fail(exc)
+            return True
+        for channel, time_ns, arrival_ns, data in held:
+            self._add(channel, time_ns, arrival_ns, data)
+        return True
 
     def close(self) -> None:
         """Finish the current file (summary, indexes, footer) and make it durable."""
@@ -175,6 +230,7 @@ class McapDayLog:
             self._fail(exc)
 
     def _close_file(self) -> None:
+        self._started(wait=True)
         writer, file = self._writer, self._file
         self._writer = self._file = None
         self._unflushed_since = None
@@ -277,6 +333,7 @@ class McapDayLog:
 
     def flush(self, durable: bool = True) -> None:
         """End the chunk in progress and write it out; ``durable``: ``os.fsync`` the file."""
+        self._started(wait=True)
         writer, file = self._writer, self._file
         if writer is None or file is None:
             return
@@ -293,6 +350,8 @@ class McapDayLog:
         """A durable ``flush`` if a message has waited ``flush_interval_s``; whether it did."""
         since = self._unflushed_since
         if since is None or self._clock() - since < self.flush_interval_ns:
+            return False
+        if not self._started(wait=False):  # a start still being written: not waited for
             return False
         self.flush(durable=True)
         return True
@@ -328,7 +387,12 @@ class McapDayLog:
         ``log_time`` is the event time (never before the file's start), ``publish_time`` the
         arrival (wall clock).
         """
-        writer = self._writer
+        if self._starting is not None and not self._started(wait=False):
+            self._held.append((channel, time_ns, arrival_ns, data))
+            if self._unflushed_since is None:
+                self._unflushed_since = self._clock()
+            return
+        writer = self._writer  # after the start: a failed one abandons the file
         if writer is None:  # abandoned after a failure earlier in this call
             self.dropped += 1
             return
