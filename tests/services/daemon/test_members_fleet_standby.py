@@ -58,11 +58,17 @@ def reference_digests(
 
 
 def snapshots_match(journal: Path, line: LineModel, want: dict[int, str]) -> int:
-    """How many snapshots the journal keeps; each must be the reference's state at its seq."""
+    """How many snapshots the journal keeps; each must be the reference's state at its seq,
+    and that seq the number of events journaled up to the position it claims (every event
+    here is accepted: the journal's n-th is the state's seq n)."""
     with closing(sqlite3.connect(f"file:{journal}?mode=ro", uri=True)) as db:
-        rows = db.execute("SELECT data FROM snapshots ORDER BY pos").fetchall()
-    for (data,) in rows:
+        rows = db.execute(
+            "SELECT s.data, (SELECT COUNT(*) FROM events e WHERE e.pos <= s.pos) "
+            "FROM snapshots s ORDER BY s.pos"
+        ).fetchall()
+    for data, events_up_to in rows:
         seq, digest = state_digest(restore_handler(line, bytes(data)))
+        assert seq == events_up_to, f"a snapshot of seq {seq} claims {events_up_to} events"
         assert want[seq] == digest, f"the snapshot at seq {seq} is not the state of that seq"
     return len(rows)
 
