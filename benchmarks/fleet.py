@@ -2,15 +2,23 @@
 
 Topology, all on loopback: two meshed ``lubtwin router`` processes; ``--daemons`` daemon
 processes (``lubtwin daemon --network DIR --share K/N``, client mode, daemon K on router
-K mod 2, MCAP logs on, journal on); one sender process (this one) on router 1, replaying
-every line's day file at once (``services.tools.fleet_sender``: a thread per line, at most
-``--in-flight`` events unanswered per line).
+K mod 2, MCAP logs on, journal on); one ``lubtwin api --network DIR`` on router 1 (asked for
+every line's last event after the day); a subscriber to ``lubtwin/*/summary`` on router 2
+(counts every line's summaries: what a live page of the whole network receives); one sender
+(this process) on router 2, replaying every line's day file at once
+(``services.tools.fleet_sender``: a thread per line, at most ``--in-flight`` events unanswered
+per line).
 
 Printed: events/s in total and per daemon; CPU per daemon (``/proc/<pid>/stat`` user +
 system time over the replay, as cores busy) and events per CPU-second (what one daemon core
 takes); latency (first publication to ack, on the sender's clock) p50/p99 per line and over
-all; RSS per daemon after the day, and memory per km of track (RSS above an idle daemon of a
-1 km line, divided by the km the daemon serves).
+all; RSS per daemon after the day and its peak (``VmHWM``), and memory per km of track (RSS
+above an idle daemon of a 1 km line, divided by the km the daemon serves); the load average
+(``/proc/loadavg``) before and after, since the machine may be shared.
+
+``--daemon-arg`` passes an option to every daemon (repeatable, e.g. ``--daemon-arg=
+--reading-horizon-h=0``: a network day holds no field readings, and the reading horizon keeps
+up to 64 MiB of pre-states per track for them).
 
 The network: ``--network DIR`` (H47's ``lubtwin network generate``: ``DIR/lines/*.yaml`` and a
 day file per line in ``--days DAYDIR``), or by default a smaller one generated here
@@ -18,15 +26,19 @@ day file per line in ``--days DAYDIR``), or by default a smaller one generated h
 ``tests/services/daemon/fleet_rig.py``).
 
 Run: ``.venv/bin/python benchmarks/fleet.py [--lines 12 --km 5 20 --headway 10] [--daemons 2]
-[--network DIR --days DAYDIR --take N]``.
+[--network DIR --days DAYDIR --take N] [--daemon-arg=--reading-horizon-h=0]``.
 """
 
 import argparse
+import contextlib
+import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +76,43 @@ def rss_mb(pid: int) -> float:
         if row.startswith("VmRSS:"):
             return int(row.split()[1]) * 1024 / 1e6
     return float("nan")
+
+
+def peak_rss_mb(pid: int) -> float:
+    """Peak resident memory of a process (MB), ``VmHWM`` in ``/proc/<pid>/status``."""
+    for row in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if row.startswith("VmHWM:"):
+            return int(row.split()[1]) * 1024 / 1e6
+    return float("nan")
+
+
+def loadavg() -> str:
+    """The 1, 5 and 15 minute load averages, as ``/proc/loadavg`` gives them."""
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+class SummaryCount:
+    """Summaries seen on ``lubtwin/*/summary``, per line, and the newest seq of each."""
+
+    def __init__(self) -> None:
+        self.count: dict[str, int] = {}
+        self.seq: dict[str, int] = {}
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        line = str(sample.key_expr).split("/")[1]
+        self.count[line] = self.count.get(line, 0) + 1
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            self.seq[line] = int(json.loads(sample.payload.to_bytes())["seq"])
+
+
+def api_last_seq(http: int, line: str) -> int | None:
+    """The API's ``state/last-event`` seq of a line (None if it does not answer 200)."""
+    url = f"http://127.0.0.1:{http}/v1/lines/{line}/state/last-event"
+    try:
+        with urllib.request.urlopen(url, timeout=30) as answer:  # noqa: S310 - loopback
+            return int(json.loads(answer.read())["seq"])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def idle_daemon_rss(tmp: Path, port: int) -> float:
@@ -112,7 +161,12 @@ def main() -> None:
                         help="the network's day files (<line>.mcap; default DIR/days)")
     parser.add_argument("--take", type=int, default=None,
                         help="only the first N lines of --network (by file name)")
+    parser.add_argument("--daemon-arg", action="append", default=[],
+                        help="an option for every daemon, e.g. --daemon-arg=--reading-horizon-h=0")
+    parser.add_argument("--no-api", action="store_true", help="run no API process")
     args = parser.parse_args()
+    # SIGTERM unwinds like Ctrl-C: the processes started are stopped on the way out
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     with tempfile.TemporaryDirectory(prefix="lubtwin-fleet-") as scratch:
         tmp = Path(scratch)
         if args.network is None:
@@ -134,6 +188,9 @@ def main() -> None:
         shares = {k: [c.id for c in network_share(net, parse_share(f"{k}/{args.daemons}"))]
                   for k in range(1, args.daemons + 1)}
         ports = free_loopback_port(), free_loopback_port()
+        http = free_loopback_port()
+        load_before = loadavg()
+        print(f"load average before (1, 5, 15 min): {load_before}", flush=True)
         with processes() as started:
             started.append(lubtwin(*router(ports[0])))
             started.append(lubtwin(*router(ports[1], ports[0])))
@@ -142,24 +199,47 @@ def main() -> None:
             for k in shares:
                 proc = lubtwin("daemon", "--network", str(net), "--share",
                                f"{k}/{args.daemons}", "--state-dir", str(tmp / f"d{k}"),
-                               *client(ports[k % 2]))
+                               *client(ports[k % 2]), *args.daemon_arg)
                 started.append(proc)
                 daemons[k] = proc
+            others = {"router 1": started[0].pid, "router 2": started[1].pid,
+                      "sender": os.getpid()}
+            if not args.no_api:
+                api = lubtwin("api", "--network", str(net), "--http", f"127.0.0.1:{http}",
+                              *client(ports[0]), ready="lubtwin api serving")
+                started.append(api)
+                others["api"] = api.pid
+            print(f"started: 2 routers, {len(daemons)} daemons"
+                  f"{'' if args.no_api else ', the API'}; replaying", flush=True)
             settings = ZenohSettings(mode="client", connect=(f"tcp/127.0.0.1:{ports[1]}",))
             with zenoh.open(settings.zenoh_config()) as session:
-                others = {"router 1": started[0].pid, "router 2": started[1].pid,
-                          "sender": os.getpid()}
+                summaries = SummaryCount()
+                watching = session.declare_subscriber("lubtwin/*/summary", summaries)
                 cpu0 = {k: cpu_s(p.pid) for k, p in daemons.items()}
                 other0 = {k: cpu_s(pid) for k, pid in others.items()}
                 result = replay_network(days, session, max_in_flight=args.in_flight)
                 cpu1 = {k: cpu_s(p.pid) for k, p in daemons.items()}
                 other_cpu = {k: cpu_s(pid) - other0[k] for k, pid in others.items()}
+                time.sleep(2.0)  # the last summaries are on their way
+                watching.undeclare()  # type: ignore[no-untyped-call]
             rss = {k: rss_mb(p.pid) for k, p in daemons.items()}
+            peak = {k: peak_rss_mb(p.pid) for k, p in daemons.items()}
+            api_seq = {} if args.no_api else {n: api_last_seq(http, n) for n in result.reports}
     report(args, result, shares, km, cpu0, cpu1, rss, base_rss)
+    print("peak RSS per daemon (VmHWM): " + ", ".join(
+        f"{k}/{args.daemons} {mb:,.0f} MB" for k, mb in peak.items()))
+    end_seq = {n: r.last_seq for n, r in result.reports.items()}
+    print(f"summaries on lubtwin/*/summary: {sum(summaries.count.values())} from "
+          f"{len(summaries.count)} lines; at the end state: "
+          f"{sum(summaries.seq.get(n) == s for n, s in end_seq.items())}/{len(end_seq)} lines")
+    if api_seq:
+        print(f"API state/last-event at the end state: "
+              f"{sum(api_seq[n] == s for n, s in end_seq.items())}/{len(end_seq)} lines")
     print("CPU of the rest over the replay: " + ", ".join(
         f"{name} {busy:.1f} s = {busy / result.wall_s:.2f} cores" for name, busy in other_cpu.items()))
-    print(f"load average now: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work on "
-          "the machine takes its share: figures per CPU-second hold, events/s do not)")
+    print(f"load average before {load_before}, after {loadavg()} on {os.cpu_count()} cores "
+          "(other work on the machine takes its share: figures per CPU-second hold, events/s "
+          "do not)")
 
 
 def report(args: argparse.Namespace, result: object, shares: dict[int, list[str]],

@@ -296,12 +296,16 @@ class DaemonPresence:
     session holds a token of the line (soon after this is declared, if one does), cleared
     when the last goes (the daemon stopped, was killed, or the link to it broke);
     ``holders`` names them. Whose answers count is ``TwinClient``'s check, at each query.
+    ``losses`` counts the times the last token went: a router's loss takes the tokens away for
+    a few milliseconds only (its clients reconnect to another router at once), too short for
+    a look at ``present`` to see, yet what was in flight through it is lost.
     ``undeclare`` before closing the session.
     """
 
     def __init__(self, session: zenoh.Session, line: str) -> None:
         self.keys = LineKeys(line)
         self.present = threading.Event()
+        self.losses = 0
         self._holders: set[str] = set()
         self._lock = threading.Lock()
         self._subscriber = session.liveliness().declare_subscriber(
@@ -325,7 +329,8 @@ class DaemonPresence:
                 self._holders.discard(zid)
             if self._holders:
                 self.present.set()
-            else:
+            elif self.present.is_set():
+                self.losses += 1
                 self.present.clear()
 
     def undeclare(self) -> None:

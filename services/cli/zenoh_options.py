@@ -4,6 +4,13 @@ Unless told otherwise, every subcommand's peer listens on a free loopback port o
 (``ZenohSettings.listening``) and does not scout by multicast; each prints where it listens.
 An endpoint beyond loopback without TLS and access control is refused at start unless
 ``--insecure-listen`` (``ZenohSettings.check_listen``).
+
+Router failover is Zenoh's own (``tests/services/daemon/test_router_failover.py``): a client
+given several ``--connect`` endpoints (Zenoh's ``connect/endpoints``) opens its session to the
+first that answers, in the order given, and when that link closes it opens one to the next
+that answers, re-declaring its subscribers, queryables and liveliness tokens there; between
+tries it waits ``connect/retry`` (``period_init_ms`` up to ``period_max_ms`` =
+``--reconnect-max-s``). Nothing more is configured here for it.
 """
 
 import argparse
@@ -49,7 +56,9 @@ def add_zenoh_arguments(
     group.add_argument(
         "--connect", action="append", default=[], metavar="ENDPOINT", required=connect_required,
         help=connect_help or "endpoint of a router or peer to connect to, e.g. "
-        "tcp/127.0.0.1:7447; repeatable",
+        "tcp/127.0.0.1:7447; repeatable. In client mode give every router of the site: the "
+        "client joins the first that answers and, if that router dies, the next (Zenoh's "
+        "connect/endpoints; README, Routers per site)",
     )
     scouting = group.add_mutually_exclusive_group()
     scouting.add_argument(
@@ -62,7 +71,9 @@ def add_zenoh_arguments(
     )
     group.add_argument(
         "--reconnect-max-s", type=float, default=None, metavar="S",
-        help="longest wait between tries to reach a lost router or peer (default 4)",
+        help="longest wait between tries to reach a lost router or peer (default 4; Zenoh's "
+        "connect/retry/period_max_ms): how long a client whose routers are all gone may take "
+        "to notice one is back",
     )
 
 

@@ -357,6 +357,7 @@ class _Sender:
         self.notify = notify or (lambda text: None)
         self.declared: list[Any] = []
         self.presence: DaemonPresence | None = None
+        self.losses_seen = 0  # the presence's token losses already resumed from
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.sent: list[tuple[str, InputRecord, str | None]] = []  # (key, record, event id)
         self.anonymous_sent = 0  # inputs without an event id, answered by errors without one
@@ -411,8 +412,10 @@ class _Sender:
             while True:
                 if final and self._in_flight() <= at_most:
                     return  # all answered: whether the twin is still there does not matter
-                # a twin that went away is waited for before anything more is sent to it
-                if self.presence is not None and not self.presence.present.is_set():
+                # a twin that went away is waited for before anything more is sent to it; one
+                # that went and came back at once (a router lost) still lost what was in flight
+                if self.presence is not None and (not self.presence.present.is_set()
+                                                  or self.presence.losses != self.losses_seen):
                     answers.cond.release()
                     try:
                         self._resume()
@@ -436,6 +439,7 @@ class _Sender:
     def _resume(self) -> None:
         """Wait for the twin's token to come back, then re-send what it has not answered."""
         assert self.presence is not None
+        self.losses_seen = self.presence.losses
         budget = (self.daemon_wait_s or 0.0) - self.waited_s
         with self.answers.cond:
             waiting = len(self._open())
