@@ -152,7 +152,18 @@ class Standby:
                 )
             time.sleep(0.2)
         self.leader = holders[0]
-        self._resync()
+        # a leader busy with other lines (a fleet daemon) or a crowded host may take longer
+        # than one query's timeout to answer: ask again until the wait is over
+        deadline = time.monotonic() + self.settings.standby_wait_s
+        while True:
+            try:
+                self._resync()
+                break
+            except StandbyError as exc:
+                if time.monotonic() > deadline:
+                    raise
+                log.warning("standby of line %s: %s; asking again", self.name, exc)
+                time.sleep(0.5)
         self._thread = threading.Thread(target=self._run, name="lubtwin-standby", daemon=True)
         self._thread.start()
         log.info("hot standby of line %s: following the daemon of Zenoh session %s at seq %d",

@@ -104,8 +104,10 @@ def test_clients_of_both_routers_carry_on_when_one_is_killed_mid_stream(tmp_path
             assert sum(r.outages for r in result.reports.values()) >= 1
             for name, (seq, line, inputs, digest) in offline.items():
                 report = result.reports[name]
-                # an event whose ack died with router 1 is answered by its re-send's duplicate ack
-                assert (report.acks, report.errors, report.unanswered) == (inputs, 0, 0), report.lines()
+                # an event whose ack died with router 1 is answered by its re-send's duplicate
+                # ack (an ack that was only late comes twice: acks >= events)
+                assert report.acks >= inputs and (report.errors, report.unanswered) == (0, 0), (
+                    report.lines())
                 bus = TwinClient(watcher, name, timeout_s=10.0)
                 answer = bus.require_snapshot()
                 assert answer.seq == seq, name  # every event applied once
