@@ -130,14 +130,16 @@ def idle_daemon_rss(tmp: Path, port: int) -> float:
         return rss_mb(proc.pid)
 
 
-def take_lines(net: Path, day_dir: Path, take: int | None, out: Path) -> tuple[Path, Path]:
-    """The network (and its days) as given, or its first ``take`` lines copied to ``out``.
+def take_lines(net: Path, day_dir: Path, take: int | None, out: Path,
+               skip: int = 0) -> tuple[Path, Path]:
+    """The network (and its days) as given, or ``take`` lines after the first ``skip``.
 
-    A copy keeps the lines' relative consist paths (``DIR/consists``) working.
+    The lines taken are copied to ``out``; a copy keeps the lines' relative consist paths
+    (``DIR/consists``) working.
     """
-    if take is None:
+    if take is None and not skip:
         return net, day_dir
-    lines = sorted((net / "lines").glob("*.yaml"))[:take]
+    lines = sorted((net / "lines").glob("*.yaml"))[skip:None if take is None else skip + take]
     (out / "lines").mkdir(parents=True)
     (out / "days").mkdir()
     if (net / "consists").is_dir():
@@ -160,7 +162,9 @@ def main() -> None:
     parser.add_argument("--days", type=Path, default=None,
                         help="the network's day files (<line>.mcap; default DIR/days)")
     parser.add_argument("--take", type=int, default=None,
-                        help="only the first N lines of --network (by file name)")
+                        help="only N lines of --network (by file name; after --skip)")
+    parser.add_argument("--skip", type=int, default=0,
+                        help="leave out the first M lines of --network (by file name)")
     parser.add_argument("--daemon-arg", action="append", default=[],
                         help="an option for every daemon, e.g. --daemon-arg=--reading-horizon-h=0")
     parser.add_argument("--no-api", action="store_true", help="run no API process")
@@ -179,7 +183,7 @@ def main() -> None:
                   f"(made in {time.perf_counter() - started_at:.1f} s)")
         else:
             net, day_dir = take_lines(args.network, args.days or args.network / "days",
-                                      args.take, tmp / "net")
+                                      args.take, tmp / "net", args.skip)
             days = sorted(day_dir.glob("*.mcap"))
             print(f"network: {args.network}, {len(days)} lines of it "
                   f"({', '.join(p.stem for p in days)}), day files from {day_dir}")
