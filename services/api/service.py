@@ -146,16 +146,16 @@ class TwinService:
             lines=list(self.source.line_ids),
         )
 
-    def require_ready(self) -> None:
-        """``NotReady`` (503) unless the twin is ready."""
-        reason = self.open_error or self.source.readiness()
+    def require_ready(self, line: str | None = None) -> None:
+        """``NotReady`` (503) unless the twin (with ``line``: that line's daemon) is ready."""
+        reason = self.open_error or self.source.readiness(line)
         if reason is not None:
             raise NotReady(f"the twin is not ready: {reason}", headers={"Retry-After": "1"})
 
     def _line(self, line: str) -> LineModel:
         if line not in self.source.line_ids:
             raise NotFound(f"unknown line {line!r}, expected one of {self.source.line_ids}")
-        self.require_ready()
+        self.require_ready(line)
         return self.source.line_model(line)
 
     def _track(self, model: LineModel, track: str) -> None:

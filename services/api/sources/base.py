@@ -100,8 +100,12 @@ class TwinSource(ABC):
         return []
 
     @abstractmethod
-    def readiness(self) -> str | None:
-        """None when ready (JIT warmed up, state loaded or reachable), else why not."""
+    def readiness(self, line: str | None = None) -> str | None:
+        """None when ready (JIT warmed up, state loaded or reachable), else why not.
+
+        With ``line``, that line alone: one slow or lost daemon of a network must not make
+        the API refuse the lines other daemons serve.
+        """
 
     def fault(self) -> str | None:
         """A fault that keeps the twin from taking events (e.g. its disk is full), or None.

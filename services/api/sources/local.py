@@ -101,7 +101,7 @@ class LocalSource(TwinSource):
         return self._events.render() + dropped
 
     @override
-    def readiness(self) -> str | None:
+    def readiness(self, line: str | None = None) -> str | None:
         if self.daemon.ready.is_set():
             return None
         return "the daemon is loading its state and warming up the JIT"

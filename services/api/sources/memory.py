@@ -38,7 +38,7 @@ class MemorySource(TwinSource):
         self._handler_settings = handler_settings or HandlerSettings()
 
     @override
-    def readiness(self) -> str | None:
+    def readiness(self, line: str | None = None) -> str | None:
         return None
 
     @override

@@ -63,7 +63,7 @@ class ZenohSource(TwinSource):
         self._open_lock = threading.Lock()
         self._handlers: dict[str, tuple[int, TwinHandler]] = {}  # line -> (seq, restored)
         self._handlers_lock = threading.Lock()
-        self._reachable_until = 0.0
+        self._reachable_until: dict[str, float] = {}  # per line: reachable until (monotonic s)
         # per line: answers dropped because another session than the token holder sent them
         self.foreign_answers: dict[str, int] = {c.id: 0 for c in configs}
         self._foreign_lock = threading.Lock()
@@ -115,30 +115,37 @@ class ZenohSource(TwinSource):
         )
 
     @override
-    def readiness(self) -> str | None:
+    def readiness(self, line: str | None = None) -> str | None:
         if self.session is None or not self._lines:
             return "connecting to Zenoh and warming up the JIT"
-        if time.monotonic() < self._reachable_until:
+        for each in self.line_ids if line is None else [line]:
+            reason = self._line_readiness(each)
+            if reason is not None:
+                return reason
+        return None
+
+    def _line_readiness(self, line: str) -> str | None:
+        """None when ``line``'s daemon holds its token and answers as itself, else why not."""
+        if time.monotonic() < self._reachable_until.get(line, 0.0):
             return None
         wait_s = min(1.0, self.settings.zenoh_timeout_s)
-        for line in self.line_ids:
-            # the daemon declares its token once it has loaded the state and warmed up; the
-            # holder must also answer a state query as itself: a token alone proves nothing
-            client = self._client(line)
-            try:
-                zid = client.holder(wait_s)
-                client.summary()
-            except (NotServed, TwoDaemons) as exc:
-                return str(exc)
-            except NoAnswer:
-                return (
-                    f"the liveliness token of line {line!r} is held by Zenoh session {zid}, "
-                    "which does not answer the line's state queries (a token with no daemon "
-                    "behind it)"
-                )
-            except BusClientError as exc:
-                return f"the daemon of line {line!r} does not answer as expected: {exc}"
-        self._reachable_until = time.monotonic() + READY_FOR_S
+        # the daemon declares its token once it has loaded the state and warmed up; the
+        # holder must also answer a state query as itself: a token alone proves nothing
+        client = self._client(line)
+        try:
+            zid = client.holder(wait_s)
+            client.summary()
+        except (NotServed, TwoDaemons) as exc:
+            return str(exc)
+        except NoAnswer:
+            return (
+                f"the liveliness token of line {line!r} is held by Zenoh session {zid}, "
+                "which does not answer the line's state queries (a token with no daemon "
+                "behind it)"
+            )
+        except BusClientError as exc:
+            return f"the daemon of line {line!r} does not answer as expected: {exc}"
+        self._reachable_until[line] = time.monotonic() + READY_FOR_S
         return None
 
     @override

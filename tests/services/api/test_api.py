@@ -81,7 +81,7 @@ def test_health_ready_version_and_docs(client: TestClient) -> None:
 
 def test_not_ready_is_503_with_the_reason(source: MemorySource) -> None:
     class Warming(MemorySource):
-        def readiness(self) -> str | None:
+        def readiness(self, line: str | None = None) -> str | None:
             return "warming up the JIT"
 
     warming = Warming(source.handlers, command_key=KEY)
