@@ -361,7 +361,17 @@ class Daemon:
         # old leader must see the standby that took over: README, Hot standby)
         presence = DaemonPresence(self.session, name)
         try:
-            zids = sorted(set(client.holders(wait_s)) | set(presence.holders))
+            found = set(client.holders(wait_s))
+            # the query answers at once (0.2 ms) with the peers linked so far: a peer still to
+            # be linked (gossip through a hub, a router reached later) brings its token to the
+            # subscriber only, so it is given the whole wait (a returning old leader started as
+            # a leader beside the standby that took over, test_standby). A session that only
+            # listens, scouting off, has no link to wait for: whoever joins it checks itself.
+            zenoh_settings = self.settings.zenoh
+            if not found and (zenoh_settings.connect or zenoh_settings.multicast_scouting
+                              or zenoh_settings.config_file is not None):
+                presence.present.wait(wait_s)
+            zids = sorted(found | set(presence.holders))
         finally:
             presence.undeclare()
         if not zids:

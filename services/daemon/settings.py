@@ -156,7 +156,9 @@ class DaemonSettings(BaseSettings):
     )
     liveliness_timeout_s: float = Field(
         1.0, gt=0.0, le=60.0,
-        description="How long to look for another daemon owning a line at start (s).",
+        description="How long to look for another daemon owning a line at start (s): a "
+        "daemon that connects out (or scouts) waits all of it unless a holder shows up, since "
+        "peers linked during the wait bring their tokens late.",
     )
     standby: bool = Field(
         False,

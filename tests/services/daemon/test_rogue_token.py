@@ -6,6 +6,7 @@ state directory is left as it was, and the daemon starts once the token is gone.
 real daemon the refusal says that one answers.
 """
 
+import threading
 from pathlib import Path
 
 import pytest
@@ -64,3 +65,36 @@ def test_beside_a_serving_daemon_the_refusal_says_it_answers(tmp_path: Path) -> 
             Daemon(connecting(port, tmp_path / "b"), [load_line("demo")]).start()
     finally:
         first.stop()
+
+
+def test_a_token_that_arrives_during_the_wait_stops_the_start(tmp_path: Path) -> None:
+    """The liveliness query answers at once with the peers linked so far; a holder linked a
+    moment later (gossip through a hub, a router reached late) is still seen within the wait.
+
+    Before the fix the start's 'wait' ended with the query (0.2 ms): a returning old leader
+    started as a leader beside the standby that had taken over (test_standby, under load).
+    """
+    port = free_port()
+    sessions: list[zenoh.Session] = []
+    tokens: list[zenoh.LivelinessToken] = []  # a token dropped is undeclared
+
+    def join_late() -> None:
+        holder = zenoh.open(ZenohSettings(
+            connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False).zenoh_config())
+        sessions.append(holder)
+        tokens.append(holder.liveliness().declare_token(f"lubtwin/demo/daemon/{holder.zid()}"))
+
+    with zenoh.open(listen_settings(port).zenoh_config()):
+        settings = connecting(port, tmp_path / "state").model_copy(
+            update={"liveliness_timeout_s": 3.0})
+        late = threading.Timer(0.5, join_late)
+        late.start()
+        try:
+            with pytest.raises(DaemonError) as refused:
+                Daemon(settings, [load_line("demo")]).start()
+            late.join()
+            assert f"held by Zenoh session {sessions[0].zid()}" in str(refused.value)
+        finally:
+            late.join()
+            for session in sessions:
+                session.close()  # type: ignore[no-untyped-call]
