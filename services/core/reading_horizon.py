@@ -190,6 +190,10 @@ class ReadingHorizon:
             if item.pre is not None and self._starts_segment(held, item.key):
                 held.segments.append(HorizonSegment(item.pre))
                 held.held_bytes += state_bytes(item.pre)
+                # packed once here, not all at the next snapshot (the codec imports this module)
+                from services.core.state_codec import prepack
+
+                prepack(item.pre)
             if not held.segments:  # no pre-state to start from yet: nothing to re-apply it on
                 held.floor_key = item.key
                 continue

@@ -672,7 +672,7 @@ def _item(track: str, row: dict[str, Any], npz: Any, segments: int) -> AppliedIt
 
 def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> TrackState:
     """The pre-state of ``_pre_meta``, its arrays read from ``npz`` (``segments``: its track's)."""
-    arrays = _pre_state_arrays(meta, npz, segments)
+    arrays, packed = _pre_state_arrays(meta, npz, segments)
     pre = TrackState(
         track=track,
         rail_mg={rail: arrays[rail] for rail in RAILS},
@@ -695,19 +695,36 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> Tra
         Ledger.from_meta(meta["ledger"]) if "ledger" in meta
         else Ledger(opening_mg=float(sum(a.sum() for a in pre.rail_mg.values())))
     )
+    if packed is not None:  # read packed: the next snapshot need not pack it again
+        _cached(pre, "packed", lambda: packed)
     return pre
 
 
-def _pre_state_arrays(meta: dict[str, Any], npz: Any, segments: int) -> dict[str, npt.NDArray[Any]]:
-    """A pre-state's arrays by member name: packed (``packed`` in its meta), else plain."""
+def prepack(pre: TrackState) -> None:
+    """Pack a pre-state now (``_packed_arrays``), so a snapshot finds it packed.
+
+    The reading horizon calls it as it keeps a pre-state (once an hour of a track's traffic):
+    a millisecond then, instead of packing every kept one on the snapshot thread at once.
+    """
+    _packed_arrays(pre)
+
+
+def _pre_state_arrays(
+    meta: dict[str, Any], npz: Any, segments: int
+) -> tuple[dict[str, npt.NDArray[Any]], dict[str, npt.NDArray[Any]] | None]:
+    """A pre-state's arrays by member name, and its packed arrays as read (None: plain).
+
+    Packed (``packed`` in its meta), checked to be what ``pack_array`` gives; else plain.
+    """
     key = meta["key"]
     packed = meta.get("packed")
     if packed is None:  # written before packing (format 5 and older): plain float64 arrays
         return {
             name: np.array(npz[f"{key}/{name}"], dtype=np.float64)
             for name in _PRE_NAMES if name in RAILS or f"{key}/{name}" in npz.files
-        }
+        }, None
     out: dict[str, npt.NDArray[Any]] = {}
+    packed_read: dict[str, npt.NDArray[Any]] = {}  # as read: what packing them gives again
     for name, dims in packed.items():
         shape = tuple(int(n) for n in dims)
         fits = (
@@ -717,13 +734,12 @@ def _pre_state_arrays(meta: dict[str, Any], npz: Any, segments: int) -> dict[str
         if name not in _PRE_NAMES or not fits or shape[-1] != segments:
             raise ValueError(f"pre-state {key}: {name} of shape {shape} does not fit its track "
                              f"({segments} segments)")
-        out[name] = unpack_array(
-            npz[f"{key}/{name}{BITS_SUFFIX}"], npz[f"{key}/{name}{NONZERO_SUFFIX}"], shape,
-            f"pre-state {key}/{name}",
-        )
+        bits, nonzero = npz[f"{key}/{name}{BITS_SUFFIX}"], npz[f"{key}/{name}{NONZERO_SUFFIX}"]
+        out[name] = unpack_array(bits, nonzero, shape, f"pre-state {key}/{name}")
+        packed_read[name + BITS_SUFFIX], packed_read[name + NONZERO_SUFFIX] = bits, nonzero
     if any(rail not in out for rail in RAILS):
         raise ValueError(f"pre-state {key}: its rails are missing")
-    return out
+    return out, packed_read
 
 
 def _dispense(data: dict[str, Any]) -> Dispense:
