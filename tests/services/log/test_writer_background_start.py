@@ -35,11 +35,16 @@ def run(directory: Path, config: LineConfig, background: bool, gate: threading.E
     held_most = 0
     with ThreadPoolExecutor(1) as executor:
 
+        starts: list[bytes] = []
+
         def capture() -> Callable[[], bytes]:
-            data = state.data  # the state now; encoded later, after the gate
+            data = state.data  # the state now; encoded later (the new day's: after the gate)
+            starts.append(data)
+            first = len(starts) == 1
 
             def encode() -> bytes:
-                gate.wait(30.0)
+                if not first:
+                    assert gate.wait(30.0)
                 return data
 
             return encode
