@@ -16,6 +16,7 @@ from typing import Any
 
 from schemas.loading import ConfigError
 from services.cli.exits import fail
+from services.cli.traffic import parse_hours
 from services.log.errors import McapLogError
 from services.tools.network.day import generate_network_day
 from services.tools.network.generate import NetworkSettings, generate_network
@@ -77,20 +78,10 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _hours(text: str | None) -> tuple[dt.time, dt.time] | None:
-    if text is None:
-        return None
-    try:
-        start, end = text.split("-")
-        return dt.time.fromisoformat(start.strip()), dt.time.fromisoformat(end.strip())
-    except ValueError:
-        raise NetworkError(f"--hours {text!r}: expected HH:MM-HH:MM, e.g. 06:00-09:30") from None
-
-
 def _day(args: argparse.Namespace) -> int:
     try:
         made = generate_network_day(args.network, args.date, seed=args.seed, jobs=args.jobs,
-                                    hours=_hours(args.hours), lines=tuple(args.line))
+                                    hours=parse_hours(args.hours), lines=tuple(args.line))
     except (NetworkError, TrafficError, ReplayError, McapLogError, OSError) as exc:
         return fail("network day", exc)
     passages = sum(d.passages for d in made)

@@ -51,7 +51,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     parser.set_defaults(run=command)
 
 
-def _hours(text: str | None) -> tuple[dt.time, dt.time] | None:
+def parse_hours(text: str | None) -> tuple[dt.time, dt.time] | None:
+    """``--hours HH:MM-HH:MM`` as (start, end); ``TrafficError`` saying the form if it is not."""
     if text is None:
         return None
     try:
@@ -78,7 +79,7 @@ def command(args: argparse.Namespace) -> int:
         if not 0.0 <= settings.departure_jitter_s <= 3600.0:
             raise TrafficError(f"--departure-jitter must be within 0..3600 s, got {args.departure_jitter}")
         day = generate_day(line, args.date, seed=args.seed, state=start_state(line, args.state),
-                           hours=_hours(args.hours), settings=settings)
+                           hours=parse_hours(args.hours), settings=settings)
         path = write_traffic_day(day, args.out)
     except (TrafficError, McapLogError, OSError) as exc:
         return fail("traffic", exc)

@@ -217,3 +217,13 @@ def test_a_day_of_per_wheel_lubricators_replays_to_the_generators_own_state() ->
         assert replayed.handle_raw(record.kind, record.payload, record.topic).accepted  # type: ignore[arg-type]
     for key in seed_line.rails:
         assert np.array_equal(replayed.model.rail_mg(*key), expected.rail_mg(*key)), key
+
+
+def test_cli_network_day_refuses_bad_hours_as_traffic_does(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    # one parser of --hours (services.cli.traffic.parse_hours) for both commands
+    assert main(["network", "day", "--network", str(tmp_path), "--date", "2026-12-14",
+                 "--hours", "six"]) == 2
+    err = capsys.readouterr().err
+    assert "--hours 'six': expected HH:MM-HH:MM" in err and "network day" in err
