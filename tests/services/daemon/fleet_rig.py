@@ -12,15 +12,19 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import yaml
+import zenoh
 
 from schemas.loading import load_line
+from services.tools.fleet_sender import NetworkReplay, replay_network
 from services.tools.traffic_day import generate_day, write_traffic_day
+from tests.services.zenoh_util import Collector, wait_for
 from twin.line_model import LineModel
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -141,3 +145,25 @@ def router(port: int, *mesh: int) -> list[str]:
 def client(port: int) -> list[str]:
     """Zenoh arguments of a client of the router on ``port``."""
     return ["--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--reconnect-max-s", "0.5"]
+
+
+def replay_killing(
+    days: dict[str, Path], sender: zenoh.Session, acks: Collector, total: int,
+    victim: subprocess.Popen[str], *, max_in_flight: int, what: str,
+) -> NetworkReplay:
+    """Replay ``days`` onto the bus; SIGKILL ``victim`` once a third of ``total`` is acked.
+
+    The replay must finish after the loss (senders re-send what the lost process had not
+    answered); ``what`` names the loss in the failure.
+    """
+    outcome: list[NetworkReplay] = []
+    thread = threading.Thread(target=lambda: outcome.append(
+        replay_network(days, sender, max_in_flight=max_in_flight, answer_timeout_s=30.0)))
+    thread.start()
+    wait_for(lambda: acks.count() >= total // 3, 60.0, "a third of the events acked")
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait(timeout=10)
+    thread.join(timeout=120)
+    assert not thread.is_alive(), f"the replay did not finish after {what}"
+    (result,) = outcome
+    return result

@@ -21,9 +21,6 @@ daemon answers re-sends of what it applied as duplicates. Checked against indepe
 
 import hashlib
 import json
-import os
-import signal
-import threading
 import urllib.request
 from pathlib import Path
 
@@ -32,10 +29,15 @@ import zenoh
 from services.bus.client import TwinClient
 from services.bus.ports import free_loopback_port
 from services.bus.settings import ZenohSettings
-from services.tools.fleet_sender import NetworkReplay, replay_network
 from services.tools.replay.day import open_day
 from services.tools.replay.offline import replay_offline
-from tests.services.daemon.fleet_rig import lubtwin, processes, router, write_network
+from tests.services.daemon.fleet_rig import (
+    lubtwin,
+    processes,
+    replay_killing,
+    router,
+    write_network,
+)
 from tests.services.daemon.test_fleet import model_digest
 from tests.services.zenoh_util import Collector, wait_for
 
@@ -87,16 +89,8 @@ def test_clients_of_both_routers_carry_on_when_one_is_killed_mid_stream(tmp_path
             assert before not in [str(z) for z in watcher.info.routers_zid()]  # on router 1
             acks = Collector()
             watcher.declare_subscriber("lubtwin/*/acks", acks)
-            outcome: list[NetworkReplay] = []
-            thread = threading.Thread(target=lambda: outcome.append(
-                replay_network(days, sender, max_in_flight=8, answer_timeout_s=30.0)))
-            thread.start()
-            wait_for(lambda: acks.count() >= total // 3, 60.0, "a third of the events acked")
-            os.kill(r1.pid, signal.SIGKILL)
-            r1.wait(timeout=10)
-            thread.join(timeout=120)
-            assert not thread.is_alive(), "the replay did not finish after the router loss"
-            (result,) = outcome
+            result = replay_killing(days, sender, acks, total, r1, max_in_flight=8,
+                                    what="the router loss")
             assert result.failures == {}
             assert [str(z) for z in sender.info.routers_zid()] == [
                 str(z) for z in watcher.info.routers_zid()]  # now on router 2

@@ -16,9 +16,6 @@ third of the events are acked; the sender goes on. Checked against independent r
 """
 
 import hashlib
-import os
-import signal
-import threading
 from pathlib import Path
 
 import zenoh
@@ -27,12 +24,18 @@ from services.bus.client import TwinClient
 from services.bus.ports import free_loopback_port
 from services.bus.settings import ZenohSettings
 from services.daemon.multi import network_share, parse_share
-from services.tools.fleet_sender import NetworkReplay, replay_network
 from services.tools.replay.day import open_day
 from services.tools.replay.offline import replay_offline
-from tests.services.daemon.fleet_rig import client, lubtwin, processes, router, write_network
+from tests.services.daemon.fleet_rig import (
+    client,
+    lubtwin,
+    processes,
+    replay_killing,
+    router,
+    write_network,
+)
 from tests.services.daemon.test_fleet import model_digest
-from tests.services.zenoh_util import Collector, wait_for
+from tests.services.zenoh_util import Collector
 
 LINES = 3
 
@@ -67,16 +70,8 @@ def test_a_fleet_standby_takes_over_every_line_of_the_share(tmp_path: Path) -> N
             assert len(set(before.values())) == 1  # one leader session serves the share
             acks = Collector()
             sender.declare_subscriber("lubtwin/*/acks", acks)
-            outcome: list[NetworkReplay] = []
-            thread = threading.Thread(target=lambda: outcome.append(
-                replay_network(days, sender, max_in_flight=4, answer_timeout_s=30.0)))
-            thread.start()
-            wait_for(lambda: acks.count() >= total // 3, 60.0, "a third of the events acked")
-            os.kill(leader.pid, signal.SIGKILL)
-            leader.wait(timeout=10)
-            thread.join(timeout=120)
-            assert not thread.is_alive(), "the replay did not finish after the leader's loss"
-            (result,) = outcome
+            result = replay_killing(days, sender, acks, total, leader, max_in_flight=4,
+                                    what="the leader's loss")
             assert result.failures == {}
             after = {n: TwinClient(sender, n, timeout_s=5.0).holder() for n in share}
             (new_leader,) = set(after.values())  # every line of the share: one session
