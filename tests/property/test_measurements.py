@@ -53,7 +53,9 @@ def lines() -> dict[float, LineModel]:
 @settings(max_examples=40, deadline=None)
 @given(
     start=st.floats(0.0, 990.0), width=st.floats(0.01, 300.0),
-    density=st.floats(0.0, 40.0), film=st.booleans(),
+    # no subnormal densities (below 2.2e-308 mg/m, nothing physical): they keep too few bits
+    # for density * dx / dx to come back to 1e-12 (Hypothesis found 2.2e-309)
+    density=st.floats(0.0, 40.0, allow_subnormal=False), film=st.booleans(),
 )
 def test_span_predictions_on_a_uniform_rail_do_not_depend_on_dx(
     start: float, width: float, density: float, film: bool,
