@@ -19,7 +19,7 @@ from pydantic import SecretStr
 from schemas.events import Ack, DesiredSettings, ErrorReport, ReportedSettings
 from schemas.loading import load_line
 from services.bus.auth import sign_text
-from services.bus.client import NoAnswer, TwinClient
+from services.bus.client import NoAnswer, StateSnapshot, TwinClient
 from services.core.inputs import passage_event
 from services.core.state_codec import restore_handler
 from services.daemon.daemon import Daemon
@@ -208,6 +208,17 @@ def command_when_served(client: TwinClient, payload: bytes, within_s: float = 30
                 raise
 
 
+def snapshot_when_served(client: TwinClient, within_s: float = 30.0) -> StateSnapshot:
+    """The daemon's exact state, asked again until a just-started daemon's token and queryable
+    have reached this session: "ready" is printed once they are declared, and Zenoh carries
+    declarations to the other sessions a moment later (slow under load; CI saw None once)."""
+    deadline = time.monotonic() + within_s
+    while (snap := client.snapshot(2.0)) is None:
+        assert time.monotonic() < deadline, f"no snapshot answered within {within_s:g} s"
+        time.sleep(0.1)
+    return snap
+
+
 def test_a_crash_between_desired_and_reported_recovers_both_exactly(tmp_path: Path) -> None:
     port = free_port()
     conf = listen_settings(port).zenoh_config()
@@ -225,8 +236,7 @@ def test_a_crash_between_desired_and_reported_recovers_both_exactly(tmp_path: Pa
                 "accepted"]
             end(proc, signal.SIGKILL)  # desired, journaled, no report yet
             proc = start_daemon(port, state, env)
-            snap = client.snapshot(10.0)
-            assert snap is not None
+            snap = snapshot_when_served(client)
             after_crash = restore_handler(daemon_line(), snap.data)
             command_only = reference([("command", "c-crash", json.dumps(body).encode())])
             assert snap.data == command_only.snapshot()  # the desired setting, exactly
@@ -242,8 +252,7 @@ def test_a_crash_between_desired_and_reported_recovers_both_exactly(tmp_path: Pa
             gateway.stop()
             end(proc, signal.SIGKILL)  # reported, journaled
             proc = start_daemon(port, state, env)
-            snap = client.snapshot(10.0)
-            assert snap is not None
+            snap = snapshot_when_served(client)
             sent = after_crash.device.pending["T1-C4-1"][0].controller
             report = ReportedSettings(command_id="c-crash", lubricator="T1-C4-1", time_ns=T0,
                                       enabled=True, controller=sent)
