@@ -353,6 +353,39 @@ class EnsembleParameters(ConfigModel):
         description="How far a member's parameter may move from the line's value, in prior "
         "standard deviations (-); inside the parameter's own range too. Assumption.",
     )
+    tor_members: bool = Field(
+        True,
+        description="Whether each member carries its own top of rail (twin.tor_members): the "
+        "tread kernel at perturbed top-of-rail parameters, corrected by top-of-rail readings, "
+        "its spread of adhesion mu published. It costs nothing on a line whose top of rail "
+        "holds no product (benchmarks/daemon.py, docs/model.md section 10).",
+    )
+    tor_k_consume_log_sigma: float = Field(
+        0.5, ge=0.0, le=3.0,
+        description="Log-normal spread of the top of rail's consumption factor (-). Assumption: "
+        "its 0.003 mg/J is itself seed 000's grease figure, as unknown as the flange's (0.5).",
+    )
+    tor_s_wheel_logit_sigma: float = Field(
+        0.3, ge=0.0, le=3.0,
+        description="Spread of logit of the tread's split s_wheel (-). Assumption: the flange's "
+        "75/25 split taken over, with the flange's spread.",
+    )
+    tor_c_per_mg_log_sigma: float = Field(
+        0.3, ge=0.0, le=3.0,
+        description="Log-normal spread of the top-of-rail law's c (-). Assumption: the flange "
+        "law's c taken over (TopOfRailParameters.c_per_mg), with the flange's spread.",
+    )
+    tor_mu_dry_log_sigma: float = Field(
+        0.05, ge=0.0, le=1.0,
+        description="Log-normal spread of the dry top of rail's mu (-). Assumption: 0.53 "
+        "derives from one tribometer figure (seed 001 section 6.1); 5 %, as the flange's.",
+    )
+    tor_mu_fm_log_sigma: float = Field(
+        0.1, ge=0.0, le=1.0,
+        description="Log-normal spread of the friction modifier's mu_fm (-). Assumption: 0.35 "
+        "is one tribometer reading on one curve (seed 001 section 6.1); 10 %, as mu_lub's. A "
+        "member's mu_fm is kept at most 0.9 of its mu_dry.",
+    )
 
 
 class ModelParameters(ConfigModel):

@@ -9,10 +9,18 @@ at 0 mg, and the deterministic rail is shifted by the analysis mean increment (c
 0 mg). What that adds or removes is booked in the track's ledger (and its zones') as the
 loss cause ``assimilated`` (negative: grease the reading added), so the mass balance holds.
 
-Assimilated: friction readings of the gauge face (mu, sigma) and inspections of the gauge
-face that give a film (g/m, or a film class: the band's centre and width). Not assimilated:
-top-of-rail readings (the top of rail has no members), seen / not seen findings (a 0/1 value
-the filter's Gaussian update fits badly), energy readings.
+Assimilated: friction readings (mu, sigma) and inspections that give a film (g/m, or a film
+class: the band's centre and width), of the gauge face and of the top of rail. Not
+assimilated: seen / not seen findings (a 0/1 value the filter's Gaussian update fits badly),
+energy readings, and top-of-rail readings where the members carry no top of rail
+(``EnsembleParameters.tor_members`` off).
+
+A top-of-rail reading (``assimilate_tor``) is the same update on the members' own top of rail
+(``twin.tor_members``): each member predicts the adhesion mu with its own top-of-rail law on
+its own product (as ``twin.observation`` does for the twin), the members of that rail's top
+of rail are updated in ``u = exp(-c v)`` at the twin's top-of-rail c, the deterministic top of
+rail is shifted by the analysis mean increment and the shift booked in its top-of-rail ledger
+(``TwinModel.shift_tor``). The gauge face, its members and the parameters do not move.
 
 The same reading updates the parameters of the track's members, slowly (state-parameter
 augmentation, ``twin.enkf.update_parameters``: damped gain, spread relaxed and floored,
@@ -30,7 +38,7 @@ import numpy.typing as npt
 from schemas.measurements import FrictionReading, Inspection
 from twin.enkf import distance_to_reading, gaspari_cohn, update_members, update_parameters
 from twin.ensemble import PERTURBED
-from twin.friction import friction_mu
+from twin.friction import friction_mu, tor_law
 from twin.model import TwinModel
 from twin.observation import MG_PER_G, Reading, observe, reading_segments
 
@@ -91,9 +99,10 @@ class VisibleLubricant:
 
 
 def assimilable(reading: Reading) -> bool:
-    """Whether the ensemble update uses this reading (the module's docstring says which)."""
-    if reading.interface != "gauge_face":
-        return False
+    """Whether the ensemble update uses this reading (the module's docstring says which).
+
+    A top-of-rail reading needs the members' top of rail too (``assimilate`` checks it).
+    """
     return isinstance(reading, FrictionReading) or (
         isinstance(reading, Inspection) and reading.lubricant_seen is None
     )
@@ -138,6 +147,8 @@ def assimilate(model: TwinModel, reading: Reading) -> Analysis | None:
     ensemble = model.ensemble
     if ensemble is None or ensemble.size < 2 or not assimilable(reading):
         return None
+    if reading.interface == "top_of_rail":
+        return assimilate_tor(model, reading)
     track, rail = reading.track, reading.rail
     states = ensemble.rail_mg[(track, rail)]
     # ageing scales every member alike, so whether they differ is known before settling
@@ -207,3 +218,83 @@ def update_track_parameters(
         return False
     ensemble.set_track_normals(track, after)
     return True
+
+
+def tor_visible(model: TwinModel) -> VisibleLubricant:
+    """The transform of the top of rail: at the twin's top-of-rail law (c, saturation) and dx."""
+    law = tor_law(model.line.params.top_of_rail)
+    return VisibleLubricant(law.c_per_mg, model._kernel_params.per_m, law.saturation_mg)
+
+
+def member_tor_predictions(model: TwinModel, reading: Reading, states: FloatArray) -> FloatArray:
+    """Each member's value of a top-of-rail reading from its top of rail ``states``.
+
+    Adhesion mu with the member's own top-of-rail law (``twin.tor_members``), or a film in
+    g/m, weighted over the reading's segments as ``twin.observation`` weights the twin's.
+    """
+    ensemble = model.ensemble
+    assert ensemble is not None and ensemble.tor is not None
+    first, weights = reading_segments(model, reading)
+    per_m = states[:, first:first + len(weights)] * model._kernel_params.per_m  # mg/m
+    if isinstance(reading, Inspection):
+        values = per_m / MG_PER_G
+    else:
+        values = np.empty_like(per_m)
+        for m, member in enumerate(ensemble.tor.members):
+            values[m] = friction_mu(per_m[m], member.law)
+    return np.asarray(values @ weights / weights.sum(), dtype=np.float64)
+
+
+def assimilate_tor(model: TwinModel, reading: Reading) -> Analysis | None:
+    """Update the members' top of rail and the twin's by one top-of-rail reading (``assimilate``).
+
+    None without members' top of rail, or where the members do not differ there (a top of rail
+    clean in every member: no product to tell apart, none can be put there).
+    """
+    ensemble = model.ensemble
+    assert ensemble is not None
+    if ensemble.tor is None:
+        return None
+    track, rail = reading.track, reading.rail
+    window_of_reading = reading_slice(model, reading)
+    if not np.ptp(ensemble.tor_mg[(track, rail)][:, window_of_reading], axis=0).max() > 0.0:
+        return None
+    model.settle(track, reading.time_ns)  # the state the reading met, twin and members
+    states = ensemble.tor_mg[(track, rail)]  # brought up to the reading's time (flush)
+    observation = observe(reading)
+    predicted = member_tor_predictions(model, reading, states)
+    if not np.ptp(predicted) > 0.0:
+        return None
+    first, end, rho = localisation(model, reading)
+    moved = rho > 0.0
+    to_visible = tor_visible(model)
+    window = states[:, first:end]
+    visible = to_visible.forward(window)
+    analysis = update_members(visible, predicted, observation.measured, observation.sigma, rho)
+    increment = analysis.mean(axis=0) - visible.mean(axis=0)
+    updated = to_visible.backward(analysis, window)
+    window[:, moved] = updated[:, moved]
+    if window.any():
+        ensemble.tor.wet.add((track, rail))
+    det = model.tor_mg[(track, rail)][first:end]
+    det_new = to_visible.backward(to_visible.forward(det) + increment, det)
+    shift = np.where(moved, det_new - det, 0.0)
+    added = model.shift_tor(track, rail, first, shift, ASSIMILATED)
+    after = member_tor_predictions(model, reading, states)
+    return Analysis(
+        track, rail, first, end, float(predicted.mean()), float(after.mean()),
+        float(predicted.std(ddof=1)), float(after.std(ddof=1)), added, False,
+    )
+
+
+def localisation(model: TwinModel, reading: Reading) -> tuple[int, int, FloatArray]:
+    """(first, end, rho): the window within 2c of the reading and its Gaspari-Cohn weights."""
+    geometry = model.line.geometry[reading.track]
+    low = reading.chainage_m if reading.chainage_m is not None else reading.from_m
+    high = reading.chainage_m if reading.chainage_m is not None else reading.to_m
+    assert low is not None and high is not None  # the schema's rule: a point or a span
+    half_width = model.line.params.ensemble.localisation_radius_m
+    first = max(0, int(np.floor((low - 2.0 * half_width) / geometry.dx_m)))
+    end = min(geometry.n_segments, int(np.ceil((high + 2.0 * half_width) / geometry.dx_m)))
+    rho = gaspari_cohn(distance_to_reading(geometry.centres_m[first:end], low, high), half_width)
+    return first, end, rho

@@ -6,8 +6,10 @@ friction law's c, mu_dry and mu_lub, a normal shift of logit(s_wheel)) over its 
 every rail's lubricant. The ensemble is one of *rail states*: every member sees the
 deterministic twin's doses, deposits, weather and the wheels' incoming loads (what the
 deterministic wheels carry in), so the spread says how uncertain the rails are given the
-traffic and grease the twin knows, not how uncertain the fleet's wheels are. The top of rail
-has no members (its spread is not published).
+traffic and grease the twin knows, not how uncertain the fleet's wheels are. Each member
+also carries its own top of rail (``twin.tor_members``: the tread kernel at perturbed
+top-of-rail parameters, a draw of its own), whose spread of adhesion mu is published beside
+the gauge face's (``tor_spread``); ``EnsembleParameters.tor_members`` switches it off.
 
 Parameters are part of each track's state: ``track_normals[track]`` (members x 5) start at
 the line's draw and a reading on the track updates them (``twin.assimilation``, state-parameter
@@ -44,6 +46,7 @@ from twin.climate import TrackClimate, settle_segments
 from twin.contact import RailContact
 from twin.friction import FrictionLaw, friction_mu
 from twin.kernel import KernelParameters, RailPassageOutput, transport_rail_into
+from twin.tor_members import TOR_PERTURBED, TOR_PURPOSE, TorMembers
 
 FloatArray = npt.NDArray[np.float64]
 RailKey = tuple[str, str]
@@ -96,6 +99,16 @@ def draw_normals(identity: str, params: EnsembleParameters) -> FloatArray:
     """
     rng = np.random.default_rng(line_entropy(identity, params.seed, "members"))
     return rng.standard_normal((params.members, len(PERTURBED)))
+
+
+def draw_tor_normals(identity: str, params: EnsembleParameters) -> FloatArray:
+    """Standard normals (members x 5) of a line's members' top of rail (``TOR_PERTURBED``).
+
+    A draw of its own (purpose ``tor-members``): the gauge face's (``draw_normals``) are the
+    same bits with or without it.
+    """
+    rng = np.random.default_rng(line_entropy(identity, params.seed, TOR_PURPOSE))
+    return rng.standard_normal((params.members, len(TOR_PERTURBED)))
 
 
 def member_transport(
@@ -341,6 +354,13 @@ class Ensemble:
         # the members' work waits here until someone reads them (``flush``): a daemon
         # publishes the deterministic field first, then the spread (docs/model.md, section 10)
         self._pending: list[Callable[[], None]] = []
+        # each member's top of rail (twin.tor_members), or None where switched off
+        self.tor: TorMembers | None = None
+        if self.params.tor_members:
+            self.tor = TorMembers(
+                draw_tor_normals(identity, self.params), rails, model_params.top_of_rail,
+                self.params, dx_m,
+            )
 
     def _build(self, normals: FloatArray) -> list[Member]:
         """The members of ``normals`` (one row each)."""
@@ -444,6 +464,8 @@ class Ensemble:
 
         def work() -> None:
             rows = [row for rail in rails for row in self._states[(track, rail)]]
+            if self.tor is not None:  # the top of rail ages and washes as the twin's (model.py)
+                rows += self.tor.settle_rows(track, rails)
             settle_segments(rows, climate, time_ns, self.model_params)
 
         self._pending.append(work)
@@ -505,6 +527,88 @@ class Ensemble:
                                 member.kernel, wet_mask, no_edges)
             if reverse:
                 states[m] = travel[::-1]
+
+    def tor_deposit(self, track: str, rail: str, added_mg: FloatArray) -> None:
+        """A top-of-rail shot (mg per segment, track order) lands on every member's top of rail."""
+        if self.tor is None or not added_mg.any():
+            return
+        tor, added = self.tor, added_mg.copy()
+        self._pending.append(lambda: tor.deposit((track, rail), added))
+
+    def tor_advance(
+        self, track: str, rail: str, q_tor_j: FloatArray, q_sum_j: FloatArray, *, reverse: bool,
+        wheel_mg_in: FloatArray,
+    ) -> None:
+        """One rail's passage over every member's top of rail (``TorMembers.advance``), queued.
+
+        ``q_tor_j``/``q_sum_j``: the passage type's tread contact (cached, not changed);
+        ``wheel_mg_in``: the deterministic treads' loads in (copied).
+        """
+        if self.tor is None:
+            return
+        tor, loads = self.tor, np.array(wheel_mg_in, dtype=np.float64)
+        self._pending.append(lambda: tor.advance(
+            (track, rail), q_tor_j, q_sum_j, reverse=reverse, wheel_mg_in=loads
+        ))
+
+    @property
+    def tor_mg(self) -> dict[RailKey, FloatArray]:
+        """Every rail's members' top of rail (members x segments, mg), up to date; {}: off."""
+        self.flush()
+        return {} if self.tor is None else self.tor.states
+
+    def tor_mu(self, track: str, rail: str) -> FloatArray:
+        """Every member's adhesion mu (members x segments): its top-of-rail law on its product."""
+        self.flush()
+        assert self.tor is not None
+        return self.tor.mu((track, rail))
+
+    def tor_spread(self, track: str, rail: str) -> FloatArray | None:
+        """p10, p50, p90 of the members' adhesion mu per segment (3 x segments); None: off."""
+        if self.tor is None:
+            return None
+        return member_quantiles(self.tor_mu(track, rail), QUANTILES)
+
+    def track_tor(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray] | None:
+        """Copies of a track's members' top of rail that hold product (pre-states); None: off."""
+        self.flush()
+        return None if self.tor is None else self.tor.held(track, rails)
+
+    def restore_tor(
+        self, track: str, rails: tuple[str, ...], held: dict[str, FloatArray] | None,
+        tor_mg: dict[str, FloatArray],
+    ) -> None:
+        """Put a track's members' top of rail back; ``held`` None: drawn around ``tor_mg``.
+
+        None is a state without them (format 6 and older, or written with them off): the
+        members start around the deterministic top of rail (``draw_tor_around``).
+        """
+        self.flush()
+        if self.tor is None:
+            return
+        if held is None:
+            self.tor.restore(track, rails, {})
+            self.draw_tor_around({(track, r): a for r, a in tor_mg.items()})
+        else:
+            self.tor.restore(track, rails, held)
+
+    def draw_tor_around(self, tor_mg: dict[RailKey, FloatArray]) -> None:
+        """Members' top of rail around a deterministic one: ``tor_mg`` times ``exp(sigma z)``.
+
+        As ``draw_around`` (``state_log_sigma``), a draw of its own (purpose ``tor-around``).
+        """
+        self.flush()
+        if self.tor is None:
+            return
+        rng = np.random.default_rng(line_entropy(self.identity, self.params.seed, "tor-around"))
+        z = rng.standard_normal((self.size, len(tor_mg)))
+        for j, (key, det) in enumerate(tor_mg.items()):
+            states = self.tor.states[key]
+            states[:] = det[None, :] * np.exp(self.params.state_log_sigma * z[:, j])[:, None]
+            if states.any():
+                self.tor.wet.add(key)
+            else:
+                self.tor.wet.discard(key)
 
     # ----- reading ----------------------------------------------------------------------------
     def mu(

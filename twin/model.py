@@ -39,7 +39,7 @@ FloatArray = npt.NDArray[np.float64]
 RailKey = tuple[str, str]
 ItemKey = tuple[int, int]  # (event time ns, arrival order) of the passage that left a version
 
-SNAPSHOT_FORMAT = 6
+SNAPSHOT_FORMAT = 7
 """Version of ``TwinSnapshot.to_bytes``: 2 adds the fleet's wheels and the grease ledger
 (issue 11), 3 the per-zone ledgers (``ZoneLedger``), 4 the top of rail (issue 12: every
 rail's top-of-rail product, the wheels' top-of-rail loads, the top-of-rail ledgers), 5 the
@@ -47,7 +47,11 @@ assimilation ensemble (issue 13: the members' normals ``ens_normals`` and their 
 ``ens_<i>``, absent when it is off), 6 each track's members' parameter normals
 (``ens_track_normals``, tracks x members x 5, tracks in the header's ``ens_tracks``; a
 reading updates them, ``twin.assimilation``): a format-5 snapshot migrates exactly with
-every track at the line's draw (no parameter was updated before format 6). A snapshot
+every track at the line's draw (no parameter was updated before format 6), 7 the members'
+top of rail (``twin.tor_members``: their normals ``ens_tor_normals`` and the rails that hold
+product, ``ens_tor_<i>`` for the header's ``ens_tor_rails``; a rail not listed is clean): a
+snapshot of format 6 or older opens with the members' top of rail drawn around the
+deterministic one (``Ensemble.draw_tor_around``), as the gauge face's migration. A snapshot
 without members opened by a model running
 an ensemble gets its members drawn around its rails (``Ensemble.draw_around``). A
 snapshot of format 1-3 opens with a clean top of rail (no product on any rail or wheel, its
@@ -339,6 +343,8 @@ class TwinSnapshot:
     ensemble_normals: FloatArray | None = None  # the members' draws (twin.ensemble); None: off
     members: dict[RailKey, FloatArray] = field(default_factory=dict)  # members x segments, mg
     track_normals: dict[str, FloatArray] = field(default_factory=dict)  # members x 5 per track
+    tor_normals: FloatArray | None = None  # the members' top-of-rail draws; None: none (off, < 7)
+    tor_members: dict[RailKey, FloatArray] = field(default_factory=dict)  # the rails holding some
 
     @property
     def passages_applied(self) -> int:
@@ -375,6 +381,13 @@ class TwinSnapshot:
             if self.track_normals:
                 meta["ens_tracks"] = list(self.track_normals)
                 arrays["ens_track_normals"] = np.stack(list(self.track_normals.values()))
+        if self.tor_normals is not None:  # format 7: only the rails where a member holds product
+            arrays["ens_tor_normals"] = self.tor_normals
+            held = [i for i, key in enumerate(self.rail_mg) if key in self.tor_members]
+            meta["ens_tor_rails"] = held
+            rail_keys = list(self.rail_mg)
+            for i in held:
+                arrays[f"ens_tor_{i}"] = self.tor_members[rail_keys[i]]
         np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
         return buffer.getvalue()
 
@@ -384,10 +397,10 @@ class TwinSnapshot:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             meta = json.loads(npz["meta"].tobytes().decode())
             version = meta.get("format", 1)
-            if version not in (1, 2, 3, 4, 5, SNAPSHOT_FORMAT):
+            if version not in (1, 2, 3, 4, 5, 6, SNAPSHOT_FORMAT):
                 raise TwinError(
                     f"twin snapshot of format {version!r}, expected format {SNAPSHOT_FORMAT} "
-                    "(or 1 to 5, which are migrated): it was written by another version of "
+                    "(or 1 to 6, which are migrated): it was written by another version of "
                     "lubtwin"
                 )
             rails = {
@@ -414,6 +427,16 @@ class TwinSnapshot:
             track_normals = {} if "ens_track_normals" not in npz.files else {
                 str(track): np.array(z, dtype=np.float64)
                 for track, z in zip(meta["ens_tracks"], npz["ens_track_normals"], strict=True)
+            }
+            # format 7; before it no member had a top of rail of its own (restore draws it)
+            tor_normals = (
+                np.array(npz["ens_tor_normals"], dtype=np.float64)
+                if "ens_tor_normals" in npz.files else None
+            )
+            rail_keys = [(str(t), str(r)) for t, r in meta["rails"]]
+            tor_members = {} if tor_normals is None else {
+                rail_keys[int(i)]: np.array(npz[f"ens_tor_{int(i)}"], dtype=np.float64)
+                for i in meta.get("ens_tor_rails", [])
             }
         if version < 4:
             logger.info(
@@ -448,6 +471,8 @@ class TwinSnapshot:
             ensemble_normals=normals,
             members=members,
             track_normals=track_normals,
+            tor_normals=tor_normals,
+            tor_members=tor_members,
         )
 
 
@@ -469,6 +494,9 @@ class TrackState:
     member_normals: FloatArray | None = None
     """The track's members' parameter normals (members x 5); None: no ensemble, or the
     line's draw (a pre-state of format 5)."""
+    tor_members: dict[str, FloatArray] | None = None
+    """Per rail holding product the members' top of rail (members x segments, mg; a rail not
+    in it: clean); None: none kept (ensemble or its top of rail off, or before format 7)."""
 
 
 def geometry_hash(line: LineModel) -> str:
@@ -761,6 +789,13 @@ class TwinModel:
             track_normals={} if self.ensemble is None else {
                 t: z.copy() for t, z in self.ensemble.track_normals.items()
             },
+            tor_normals=(
+                None if self.ensemble is None or self.ensemble.tor is None
+                else self.ensemble.tor.normals.copy()
+            ),
+            tor_members={} if self.ensemble is None else {
+                key: a.copy() for key, a in self.ensemble.tor_mg.items() if a.any()
+            },
         )
 
     @classmethod
@@ -818,12 +853,33 @@ class TwinModel:
                 self.ensemble.rail_mg[key][:] = array
             for track in self.ensemble.track_normals:  # format 5: the line's draw
                 self.ensemble.restore_normals(track, snapshot.track_normals.get(track))
+            self._restore_tor_members(snapshot)
             return
         logger.info(
             "twin snapshot without this line's ensemble (%s members): members drawn around "
             "its rails", self.ensemble.size,
         )
         self.ensemble.draw_around({k: a for k, a in self._rail_mg.items()})
+        self.ensemble.draw_tor_around(dict(self._tor_mg))
+
+    def _restore_tor_members(self, snapshot: TwinSnapshot) -> None:
+        """The members' top of rail of ``snapshot`` where it holds this draw, else drawn around."""
+        assert self.ensemble is not None
+        tor = self.ensemble.tor
+        if tor is None:
+            return
+        normals = snapshot.tor_normals
+        if normals is not None and normals.shape == tor.normals.shape and np.array_equal(
+            normals, tor.normals
+        ):
+            for track in self.line.geometry:
+                self.ensemble.restore_tor(track, RAILS, {
+                    rail: snapshot.tor_members[(track, rail)] for rail in RAILS
+                    if (track, rail) in snapshot.tor_members
+                }, {})
+            return
+        logger.info("twin snapshot without its members' top of rail: drawn around the twin's")
+        self.ensemble.draw_tor_around(dict(self._tor_mg))
 
     def track_state(self, track: str) -> "TrackState":
         """A copy of everything a passage on ``track`` can change (for roll-back).
@@ -850,6 +906,7 @@ class TwinModel:
             member_normals=(
                 None if self.ensemble is None else self.ensemble.track_normals[track].copy()
             ),
+            tor_members=None if self.ensemble is None else self.ensemble.track_tor(track, RAILS),
         )
 
     def _copy_or_clean(self, array: FloatArray) -> FloatArray:
@@ -893,6 +950,10 @@ class TwinModel:
             else:  # a pre-state without (these) members: drawn around its rails
                 self.ensemble.draw_around({(state.track, r): state.rail_mg[r] for r in RAILS})
                 self.ensemble.restore_normals(state.track, state.member_normals)
+            self.ensemble.restore_tor(
+                state.track, RAILS, state.tor_members,
+                {r: self._tor_mg[(state.track, r)] for r in RAILS},
+            )
 
     def _open_zones(
         self, track: str, ledger: Ledger, rail_mg: dict[str, FloatArray], *, tor: bool = False
@@ -960,6 +1021,8 @@ class TwinModel:
             for rail, mass_mg in per_rail.items():
                 added[rail] = self._tor_profile(lubricator, mass_mg)
                 self._tor_mg[(lubricator.track, rail)] += added[rail]
+                if self.ensemble is not None:
+                    self.ensemble.tor_deposit(lubricator.track, rail, added[rail])
                 self.tor_ledgers[lubricator.track].dispensed_mg += mass_mg
                 self._book_zones(lubricator.track, rail, dispensed=added[rail], tor=True)
             self._draw_reservoir(dispense)
@@ -1072,6 +1135,22 @@ class TwinModel:
         if total:
             self.ledgers[track].lose(cause, total)
         self._book_zones(track, rail, lost={cause: removed})
+        return -total
+
+    def shift_tor(
+        self, track: str, rail: str, first: int, increment_mg: FloatArray, cause: str
+    ) -> float:
+        """``shift_rail`` on the top of rail: its ledger and zones book what it removes."""
+        state = self._tor_mg[(track, rail)]
+        end = first + increment_mg.shape[0]
+        before = state[first:end].copy()
+        state[first:end] = np.maximum(before + increment_mg, 0.0)
+        removed = np.zeros_like(state)
+        removed[first:end] = before - state[first:end]
+        total = float(removed.sum())
+        if total:
+            self.tor_ledgers[track].lose(cause, total)
+        self._book_zones(track, rail, lost={cause: removed}, tor=True)
         return -total
 
     def apply_weather(self, track: str, weather: Weather) -> dict[str, float]:
@@ -1462,6 +1541,7 @@ class TwinModel:
         if not shots and not any(tor_carried.values()) and not any(
             self._tor_mg[(track, rail)].any() for rail in RAILS
         ):
+            self._advance_tor_members_only(track, contact)
             return None
         if not contact.tread:
             raise TwinError(
@@ -1487,6 +1567,10 @@ class TwinModel:
             state += deposit  # SPEC §1 step 0: before the first wheel
             tread = contact.tread[rail]
             wheel_in = np.array([tor_carried.get(name, 0.0) for name in names[rail]])
+            if self.ensemble is not None:  # the same shots, contact and loads, member by member
+                self.ensemble.tor_deposit(track, rail, deposit)
+                self.ensemble.tor_advance(track, rail, tread.q_tor_j, tread.q_sum_j,
+                                          reverse=reverse, wheel_mg_in=wheel_in)
             travel = np.ascontiguousarray(state[::-1]) if reverse else state
             regions = self.line.tor_regions[(track, rail)]
             out = transport_tread(
@@ -1519,6 +1603,20 @@ class TwinModel:
                 deposit, float(wheel_in.sum()), exit_mg,
             )
         return TorPassageResult(rails, wheels_out)
+
+    def _advance_tor_members_only(self, track: str, contact: PassageContact) -> None:
+        """A passage over the members' top of rail where the twin's is clean and stays so.
+
+        A member may still hold product the twin's consumed (another consumption factor):
+        its treads come in clean (the twin's) and it is advanced as usual.
+        """
+        ensemble = self.ensemble
+        if ensemble is None or ensemble.tor is None or not contact.tread:
+            return
+        for rail in RAILS:  # a rail clean in every member is skipped when the work is done
+            tread = contact.tread[rail]
+            ensemble.tor_advance(track, rail, tread.q_tor_j, tread.q_sum_j,
+                                 reverse=contact.reverse, wheel_mg_in=np.zeros(tread.n_wheels))
 
     def _tread_wheel_names(
         self, passage: Passage, contact: PassageContact

@@ -119,6 +119,7 @@ _PRE = re.compile(r"^(?:pre|horizon)/([^/]+)/(\d{1,9})/([^/]+)\.npy$")
 """A roll-back pre-state's array (``pre/``) or a reading horizon's (``horizon/``)."""
 _RAIL = re.compile(r"^(?:rail|tor)_(\d{1,6})\.npy$")
 _ENSEMBLE = re.compile(r"^ens_(\d{1,6})\.npy$")
+_ENSEMBLE_TOR = re.compile(r"^ens_tor_(\d{1,6})\.npy$")  # format 7: the members' top of rail
 TOR_PREFIX = "tor_"
 """A pre-state's top-of-rail array of rail ``r`` is ``pre/<track>/<k>/tor_<r>`` (format 4)."""
 ENSEMBLE_PREFIX = "ens_"
@@ -127,9 +128,13 @@ ENSEMBLE_PREFIX = "ens_"
 PARAMETERS_MEMBER = ENSEMBLE_PREFIX + "parameters"
 """A pre-state's members' parameter normals (members x 5): ``pre/<track>/<k>/ens_parameters``
 (format 6, ``TrackState.member_normals``; absent: the line's draw)."""
+ENSEMBLE_TOR_PREFIX = ENSEMBLE_PREFIX + TOR_PREFIX
+"""A pre-state's members' top of rail of rail ``r`` (members x segments) is
+``pre/<track>/<k>/ens_tor_<r>``, for the rails its meta's ``tor_members`` lists (format 7,
+``TrackState.tor_members``; no ``tor_members``: none kept, drawn around on restore)."""
 _PRE_NAMES = (
     *RAILS, *(TOR_PREFIX + r for r in RAILS), *(ENSEMBLE_PREFIX + r for r in RAILS),
-    PARAMETERS_MEMBER,
+    PARAMETERS_MEMBER, *(ENSEMBLE_TOR_PREFIX + r for r in RAILS),
 )
 """The arrays of a pre-state, by name."""
 BITS_SUFFIX = ".bits"
@@ -223,7 +228,7 @@ def check_state(data: bytes, line: LineModel | None = None) -> None:
     # the model: its header, two arrays per rail of the line (gauge face, top of rail) and
     # the ensemble's members of each rail (at most MAX_ENSEMBLE_MEMBERS rows) and normals
     model_most = (
-        MAX_META_BYTES + NPY_HEADER_MAX + (4 + 2 * MAX_ENSEMBLE_MEMBERS) * sum(rail_bytes.values())
+        MAX_META_BYTES + NPY_HEADER_MAX + (4 + 4 * MAX_ENSEMBLE_MEMBERS) * sum(rail_bytes.values())
         + NORMALS_MOST
     )
 
@@ -263,7 +268,9 @@ def _check_model(data: bytes, line: LineModel) -> None:
             return NORMALS_MOST
         if name == "ens_track_normals.npy":
             return NORMALS_MOST * len(line.geometry)
-        found = _RAIL.match(name) or _ENSEMBLE.match(name)
+        if name == "ens_tor_normals.npy":
+            return NORMALS_MOST
+        found = _RAIL.match(name) or _ENSEMBLE.match(name) or _ENSEMBLE_TOR.match(name)
         if found is None or int(found.group(1)) >= len(rails):
             return None
         return max(rails) * (MAX_ENSEMBLE_MEMBERS if name.startswith(ENSEMBLE_PREFIX) else 1)
@@ -561,6 +568,7 @@ def _pre_named_arrays(pre: TrackState) -> dict[str, npt.NDArray[Any]]:
         **{TOR_PREFIX + rail: array for rail, array in pre.tor_mg.items()},
         **{ENSEMBLE_PREFIX + rail: array for rail, array in pre.members.items()},
         **({} if pre.member_normals is None else {PARAMETERS_MEMBER: pre.member_normals}),
+        **{ENSEMBLE_TOR_PREFIX + rail: array for rail, array in (pre.tor_members or {}).items()},
     }
 
 
@@ -661,6 +669,7 @@ def _pre_meta_of(pre: TrackState) -> dict[str, Any]:
         "ledger": pre.ledger.to_meta(),
         "climate": pre.climate.to_json(),
         "tor_ledger": pre.tor_ledger.to_meta(),
+        **({} if pre.tor_members is None else {"tor_members": list(pre.tor_members)}),
         # packed arrays (``pack_array``) and their shapes; a state before them: plain arrays
         "packed": {name: list(array.shape) for name, array in _pre_named_arrays(pre).items()},
     }
@@ -699,6 +708,9 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> Tra
             if ENSEMBLE_PREFIX + rail in arrays
         },
         member_normals=arrays.get(PARAMETERS_MEMBER),
+        tor_members=None if "tor_members" not in meta else {
+            rail: arrays[ENSEMBLE_TOR_PREFIX + rail] for rail in meta["tor_members"]
+        },
     )
     # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
     pre.ledger = (

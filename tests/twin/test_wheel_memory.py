@@ -161,8 +161,8 @@ def test_snapshot_round_trip_keeps_the_wheels_and_refuses_an_unknown_format() ->
     for rail in ("left", "right"):
         assert a.rails[rail].wheel_in_mg > 0.0
         assert np.array_equal(a.rails[rail].wheel_exit, b.rails[rail].wheel_exit)
-    tampered = rewrite_meta(data, lambda meta: {**meta, "format": 7})
-    with pytest.raises(TwinError, match="format 7, expected format 6"):
+    tampered = rewrite_meta(data, lambda meta: {**meta, "format": 8})
+    with pytest.raises(TwinError, match="format 8, expected format 7"):
         TwinSnapshot.from_bytes(tampered)
 
 
