@@ -241,6 +241,16 @@ class FieldPublic(ApiResponse):
     )
     mu_p50: list[float] | None = Field(None, description="The members' median mu (-).")
     mu_p90: list[float] | None = Field(None, description="The members' 90th percentile of mu (-).")
+    adhesion_mu_p10: list[float] | None = Field(
+        None, description="With the ensemble's members' top of rail on: the 10th percentile of "
+        "their top-of-rail mu (-); absent with it off (docs/model.md, section 10).",
+    )
+    adhesion_mu_p50: list[float] | None = Field(
+        None, description="The members' median top-of-rail mu (-)."
+    )
+    adhesion_mu_p90: list[float] | None = Field(
+        None, description="The members' 90th percentile of top-of-rail mu (-)."
+    )
     contact_spans: list[tuple[int, int]] = Field(
         description="Where a flange touches the rail within this range: [first, end) indices "
         "into these values (end exclusive), as in the bus field's FieldMeta. Outside them mu "
@@ -389,6 +399,14 @@ class CurveFigures(ApiResponse):
     )
     mu_mean_p90: float | None = Field(
         None, description="The members' 90th percentile of the curve's mean mu at the end (-).",
+    )
+    tor_mu_mean_p10: float | None = Field(
+        None, description="With the ensemble's members' top of rail on: the 10th percentile "
+        "over its members of their mean top-of-rail mu over the curve, both rails, at the end "
+        "(-; docs/model.md, section 10). Absent with it off.",
+    )
+    tor_mu_mean_p90: float | None = Field(
+        None, description="The members' 90th percentile of the curve's mean top-of-rail mu (-).",
     )
     tor_mu_min: float = Field(
         ge=0.0, le=2.0, description="Lowest top-of-rail mu over the curve, both rails, at the "

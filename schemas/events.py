@@ -224,12 +224,14 @@ class FieldMeta(BaseModel):
     line: str
     track: str
     rail: RailSide
-    quantity: Literal["mu", "lubricant_mg", "adhesion_mu", "mu_spread"] = Field(
+    quantity: Literal["mu", "lubricant_mg", "adhesion_mu", "mu_spread", "adhesion_spread"] = Field(
         description="mu: gauge-face friction coefficient (-); lubricant_mg: grease on the "
         "gauge face (mg per segment); adhesion_mu: top-of-rail friction coefficient (-); "
         "mu_spread (topic friction_spread/<track>/<rail>, with the assimilation ensemble on): "
         "p10, p50 and p90 of the ensemble members' gauge-face mu (-), three arrays of one "
-        "value per segment one after the other (count = 3 x segments)."
+        "value per segment one after the other (count = 3 x segments); adhesion_spread (topic "
+        "adhesion_spread/<track>/<rail>, with the members' top of rail on): the same of their "
+        "top-of-rail mu (-)."
     )
     first_chainage_m: float = Field(description="Chainage of the first segment's start (m).")
     segment_length_m: float = Field(gt=0.0, description="Segment length (m).")

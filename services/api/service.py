@@ -91,6 +91,8 @@ def package_version(name: str) -> str:
 
 SPREAD_QUANTITIES = ("mu_p10", "mu_p50", "mu_p90")
 """The ensemble's p10, p50, p90 of gauge-face mu as field quantities (rows of ``mu_spread``)."""
+ADHESION_SPREAD_QUANTITIES = ("adhesion_mu_p10", "adhesion_mu_p50", "adhesion_mu_p90")
+"""The same of its members' top-of-rail mu (rows of ``adhesion_spread``)."""
 
 class TwinService:
     """What the endpoints do; thread-safe, blocking methods run off the event loop."""
@@ -362,7 +364,8 @@ class TwinService:
             # the top of rail's field alone carries its own span, the whole rail (as on the bus
             # and in the binary answer); otherwise the flange's
             contact_spans=(
-                [(0, meta.count)] if quantity == "adhesion_mu" and meta.count
+                [(0, meta.count)]
+                if quantity in ("adhesion_mu", *ADHESION_SPREAD_QUANTITIES) and meta.count
                 else list(meta.contact_spans or ())
             ),
             mu=listed(values.mu) if quantity in (None, "mu") else None,
@@ -377,6 +380,11 @@ class TwinService:
                 for k, name in enumerate(SPREAD_QUANTITIES)
                 if values.mu_spread is not None and quantity in (None, name)
             },
+            **{  # and of adhesion mu, with its members' top of rail on
+                name: listed(values.adhesion_spread[k])
+                for k, name in enumerate(ADHESION_SPREAD_QUANTITIES)
+                if values.adhesion_spread is not None and quantity in (None, name)
+            },
         )
 
     @staticmethod
@@ -385,6 +393,16 @@ class TwinService:
 
         ``InvalidRequest`` if the line runs no ensemble (nothing to give).
         """
+        if quantity in ADHESION_SPREAD_QUANTITIES:
+            if values.adhesion_spread is None:
+                raise InvalidRequest(
+                    f"{quantity} is the assimilation ensemble's spread of adhesion mu, and line "
+                    f"{meta.line} runs no members' top of rail (no ensemble, or "
+                    "parameters.ensemble.tor_members false); expected mu, lubricant_mg or "
+                    "adhesion_mu", loc=["query", "quantity"],
+                )
+            tor: FloatArray = values.adhesion_spread[ADHESION_SPREAD_QUANTITIES.index(quantity)]
+            return tor
         if values.mu_spread is None:
             raise InvalidRequest(
                 f"{quantity} is the assimilation ensemble's spread of mu, and line {meta.line} "

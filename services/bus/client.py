@@ -38,6 +38,9 @@ ForeignAnswer = Callable[[str, str, str], None]
 """Told of each dropped answer: ``(line, key asked, the answering session's zid)``."""
 
 
+SpreadOrQuantity = Quantity | Literal["mu_spread", "adhesion_spread"]
+"""A field a daemon answers for a rail: a quantity, or an ensemble spread."""
+
 class BusClientError(RuntimeError):
     """A query to the daemon failed or went unanswered; the message says which and where."""
 
@@ -184,12 +187,13 @@ class TwinClient:
 
     def fields(
         self, track: str, rail: str
-    ) -> dict[Quantity | Literal["mu_spread"], tuple[FieldMeta, npt.NDArray[np.float32]]]:
+    ) -> dict[SpreadOrQuantity, tuple[FieldMeta, npt.NDArray[np.float32]]]:
         """Every field of a rail (``state/*/<track>/<rail>``), by quantity.
 
-        With the daemon's ensemble on also ``mu_spread`` (p10, p50, p90 one after the other).
+        With the daemon's ensemble on also ``mu_spread`` (p10, p50, p90 one after the other),
+        and with its members' top of rail ``adhesion_spread`` (the same of adhesion mu).
         """
-        values: dict[Quantity | Literal["mu_spread"], tuple[FieldMeta, npt.NDArray[np.float32]]] = {}
+        values: dict[SpreadOrQuantity, tuple[FieldMeta, npt.NDArray[np.float32]]] = {}
         for sample in self._answers(self.keys.state_fields(track, rail)):
             if sample.attachment is None:
                 continue
@@ -199,7 +203,7 @@ class TwinClient:
                 raise QueryFailed(
                     f"the daemon's field answer for {self.keys.line}/{track}/{rail}: {exc}"
                 ) from None
-            if meta.quantity in QUANTITIES or meta.quantity == "mu_spread":
+            if meta.quantity in QUANTITIES or meta.quantity in ("mu_spread", "adhesion_spread"):
                 values[meta.quantity] = (meta, array)
         if not set(QUANTITIES) <= set(values):
             raise BusClientError(

@@ -55,7 +55,7 @@ def field_sample(
     line: str,
     track: str,
     rail: str,
-    quantity: Quantity | Literal["mu_spread"],
+    quantity: Quantity | Literal["mu_spread", "adhesion_spread"],
     segment_length_m: float,
     seq: int,
     event_time_ns: int,
@@ -172,3 +172,21 @@ def snapshot_seq(attachment: bytes | None) -> int:
     """The sequence number of a ``state/snapshot`` answer, -1 if it carries none."""
     meta = {} if attachment is None else json.loads(attachment)
     return int(meta.get("seq", -1))
+
+
+def encode_adhesion_spread(
+    update: FieldUpdate, line: str, segment_length_m: float
+) -> tuple[bytes, bytes]:
+    """(payload, attachment) of a field update's spread of adhesion mu: p10, p50, p90.
+
+    As ``encode_spread`` (``FieldMeta`` quantity ``adhesion_spread``, count 3 x segments), the
+    tread's contact span (the whole rail, as ``adhesion_mu``'s), of each third.
+    """
+    assert update.adhesion_spread is not None
+    n = int(update.adhesion_spread.shape[-1])
+    return field_sample(
+        update.adhesion_spread.reshape(-1), line=line, track=update.track, rail=update.rail,
+        quantity="adhesion_spread", segment_length_m=segment_length_m, seq=update.seq,
+        event_time_ns=update.event_time_ns,
+        contact_spans=spans_of("adhesion_mu", update.contact_spans, n),
+    )

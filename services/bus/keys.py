@@ -50,6 +50,9 @@ WORD_OF_QUANTITY: dict[Quantity, str] = {q: w for w, q in QUANTITY_OF_WORD.items
 SPREAD_WORD = "friction_spread"
 """The key chunk of the ensemble's spread of gauge-face mu (``FieldMeta`` quantity
 ``mu_spread``: p10, p50, p90 one after the other; only with the ensemble on)."""
+ADHESION_SPREAD_WORD = "adhesion_spread"
+"""The key chunk of the ensemble's spread of top-of-rail mu (``FieldMeta`` quantity
+``adhesion_spread``: p10, p50, p90 one after the other; with the members' top of rail on)."""
 
 NOT_IN_CHUNK = "/*$?#"
 """Characters an id put into a key may not hold: the separator and the key-expression
@@ -169,6 +172,10 @@ class LineKeys:
         """``friction_spread/<track>/<rail>``: the ensemble's p10/p50/p90 of a rail's mu."""
         return self.below(SPREAD_WORD, *_rail_chunks(track, rail))
 
+    def adhesion_spread(self, track: str, rail: str) -> str:
+        """``adhesion_spread/<track>/<rail>``: the ensemble's p10/p50/p90 of adhesion mu."""
+        return self.below(ADHESION_SPREAD_WORD, *_rail_chunks(track, rail))
+
     def parse_field(self, key: str) -> FieldKey | None:
         """The rail and quantity of a published field key of this line, else None."""
         rest = self.relative(key)
@@ -240,6 +247,10 @@ class LineKeys:
     def state_spread(self, track: str, rail: str) -> str:
         """``state/friction_spread/<track>/<rail>``: the ensemble's p10/p50/p90 of mu now."""
         return self.below("state", SPREAD_WORD, *_rail_chunks(track, rail))
+
+    def state_adhesion_spread(self, track: str, rail: str) -> str:
+        """``state/adhesion_spread/<track>/<rail>``: the ensemble's spread of adhesion mu now."""
+        return self.below("state", ADHESION_SPREAD_WORD, *_rail_chunks(track, rail))
 
     def state_fields(self, track: str, rail: str) -> str:
         """``state/*/<track>/<rail>``: every field of a rail now."""

@@ -34,6 +34,9 @@ class FieldUpdate:
     mu_spread: npt.NDArray[np.float32] | None = None
     """p10, p50, p90 of the ensemble members' gauge-face mu (3 x segments, -;
     ``twin.ensemble.Ensemble.spread``); None with the ensemble off."""
+    adhesion_spread: npt.NDArray[np.float32] | None = None
+    """p10, p50, p90 of the members' top-of-rail (adhesion) mu (3 x segments, -;
+    ``twin.ensemble.Ensemble.tor_spread``); None with the ensemble or its top of rail off."""
 
 
 def track_fields(
@@ -56,9 +59,16 @@ def track_fields(
             adhesion_mu=model.adhesion_field(track, rail).astype("<f4"),
             mu_spread=None if model.ensemble is None or not spread
             else model.ensemble.spread(track, rail, model.wet(track)).astype("<f4"),
+            adhesion_spread=adhesion_spread(model, track, rail) if spread else None,
         )
         for rail in RAILS
     ]
+
+
+def adhesion_spread(model: TwinModel, track: str, rail: str) -> npt.NDArray[np.float32] | None:
+    """The members' p10/p50/p90 of adhesion mu (float32), or None without members' top of rail."""
+    found = None if model.ensemble is None else model.ensemble.tor_spread(track, rail)
+    return None if found is None else found.astype("<f4")
 
 
 @dataclass

@@ -56,6 +56,7 @@ from services.bus.codec import (
     ENCODING_JSON,
     ENCODING_SNAPSHOT,
     ENCODING_TEXT,
+    encode_adhesion_spread,
     encode_field,
     encode_message,
     encode_spread,
@@ -429,6 +430,8 @@ class Daemon:
                 ]
                 if runtime.line.params.ensemble.members > 0:  # the ensemble's spread of mu
                     latest.append((keys.spread(track, rail), ENCODING_FIELD))
+                    if runtime.line.params.ensemble.tor_members:  # and of adhesion mu
+                        latest.append((keys.adhesion_spread(track, rail), ENCODING_FIELD))
         publisher: zenoh.Publisher | zenoh.ext.AdvancedPublisher
         for key, encoding in latest:  # the publisher's encoding goes with each of its puts
             publisher = latest_publisher(session, key, encoding)
@@ -671,6 +674,10 @@ class Daemon:
                 if update.mu_spread is not None and asked.intersects(zenoh.KeyExpr(key)):
                     payload, attachment = encode_spread(update, name, runtime.line.dx_m)
                     replies.append((key, payload, attachment, ENCODING_FIELD))
+                key = keys.state_adhesion_spread(track, update.rail)
+                if update.adhesion_spread is not None and asked.intersects(zenoh.KeyExpr(key)):
+                    payload, attachment = encode_adhesion_spread(update, name, runtime.line.dx_m)
+                    replies.append((key, payload, attachment, ENCODING_FIELD))
         return replies
 
     # ----- the worker --------------------------------------------------------------------
@@ -892,11 +899,15 @@ class Daemon:
         if runtime.handler.model.ensemble is None or runtime.line.params.ensemble.members == 0:
             return
         for update in runtime.handler.current_fields(track):
-            payload, attachment = encode_spread(update, runtime.name, runtime.line.dx_m)
-            key = runtime.keys.spread(update.track, update.rail)
-            runtime.publishers[key].put(payload, attachment=attachment)
-            if runtime.log is not None:
-                runtime.log.log_output(key, payload, attachment, update.event_time_ns)
+            samples = [(runtime.keys.spread(update.track, update.rail),
+                        encode_spread(update, runtime.name, runtime.line.dx_m))]
+            if update.adhesion_spread is not None:  # the members' top of rail (adhesion_spread)
+                samples.append((runtime.keys.adhesion_spread(update.track, update.rail),
+                                encode_adhesion_spread(update, runtime.name, runtime.line.dx_m)))
+            for key, (payload, attachment) in samples:
+                runtime.publishers[key].put(payload, attachment=attachment)
+                if runtime.log is not None:
+                    runtime.log.log_output(key, payload, attachment, update.event_time_ns)
 
     def _publish_alarms(self, runtime: LineRuntime, alarms: list[AlarmMessage]) -> None:
         """Publish and log alarms raised or cleared (``services.core.alarms``)."""

@@ -29,7 +29,13 @@ from schemas.events import (
 )
 from schemas.line import LineConfig
 from schemas.measurements import EnergyAttributionReport, MeasurementEvent, Residual
-from services.bus.keys import QUANTITY_OF_WORD, SPREAD_WORD, LineKeys, line_prefix
+from services.bus.keys import (
+    ADHESION_SPREAD_WORD,
+    QUANTITY_OF_WORD,
+    SPREAD_WORD,
+    LineKeys,
+    line_prefix,
+)
 from services.log.errors import McapLogError
 from services.log.layout import event_time_of
 from services.log.records import StartSnapshot
@@ -104,7 +110,7 @@ def output_channel(line: str, topic: str) -> ChannelSpec:
     """An output under its bus key: field samples, summary, acks, errors, or any object."""
     rest = topic.removeprefix(line_prefix(line))
     head = rest.split("/", 1)[0]
-    if head in QUANTITY_OF_WORD or head == SPREAD_WORD:  # friction, ..., friction_spread
+    if head in QUANTITY_OF_WORD or head in (SPREAD_WORD, ADHESION_SPREAD_WORD):  # ..._spread
         kind, schema = "field", "lubtwin.FieldSample"
     elif head == "device" and rest.endswith("/settings"):
         kind, schema = "desired", "lubtwin.DesiredSettings"

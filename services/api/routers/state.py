@@ -10,17 +10,21 @@ from schemas.lubricator import RailSide
 from schemas.summary import SummaryMessage
 from services.api.deps import ServiceDep
 from services.api.routers.common import errors
-from services.api.service import SPREAD_QUANTITIES
+from services.api.service import ADHESION_SPREAD_QUANTITIES, SPREAD_QUANTITIES
 
 router = APIRouter(prefix="/v1/lines/{line}/state", tags=["state"])
 
 FIELD_HEADER = "X-Lubtwin-Field"
 """Header of a binary field response: its ``schemas.events.FieldMeta`` as JSON."""
 
-Quantity = Literal["mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90"]
+Quantity = Literal[
+    "mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90",
+    "adhesion_mu_p10", "adhesion_mu_p50", "adhesion_mu_p90",
+]
 """The fields of a rail: published gauge-face friction coefficient (-), grease on the gauge
 face (mg/segment), top-of-rail friction coefficient (adhesion, -); with the assimilation
-ensemble on, the members' p10/p50/p90 of the gauge-face mu (-)."""
+ensemble on, the members' p10/p50/p90 of the gauge-face mu (-), and with its members' top of
+rail the same of the adhesion mu (-)."""
 BINARY_DEFAULT: Quantity = "mu"
 """The quantity of a binary field answer that names none."""
 
@@ -109,6 +113,8 @@ def get_field(
             "the interface selector: `adhesion_mu` is the top of rail, the others the gauge "
             "face. `mu_p10`, `mu_p50`, `mu_p90`: with the assimilation ensemble on, its "
             "members' percentiles of the gauge-face mu (-; a 422 on a line without one). "
+            "`adhesion_mu_p10`, `adhesion_mu_p50`, `adhesion_mu_p90`: the same of the "
+            "top-of-rail mu (-; a 422 where the members carry no top of rail). "
             "Absent: JSON gives every field the line has, binary gives `mu` (one quantity per "
             "binary answer). Any other value is a 422 naming these.",
         ),
@@ -127,19 +133,22 @@ def get_field(
     """
     meta, values, span = service.field(line, track, rail, start_m, end_m)
     if format == "json":
-        if quantity in SPREAD_QUANTITIES:
+        if quantity in SPREAD_QUANTITIES or quantity in ADHESION_SPREAD_QUANTITIES:
             service.spread_values(meta, values, quantity)  # a 422 on a line without ensemble
         return service.field_json(meta, values, span, quantity)
     quantity = quantity or BINARY_DEFAULT
-    if quantity in SPREAD_QUANTITIES:
+    if quantity in SPREAD_QUANTITIES or quantity in ADHESION_SPREAD_QUANTITIES:
         array = service.spread_values(meta, values, quantity)
     else:
         array = {"mu": values.mu, "lubricant_mg": values.lubricant_mg,
                  "adhesion_mu": values.adhesion_mu}[quantity]
     # a percentile of the spread goes as one float32 array, described as mu (its FieldMeta
     # on the bus, mu_spread, holds all three)
-    update: dict[str, object] = {"quantity": "mu" if quantity in SPREAD_QUANTITIES else quantity}
-    if quantity == "adhesion_mu":
+    update: dict[str, object] = {"quantity": (
+        "mu" if quantity in SPREAD_QUANTITIES
+        else "adhesion_mu" if quantity in ADHESION_SPREAD_QUANTITIES else quantity
+    )}
+    if update["quantity"] == "adhesion_mu":
         update["contact_spans"] = ((0, meta.count),) if meta.count else ()
     meta = meta.model_copy(update=update)
     return Response(

@@ -44,6 +44,7 @@ class RailField:
     lubricant_mg: FloatArray
     adhesion_mu: FloatArray  # top-of-rail mu (-)
     mu_spread: FloatArray | None = None  # p10, p50, p90 of the ensemble's mu (3 x n); None: off
+    adhesion_spread: FloatArray | None = None  # the same of its members' adhesion mu; None: off
 
 
 def live_view(handler: TwinHandler) -> LiveView:
@@ -69,6 +70,8 @@ def rail_field(handler: TwinHandler, track: str, rail: str) -> RailField:
         adhesion_mu=handler.model.adhesion_field(track, rail),
         mu_spread=None if handler.model.ensemble is None
         else handler.model.ensemble.spread(track, rail, handler.model.wet(track)),
+        adhesion_spread=None if handler.model.ensemble is None
+        else handler.model.ensemble.tor_spread(track, rail),
     )
 
 

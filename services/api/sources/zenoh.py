@@ -230,10 +230,12 @@ class ZenohSource(TwinSource):
             raise Unavailable(str(exc)) from None
         meta = values["mu"][0]
         spread = values.get("mu_spread")
+        adhesion = values.get("adhesion_spread")
         return RailField(
             meta.seq, meta.event_time_ns, values["mu"][1], values["lubricant_mg"][1],
             values["adhesion_mu"][1],
             None if spread is None else spread[1].astype(np.float64).reshape(3, -1),
+            None if adhesion is None else adhesion[1].astype(np.float64).reshape(3, -1),
         )
 
     @override

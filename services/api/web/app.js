@@ -437,11 +437,29 @@
             Object.assign(band, { lo: Float32Array.from(body.mu_p10), hi: Float32Array.from(body.mu_p90),
                                   dx: body.segment_length_m, first: body.first_chainage_m });
           }
+          // the members' top of rail: the same band of adhesion mu, on the adhesion plot
+          if (body.adhesion_mu_p10 && body.adhesion_mu_p90) {
+            Object.assign(band, { torLo: Float32Array.from(body.adhesion_mu_p10),
+                                  torHi: Float32Array.from(body.adhesion_mu_p90) });
+          }
           state.dirtyTracks.add(trackId);
         }).catch(() => { /* the next field tries again */ }).finally(() => { band.busy = false; });
       }
       if (band.lo) {
         bands.push({ band: true, lo: band.lo, hi: band.hi, dx: band.dx, first: band.first,
+                     fill: rail === "left" ? "rgba(0, 114, 178, 0.16)" : "rgba(213, 94, 0, 0.14)" });
+      }
+    }
+    return bands;
+  }
+
+  // The adhesion plot's bands: the members' p10..p90 of top-of-rail mu (fetched by spreadBands).
+  function adhesionSpreadBands(trackId) {
+    const bands = [];
+    for (const rail of RAILS) {
+      const band = spreads[`${trackId}/${rail}`];
+      if (band && band.torLo) {
+        bands.push({ band: true, lo: band.torLo, hi: band.torHi, dx: band.dx, first: band.first,
                      fill: rail === "left" ? "rgba(0, 114, 178, 0.16)" : "rgba(213, 94, 0, 0.14)" });
       }
     }
@@ -593,6 +611,7 @@
       const width = rail === "left" ? 2.6 : 1.4;
       series.push({ values: f.adhesion_mu, dx: f.dx, first: f.first, color: COLORS[rail], width });
     }
+    series.unshift(...adhesionSpreadBands(track.id)); // under the curves (members' p10..p90)
     const alarms = state.line.alarms;
     const n = Math.max(2, Math.ceil(track.length_m / track.segment_length_m));
     const level = (mu, color) => ({

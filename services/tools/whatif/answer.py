@@ -149,6 +149,23 @@ def member_spread(run: HorizonRun, curve: CurveSpan) -> tuple[float, float] | No
     return float(p10), float(p90)
 
 
+def member_tor_spread(run: HorizonRun, curve: CurveSpan) -> tuple[float, float] | None:
+    """p10 and p90 over the members of their mean top-of-rail mu over a curve, both rails.
+
+    Each member's mean as ``tor_span``'s (the mean of the two rails' means); None without
+    members' top of rail. Percentiles as ``numpy.quantile`` (its default method).
+    """
+    found = run.end_member_tor_mu
+    if found is None or not found[RAILS[0]].shape[0]:
+        return None
+    lo, hi = curve.first_segment, curve.end_segment
+    if hi <= lo:
+        return None
+    means = np.mean([found[r][:, lo:hi].mean(axis=1) for r in RAILS], axis=0)
+    p10, p90 = np.quantile(means, (0.1, 0.9))
+    return float(p10), float(p90)
+
+
 def curve_figures(
     line: LineModel, run: HorizonRun, track: str, curve: CurveSpan, lubricators: list[str]
 ) -> CurveFigures:
@@ -164,6 +181,7 @@ def curve_figures(
     figures = curve_run(run.results, track, curve, lubricators, lubricator_interfaces(line))
     tor_min, tor_mean = tor_span(line, run.end_adhesion_mu, curve)
     spread = member_spread(run, curve)
+    tor_spread = member_tor_spread(run, curve)
     # a mean of equal values can round past them: keep it within the bounds it lies in
     return CurveFigures(
         lubricated_length_m=end.lubricated_length_m,
@@ -176,6 +194,8 @@ def curve_figures(
         mu_mean_p90=None if spread is None else spread[1],
         tor_mu_min=tor_min,
         tor_mu_mean=max(tor_min, tor_mean),
+        tor_mu_mean_p10=None if tor_spread is None else tor_spread[0],
+        tor_mu_mean_p90=None if tor_spread is None else tor_spread[1],
         grease_g=figures.grease_g,
         tor_grease_g=figures.tor_grease_g,
         consumed_g=max(0.0, figures.consumed_g),

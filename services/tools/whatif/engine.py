@@ -281,6 +281,10 @@ class WhatIfEngine:
                 end_member_mu=None if model.ensemble is None else {
                     rail: model.ensemble.mu(track, rail, model.wet(track)) for rail in RAILS
                 },
+                end_member_tor_mu=(
+                    None if model.ensemble is None or model.ensemble.tor is None
+                    else {rail: model.ensemble.tor_mu(track, rail) for rail in RAILS}
+                ),
                 reservoir_kg={lub: model.reservoir_g[lub] / 1000.0 for lub in on_track[track]},
                 settings={lub: model.settings[lub] for lub in on_track[track]},
                 balance=track_balance(model, track).since(start[track], wheels_net=True),

@@ -41,6 +41,8 @@ class HorizonRun:
     tor_zones: list[ZoneBalance] = field(default_factory=list)  # its top-of-rail zones'
     end_member_mu: dict[str, FloatArray] | None = None
     """With the ensemble on, per rail every member's published mu at the end (members x n)."""
+    end_member_tor_mu: dict[str, FloatArray] | None = None
+    """With the members' top of rail on, per rail every member's adhesion mu at the end."""
 
     @property
     def passages(self) -> int:

@@ -49,7 +49,8 @@ def running(tmp_path: Path) -> Iterator[tuple[Daemon, zenoh.Session]]:
 
 
 FIELD_PREFIXES = ("lubtwin/demo/friction/", "lubtwin/demo/lubricant/", "lubtwin/demo/adhesion/",
-                  "lubtwin/demo/friction_spread/")  # the ensemble's spread (16 members here)
+                  "lubtwin/demo/friction_spread/",  # the ensemble's spread (16 members here)
+                  "lubtwin/demo/adhesion_spread/")  # and its members' top of rail's
 
 
 def test_published_samples_and_query_replies_carry_their_encoding(
@@ -78,10 +79,10 @@ def test_published_samples_and_query_replies_carry_their_encoding(
         with lock:
             keys = set(seen)
         return {"lubtwin/demo/acks", "lubtwin/demo/errors", "lubtwin/demo/summary"} <= keys and (
-            sum(k.startswith(FIELD_PREFIXES) for k in keys) == 16
+            sum(k.startswith(FIELD_PREFIXES) for k in keys) == 20
         )
 
-    wait_for(all_outputs, what="acks, an error report, a summary and the 16 fields (with the spread)")
+    wait_for(all_outputs, what="acks, an error report, a summary and the 20 fields (with the spreads)")
     subscriber.undeclare()
     with lock:
         published = {k: v for k, v in seen.items() if "/events/" not in k}
