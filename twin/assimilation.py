@@ -155,6 +155,7 @@ def assimilate(model: TwinModel, reading: Reading) -> Analysis | None:
     if not np.ptp(states[:, reading_slice(model, reading)], axis=0).max() > 0.0:
         return None  # every member holds the same there (a dry rail): nothing to tell apart
     model.settle(track, reading.time_ns)  # the state the reading met, twin and members
+    ensemble.flush()  # the members' settling is queued: their prediction is of the aged state
     observation = observe(reading)
     predicted = member_predictions(model, reading, states)
     if not np.ptp(predicted) > 0.0:

@@ -46,6 +46,7 @@ from twin.climate import TrackClimate, settle_segments
 from twin.contact import RailContact
 from twin.friction import FrictionLaw, friction_mu
 from twin.kernel import KernelParameters, RailPassageOutput, transport_rail_into
+from twin.quantiles import member_quantiles as member_quantiles
 from twin.tor_members import TOR_PERTURBED, TOR_PURPOSE, TorMembers
 
 FloatArray = npt.NDArray[np.float64]
@@ -286,28 +287,6 @@ def spreads_from_calibration(path: Path, params: EnsembleParameters) -> Ensemble
         width = std / (value * (1.0 - value)) if name == "s_wheel" else std / value
         update[field] = min(3.0, width)
     return params.model_copy(update=update)
-
-
-def member_quantiles(values: FloatArray, quantiles: tuple[float, ...]) -> FloatArray:
-    """Quantiles over the members (axis 0) per column: ``numpy.quantile``'s default method.
-
-    Linear interpolation between order statistics at ``(N - 1) q``, with numpy's own
-    interpolation step (``a + (b - a) t``, from ``b`` for ``t >= 0.5``), so the values are
-    the same bits; sorting each column's members in a contiguous row is faster than
-    ``numpy.quantile`` over axis 0 (it partitions a strided axis).
-    """
-    ordered = np.sort(np.ascontiguousarray(values.T), axis=1)  # columns x members
-    n = ordered.shape[1]
-    out = np.empty((len(quantiles), ordered.shape[0]))
-    for k, q in enumerate(quantiles):
-        position = (n - 1) * q
-        low = int(math.floor(position))
-        high = min(low + 1, n - 1)
-        t = position - low
-        a, b = ordered[:, low], ordered[:, high]
-        diff = b - a
-        out[k] = b - diff * (1.0 - t) if t >= 0.5 else a + diff * t
-    return out
 
 
 @dataclass(frozen=True)
@@ -567,7 +546,8 @@ class Ensemble:
         """p10, p50, p90 of the members' adhesion mu per segment (3 x segments); None: off."""
         if self.tor is None:
             return None
-        return member_quantiles(self.tor_mu(track, rail), QUANTILES)
+        self.flush()
+        return self.tor.spread((track, rail), QUANTILES)
 
     def track_tor(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray] | None:
         """Copies of a track's members' top of rail that hold product (pre-states); None: off."""

@@ -27,6 +27,7 @@ import numpy.typing as npt
 from schemas.parameters import EnsembleParameters, TopOfRailParameters
 from twin.friction import FrictionLaw, friction_mu, tor_law
 from twin.kernel import REFERENCE_LENGTH_M
+from twin.quantiles import member_quantiles
 from twin.tread_kernel import TreadKernelParameters, TreadPassageOutput, transport_tread_into
 
 FloatArray = npt.NDArray[np.float64]
@@ -93,6 +94,8 @@ class TorMembers:
             key: np.zeros((self.normals.shape[0], n)) for key, n in rails.items()
         }
         self.wet: set[RailKey] = set()  # rails where some member may hold product
+        # each member's adhesion on a clean top of rail: its law at 0 mg (the same bits)
+        self._dry = np.array([friction_mu(np.zeros(1), m.law)[0] for m in self.members])
 
     @property
     def size(self) -> int:
@@ -140,12 +143,37 @@ class TorMembers:
                 states[m] = travel[::-1]
 
     def mu(self, key: RailKey) -> FloatArray:
-        """Every member's adhesion field (members x segments): its law on its own product."""
+        """Every member's adhesion field (members x segments): its law on its own product.
+
+        The law is elementwise, so it is evaluated only on the segments where some member
+        holds product; elsewhere each member's dry value (its law at 0 mg, the same bits).
+        """
         states = self.states[key]
-        out = np.empty_like(states)
+        out = np.repeat(self._dry[:, None], states.shape[1], axis=1)
+        if key not in self.wet:
+            return out
+        columns = self._product_columns(key)
         for m, member in enumerate(self.members):
-            out[m] = friction_mu(states[m] * self.per_m, member.law)
+            out[m, columns] = friction_mu(states[m, columns] * self.per_m, member.law)
         return out
+
+    def spread(self, key: RailKey, quantiles: tuple[float, ...]) -> FloatArray:
+        """``member_quantiles`` of ``mu(key)`` per segment (len(quantiles) x segments).
+
+        Per column, so a column where every member is dry gives the dry values' quantiles:
+        computed once and broadcast, the same bits as over the whole rail.
+        """
+        n = self.states[key].shape[1]
+        out = np.repeat(member_quantiles(self._dry[:, None], quantiles), n, axis=1)
+        if key in self.wet:
+            columns = self._product_columns(key)
+            if columns.size:
+                out[:, columns] = member_quantiles(self.mu(key)[:, columns], quantiles)
+        return out
+
+    def _product_columns(self, key: RailKey) -> npt.NDArray[np.int64]:
+        """Segments of ``key`` where some member holds product (not +0.0)."""
+        return np.flatnonzero(self.states[key].view(np.uint64).any(axis=0))
 
     def held(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray]:
         """Copies of ``track``'s members' top of rail where any holds product (pre-states)."""

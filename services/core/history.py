@@ -20,10 +20,12 @@ def state_bytes(state: TrackState) -> int:
     """Bytes a pre-state holds, estimated: its rail arrays plus 1 KiB of the rest.
 
     The rail arrays are the gauge face's, the top of rail's (``tor_mg``; empty while the
-    top of rail is clean) and the ensemble's members (``members``; empty with it off): with
-    16 members a pre-state weighs about 9 times more, so the byte cap keeps fewer items.
+    top of rail is clean) and the ensemble's members (``members``; empty with it off, and
+    ``tor_members``, their top of rail where it holds product): with 16 members a pre-state
+    weighs about 9 times more, so the byte cap keeps fewer items.
     """
-    arrays = [*state.rail_mg.values(), *state.tor_mg.values(), *state.members.values()]
+    arrays = [*state.rail_mg.values(), *state.tor_mg.values(), *state.members.values(),
+              *(state.tor_members or {}).values()]
     return sum(int(a.nbytes) for a in arrays) + 1024
 
 NS = 1_000_000_000

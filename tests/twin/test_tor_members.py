@@ -268,3 +268,28 @@ def test_a_roll_back_restores_and_reapplies_the_members_top_of_rail() -> None:
     model.restore_track_state(state)
     for key, members in saved.items():
         assert np.array_equal(model.ensemble.tor_mg[key], members), key
+
+
+def test_a_member_holding_product_where_the_twin_has_none_is_still_advanced() -> None:
+    """The twin's shortcut (a clean top of rail, no shot, clean treads: nothing to run) must not
+    skip a member that still holds product (another consumption factor left it some)."""
+    line = demo(4, memory=False)
+    model = TwinModel(line)
+    assert model.ensemble is not None and model.ensemble.tor is not None
+    key = ("T1", "right")
+    product = np.zeros(line.geometry["T1"].n_segments)
+    product[int(720.0 / line.dx_m):int(760.0 / line.dx_m)] = 50.0
+    model.ensemble.tor_mg[key][:] = product
+    model.ensemble.tor.wet.add(key)
+    passage = day_passages()[0]
+    model.apply_passage(passage, [])  # no shot: the twin's top of rail stays clean
+    assert not model.tor_mg[key].any()
+    for m, z in enumerate(model.ensemble.tor.normals):
+        params = member_tor(line.params.top_of_rail, line.params.ensemble, z)
+        plain_line = demo(0, memory=False, top_of_rail=params.model_dump())
+        snapshot = TwinModel(plain_line).snapshot()
+        snapshot.tor_mg[key] = product.copy()
+        plain = TwinModel.restore(plain_line, snapshot)
+        plain.apply_passage(passage, [])
+        assert np.array_equal(model.ensemble.tor_mg[key][m], plain.tor_mg[key]), m
+        assert not np.array_equal(plain.tor_mg[key], product)  # it consumed some

@@ -56,6 +56,12 @@ def test_curves_carry_the_members_spread_of_mu() -> None:
         means = members[:, span.first_segment : span.end_segment].mean(axis=1)
         p10, p90 = np.quantile(means, (0.1, 0.9))
         assert (base.mu_mean_p10, base.mu_mean_p90) == (float(p10), float(p90))
+        # the members' top of rail: their mean adhesion mu over the curve, both rails
+        tor = np.mean([whole.model.ensemble.tor_mu(curve.track, r)[
+            :, span.first_segment : span.end_segment].mean(axis=1) for r in ("left", "right")],
+            axis=0)
+        t10, t90 = np.quantile(tor, (0.1, 0.9))
+        assert (base.tor_mu_mean_p10, base.tor_mu_mean_p90) == (float(t10), float(t90))
         checked += 1
     assert checked == len(answer.curves) > 10
 
@@ -64,3 +70,4 @@ def test_no_ensemble_no_spread() -> None:
     answer = WhatIfEngine(line(0)).run(state(0), WhatIfRequest.model_validate(
         {"horizon": {"type": "hours", "hours": 1}}), deadline=None)
     assert all(c.baseline.mu_mean_p10 is None and c.scenario.mu_mean_p90 is None for c in answer.curves)
+    assert all(c.baseline.tor_mu_mean_p10 is None for c in answer.curves)
