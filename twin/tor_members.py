@@ -148,13 +148,10 @@ class TorMembers:
         The law is elementwise, so it is evaluated only on the segments where some member
         holds product; elsewhere each member's dry value (its law at 0 mg, the same bits).
         """
-        states = self.states[key]
-        out = np.repeat(self._dry[:, None], states.shape[1], axis=1)
-        if key not in self.wet:
-            return out
-        columns = self._product_columns(key)
-        for m, member in enumerate(self.members):
-            out[m, columns] = friction_mu(states[m, columns] * self.per_m, member.law)
+        out = np.repeat(self._dry[:, None], self.states[key].shape[1], axis=1)
+        if key in self.wet:
+            columns = self._product_columns(key)
+            out[:, columns] = self._mu_at(key, columns)
         return out
 
     def spread(self, key: RailKey, quantiles: tuple[float, ...]) -> FloatArray:
@@ -168,12 +165,20 @@ class TorMembers:
         if key in self.wet:
             columns = self._product_columns(key)
             if columns.size:
-                out[:, columns] = member_quantiles(self.mu(key)[:, columns], quantiles)
+                out[:, columns] = member_quantiles(self._mu_at(key, columns), quantiles)
+        return out
+
+    def _mu_at(self, key: RailKey, columns: npt.NDArray[np.int64]) -> FloatArray:
+        """Every member's adhesion mu at ``columns`` of ``key`` (members x columns)."""
+        states = self.states[key][:, columns] * self.per_m
+        out = np.empty_like(states)
+        for m, member in enumerate(self.members):
+            out[m] = friction_mu(states[m], member.law)
         return out
 
     def _product_columns(self, key: RailKey) -> npt.NDArray[np.int64]:
-        """Segments of ``key`` where some member holds product (not +0.0)."""
-        return np.flatnonzero(self.states[key].view(np.uint64).any(axis=0))
+        """Segments of ``key`` where some member holds product (a value other than 0)."""
+        return np.flatnonzero(np.any(self.states[key] != 0.0, axis=0))
 
     def held(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray]:
         """Copies of ``track``'s members' top of rail where any holds product (pre-states)."""
