@@ -549,13 +549,15 @@ class Ensemble:
         self.flush()
         return self.tor.spread((track, rail), QUANTILES)
 
-    def track_tor(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray] | None:
-        """Copies of a track's members' top of rail that hold product (pre-states); None: off."""
+    def track_tor(
+        self, track: str, rails: tuple[str, ...]
+    ) -> dict[str, tuple[int, FloatArray]] | None:
+        """A track's members' top of rail where it holds product (``TorMembers.held``); None: off."""
         self.flush()
         return None if self.tor is None else self.tor.held(track, rails)
 
     def restore_tor(
-        self, track: str, rails: tuple[str, ...], held: dict[str, FloatArray] | None,
+        self, track: str, rails: tuple[str, ...], held: dict[str, tuple[int, FloatArray]] | None,
         tor_mg: dict[str, FloatArray],
     ) -> None:
         """Put a track's members' top of rail back; ``held`` None: drawn around ``tor_mg``.

@@ -495,8 +495,21 @@ class TrackState:
     """The track's members' parameter normals (members x 5); None: no ensemble, or the
     line's draw (a pre-state of format 5)."""
     tor_members: dict[str, FloatArray] | None = None
-    """Per rail holding product the members' top of rail (members x segments, mg; a rail not
-    in it: clean); None: none kept (ensemble or its top of rail off, or before format 7)."""
+    """Per rail holding product the members' top of rail from segment ``tor_offsets[rail]`` on
+    (members x width, mg: the first to the last segment holding product; a rail not in it:
+    clean); None: none kept (ensemble or its top of rail off, or before format 7)."""
+    tor_offsets: dict[str, int] = field(default_factory=dict)
+    """The first segment of each block of ``tor_members``."""
+
+
+def _tor_blocks(held: dict[str, tuple[int, FloatArray]] | None) -> dict[str, Any]:
+    """``TrackState``'s ``tor_members`` and ``tor_offsets`` of ``Ensemble.track_tor``'s blocks."""
+    if held is None:
+        return {"tor_members": None}
+    return {
+        "tor_members": {rail: block for rail, (_, block) in held.items()},
+        "tor_offsets": {rail: first for rail, (first, _) in held.items()},
+    }
 
 
 def geometry_hash(line: LineModel) -> str:
@@ -874,7 +887,7 @@ class TwinModel:
         ):
             for track in self.line.geometry:
                 self.ensemble.restore_tor(track, RAILS, {
-                    rail: snapshot.tor_members[(track, rail)] for rail in RAILS
+                    rail: (0, snapshot.tor_members[(track, rail)]) for rail in RAILS
                     if (track, rail) in snapshot.tor_members
                 }, {})
             return
@@ -906,7 +919,7 @@ class TwinModel:
             member_normals=(
                 None if self.ensemble is None else self.ensemble.track_normals[track].copy()
             ),
-            tor_members=None if self.ensemble is None else self.ensemble.track_tor(track, RAILS),
+            **_tor_blocks(None if self.ensemble is None else self.ensemble.track_tor(track, RAILS)),
         )
 
     def _copy_or_clean(self, array: FloatArray) -> FloatArray:
@@ -951,7 +964,10 @@ class TwinModel:
                 self.ensemble.draw_around({(state.track, r): state.rail_mg[r] for r in RAILS})
                 self.ensemble.restore_normals(state.track, state.member_normals)
             self.ensemble.restore_tor(
-                state.track, RAILS, state.tor_members,
+                state.track, RAILS, None if state.tor_members is None else {
+                    rail: (state.tor_offsets.get(rail, 0), block)
+                    for rail, block in state.tor_members.items()
+                },
                 {r: self._tor_mg[(state.track, r)] for r in RAILS},
             )
 

@@ -180,20 +180,48 @@ class TorMembers:
         """Segments of ``key`` where some member holds product (a value other than 0)."""
         return np.flatnonzero(np.any(self.states[key] != 0.0, axis=0))
 
-    def held(self, track: str, rails: tuple[str, ...]) -> dict[str, FloatArray]:
-        """Copies of ``track``'s members' top of rail where any holds product (pre-states)."""
-        return {rail: self.states[(track, rail)].copy() for rail in rails
-                if (track, rail) in self.wet and self.states[(track, rail)].any()}
+    def held(self, track: str, rails: tuple[str, ...]) -> dict[str, tuple[int, FloatArray]]:
+        """``track``'s members' top of rail where any holds product, for pre-states.
 
-    def restore(self, track: str, rails: tuple[str, ...], held: dict[str, FloatArray]) -> None:
-        """Put ``track``'s members' top of rail back (a rail not in ``held``: clean)."""
+        Per rail ``(first, block)``: a copy of the segments ``first .. first + width`` from the
+        first to the last that holds product (members x width); the rest is clean. A unit's
+        product lies on some tens of metres: a pre-state keeps those, not the whole track.
+        """
+        out: dict[str, tuple[int, FloatArray]] = {}
         for rail in rails:
             key = (track, rail)
-            array = held.get(rail)
-            if array is None or array.shape != self.states[key].shape:
-                if key in self.wet:
-                    self.states[key][:] = 0.0
-                    self.wet.discard(key)
+            if key not in self.wet:
                 continue
-            self.states[key][:] = array
+            columns = self._product_columns(key)
+            if columns.size:
+                first, end = int(columns[0]), int(columns[-1]) + 1
+                out[rail] = (first, self.states[key][:, first:end].copy())
+        return out
+
+    def restore(
+        self, track: str, rails: tuple[str, ...], held: dict[str, tuple[int, FloatArray]]
+    ) -> None:
+        """Put ``track``'s members' top of rail back (``held``; a rail not in it: clean).
+
+        A block that does not fit the rail (another member count, a segment range past its
+        end) raises ``ValueError``: a state of another line.
+        """
+        for rail in rails:
+            key = (track, rail)
+            states = self.states[key]
+            found = held.get(rail)
+            if key in self.wet:
+                states[:] = 0.0
+                self.wet.discard(key)
+            if found is None:
+                continue
+            first, block = found
+            if (block.ndim != 2 or block.shape[0] != states.shape[0] or first < 0
+                    or first + block.shape[1] > states.shape[1]):
+                raise ValueError(
+                    f"members' top of rail of {track}/{rail}: a block of shape {block.shape} at "
+                    f"segment {first} does not fit {states.shape[0]} members x "
+                    f"{states.shape[1]} segments"
+                )
+            states[:, first:first + block.shape[1]] = block
             self.wet.add(key)

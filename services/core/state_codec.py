@@ -669,7 +669,10 @@ def _pre_meta_of(pre: TrackState) -> dict[str, Any]:
         "ledger": pre.ledger.to_meta(),
         "climate": pre.climate.to_json(),
         "tor_ledger": pre.tor_ledger.to_meta(),
-        **({} if pre.tor_members is None else {"tor_members": list(pre.tor_members)}),
+        # the members' top of rail: each rail's block and its first segment (format 7)
+        **({} if pre.tor_members is None else {"tor_members": {
+            rail: pre.tor_offsets.get(rail, 0) for rail in pre.tor_members
+        }}),
         # packed arrays (``pack_array``) and their shapes; a state before them: plain arrays
         "packed": {name: list(array.shape) for name, array in _pre_named_arrays(pre).items()},
     }
@@ -711,6 +714,10 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> Tra
         tor_members=None if "tor_members" not in meta else {
             rail: arrays[ENSEMBLE_TOR_PREFIX + rail] for rail in meta["tor_members"]
         },
+        tor_offsets={} if "tor_members" not in meta else {
+            rail: _tor_offset(meta["tor_members"][rail], arrays[ENSEMBLE_TOR_PREFIX + rail], segments)
+            for rail in meta["tor_members"]
+        },
     )
     # a format-1 state has no ledgers: its pre-state's opens with its rails (twin.model)
     pre.ledger = (
@@ -720,6 +727,16 @@ def _pre_state(track: str, meta: dict[str, Any], npz: Any, segments: int) -> Tra
     if packed is not None:  # read packed: the next snapshot need not pack it again
         _cached(pre, "packed", lambda: packed)
     return pre
+
+
+def _tor_offset(first: object, block: npt.NDArray[Any], segments: int) -> int:
+    """A pre-state's members' top-of-rail block's first segment, checked to fit its track."""
+    if not isinstance(first, int) or isinstance(first, bool) or not (
+        first >= 0 and first + block.shape[-1] <= segments
+    ):
+        raise ValueError(f"members' top of rail at segment {first!r} of width {block.shape[-1]} "
+                         f"does not fit a track of {segments} segments")
+    return first
 
 
 def prepack(pre: TrackState) -> None:
@@ -753,8 +770,11 @@ def _pre_state_arrays(
             len(shape) == 2 and 1 <= shape[0] <= MAX_ENSEMBLE_MEMBERS
             if name.startswith(ENSEMBLE_PREFIX) else len(shape) == 1
         )
-        # the members' parameter normals are members x 5 (twin.ensemble.PERTURBED), not segments
+        # the members' parameter normals are members x 5 (twin.ensemble.PERTURBED), not segments;
+        # their top of rail a block of at most the track's segments (TrackState.tor_offsets)
         along = len(PERTURBED) if name == PARAMETERS_MEMBER else segments
+        if name.startswith(ENSEMBLE_TOR_PREFIX) and fits and 1 <= shape[-1] <= segments:
+            along = shape[-1]
         if name not in _PRE_NAMES or not fits or shape[-1] != along:
             raise ValueError(f"pre-state {key}: {name} of shape {shape} does not fit its track "
                              f"({segments} segments)")

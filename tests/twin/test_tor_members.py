@@ -262,6 +262,12 @@ def test_a_roll_back_restores_and_reapplies_the_members_top_of_rail() -> None:
     assert model.ensemble is not None
     state = model.track_state("T1")
     assert state.tor_members is not None and set(state.tor_members) == set(RAILS)
+    for rail, block in state.tor_members.items():  # only the stretch holding product is kept
+        first = state.tor_offsets[rail]
+        dense = model.ensemble.tor_mg[("T1", rail)]
+        assert block.shape[1] < dense.shape[1] // 4
+        assert not dense[:, :first].any() and not dense[:, first + block.shape[1]:].any()
+        assert np.array_equal(block, dense[:, first:first + block.shape[1]])
     saved = {k: a.copy() for k, a in model.ensemble.tor_mg.items()}
     assert assimilate(model, tor_reading(0.5, front_m(model))) is not None
     assert not np.array_equal(model.ensemble.tor_mg[("T1", "right")], saved[("T1", "right")])

@@ -7,14 +7,16 @@ The identifiability test makes synthetic top-of-rail readings from a twin of oth
 top-of-rail parameters and checks the assimilating run's adhesion field is closer to it.
 """
 
+import io
 import json
+import zipfile
 from typing import Any
 
 import numpy as np
 
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.inputs import dispense_event, passage_event
-from services.core.state_codec import restore_handler
+from services.core.state_codec import StateError, restore_handler
 from tests.services.core.test_assimilation import handler, same_state, stream
 from tests.services.core.test_weather import event_time, feed
 from tests.services.demo_day import controlled_day
@@ -211,3 +213,33 @@ def test_open_loop_line_is_unchanged_by_top_of_rail_readings() -> None:
     assert out.accepted and out.residuals
     for key in OPEN.rails:
         assert plain.model.tor_mg[key].tobytes() == read.model.tor_mg[key].tobytes()
+
+
+def test_a_pre_state_block_past_its_track_is_refused() -> None:
+    """A state whose members' top-of-rail block would lie past the track's end is not ours."""
+    inputs = stream()
+    h = handler()
+    feed(h, inputs)
+    data = h.snapshot()
+    with zipfile.ZipFile(io.BytesIO(data)) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    meta = json.loads(np.load(io.BytesIO(members["meta.npy"])).tobytes().decode())
+    text = json.dumps(meta)
+    assert '"tor_members": {"left": ' in text
+    n = LINE.geometry["T1"].n_segments
+    start = text.index('"tor_members": {"left": ') + len('"tor_members": {"left": ')
+    end = text.index(",", start)
+    bad = text[:start] + str(n) + text[end:]
+    buffer = io.BytesIO()
+    np.save(buffer, np.frombuffer(bad.encode(), dtype=np.uint8))
+    members["meta.npy"] = buffer.getvalue()
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as archive:
+        for name, body in members.items():
+            archive.writestr(name, body)
+    try:
+        restore_handler(LINE, out.getvalue())
+    except StateError as exc:
+        assert "does not fit a track" in str(exc)
+    else:
+        raise AssertionError("a block past the track's end was accepted")
