@@ -6,8 +6,10 @@ passages (with their dispenses) go through a ``TwinHandler`` with the ensemble o
 members' top of rail on and off (``parameters.ensemble.tor_members``), alternately, so both
 see the same load; after each passage both spreads are computed (the daemon's publication,
 ``Ensemble.flush``), so the members' queued work is in the figure. The machine's load average
-is printed with the figures. Run: ``.venv/bin/python benchmarks/tor_members.py [--passages
-300] [--members 16] [--rounds 3]``.
+is printed with the figures. A difference of two runs is noisy on a shared machine, so the
+CPU spent inside the members' top-of-rail code itself (``TorMembers`` advance, deposit,
+spread, pre-state blocks and restores, timed around each call) is printed too. Run:
+``.venv/bin/python benchmarks/tor_members.py [--passages 300] [--members 16] [--rounds 3]``.
 """
 
 import argparse
@@ -26,6 +28,24 @@ from services.core.inputs import passage_event  # noqa: E402
 from twin.ensemble import with_members  # noqa: E402
 from twin.line_model import LineModel  # noqa: E402
 from twin.model import TwinModel  # noqa: E402
+from twin.tor_members import TorMembers  # noqa: E402
+
+INSIDE = [0.0]
+"""CPU seconds spent inside the timed ``TorMembers`` methods (``timed``)."""
+
+
+def timed(name: str) -> None:
+    """Wrap ``TorMembers.<name>`` to add its CPU time to ``INSIDE`` (not nested)."""
+    original = getattr(TorMembers, name)
+
+    def wrapper(self: TorMembers, *args: object, **kwargs: object) -> object:
+        start = time.process_time()
+        try:
+            return original(self, *args, **kwargs)
+        finally:
+            INSIDE[0] += time.process_time() - start
+
+    setattr(TorMembers, name, wrapper)
 
 
 def line(members: int, tor: bool) -> LineModel:
@@ -61,6 +81,14 @@ def main() -> None:
     for _ in range(args.rounds):
         for tor in (False, True):
             figures[tor].append(cpu_per_passage(lines[tor], traffic, tracks))
+    for name in ("advance", "deposit", "spread", "mu", "held", "restore", "settle_rows"):
+        timed(name)
+    INSIDE[0] = 0.0
+    inside = []
+    for _ in range(args.rounds):
+        INSIDE[0] = 0.0
+        cpu_per_passage(lines[True], traffic, tracks)
+        inside.append(INSIDE[0] / len(traffic))
     off, on = min(figures[False]), min(figures[True])
     print(f"members' top of rail, demo line, {args.members} members, {args.passages} passages, "
           f"{args.rounds} alternating rounds, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
@@ -68,6 +96,9 @@ def main() -> None:
           f"added {1000 * (on - off):.2f} ms")
     print("  every round (ms): off " + ", ".join(f"{1000 * x:.2f}" for x in figures[False])
           + "; on " + ", ".join(f"{1000 * x:.2f}" for x in figures[True]))
+    print("  CPU inside the members' top-of-rail code per passage (ms): "
+          + ", ".join(f"{1000 * x:.2f}" for x in inside)
+          + " (the spread after every passage; the daemon reads it once per batch)")
 
 
 if __name__ == "__main__":
