@@ -251,8 +251,9 @@ def test_binary_fields_default_to_mu_and_openapi_documents_quantity(
         "/v1/lines/{line}/state/fields/{track}/{rail}"]["get"]
     quantity = next(p for p in operation["parameters"] if p["name"] == "quantity")
     enums = [b.get("enum") for b in quantity["schema"]["anyOf"] if "enum" in b]
-    # with the assimilation ensemble's percentiles of mu (docs/model.md, section 10)
-    assert enums == [["mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90"]]
+    # with the assimilation ensemble's percentiles of mu and of adhesion (docs/model.md, §10)
+    assert enums == [["mu", "lubricant_mg", "adhesion_mu", "mu_p10", "mu_p50", "mu_p90",
+                      "adhesion_mu_p10", "adhesion_mu_p50", "adhesion_mu_p90"]]
     assert "binary gives `mu`" in quantity["description"]
 
 

@@ -67,6 +67,8 @@ def run(daemon: Daemon, session: zenoh.Session, tmp_path: Path) -> None:
     spreads, acks, friction = Collector(), Collector(), Collector()
     residuals = Collector()
     session.declare_subscriber("lubtwin/demo/friction_spread/**", spreads)
+    adhesion_spreads = Collector()
+    session.declare_subscriber("lubtwin/demo/adhesion_spread/**", adhesion_spreads)
     session.declare_subscriber("lubtwin/demo/acks", acks)
     session.declare_subscriber("lubtwin/demo/friction/T1/right", friction)
     session.declare_subscriber("lubtwin/demo/residuals", residuals)
@@ -92,6 +94,21 @@ def run(daemon: Daemon, session: zenoh.Session, tmp_path: Path) -> None:
     assert (meta.quantity, meta.count) == ("mu_spread", 3 * n_seg)
     p10, p50, p90 = values.reshape(3, n_seg)
     assert np.all(p10 <= p50) and np.all(p50 <= p90) and np.any(p10 < p90)
+    # the members' top of rail: the spread of adhesion mu, the reference handler's bytes
+    want_tor = reference.current_fields("T1")[1].adhesion_spread
+    assert want_tor is not None and not np.array_equal(want_tor, want)
+
+    def newest_tor() -> tuple[bytes, bytes | None] | None:
+        found = [(p, a) for k, p, a in adhesion_spreads.samples if k.endswith("/T1/right")]
+        return found[-1] if found else None
+
+    wait_for(lambda: (s := newest_tor()) is not None and s[0] == want_tor.reshape(-1).tobytes(),
+             what="the spread of adhesion of the newest state")
+    tor_payload, tor_attachment = newest_tor()  # type: ignore[misc]
+    assert tor_attachment is not None
+    tor_meta, _ = decode_field(tor_payload, tor_attachment)
+    assert (tor_meta.quantity, tor_meta.count) == ("adhesion_spread", 3 * n_seg)
+    assert tor_meta.contact_spans == ((0, n_seg),)  # the tread's: the whole rail
     # a reading at a place the members disagree on corrects the field
     assert reference.model.ensemble is not None
     spread_mg = np.ptp(reference.model.ensemble.rail_mg[("T1", "right")], axis=0)
