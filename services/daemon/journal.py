@@ -1,9 +1,21 @@
-"""The event store: accepted events and commands, and state snapshots, in SQLite (WAL).
+"""The event store: accepted events and commands in SQLite (WAL), state snapshots beside it.
 
 Every accepted message is appended (one transaction per batch, ``synchronous=FULL``: durable
 when ``append`` returns) before it is applied and before its ack. A snapshot records the
 journal position it includes; a restart loads the newest snapshot and re-applies the
 journal after it, which gives exactly the state of an uninterrupted run.
+
+Snapshots (``save_snapshot``): each is a file of its own, ``snapshots/<line>/<pos>-<ns>.snap``
+beside the database, written without the journal's lock (to a temporary name, fsync, atomic
+rename, fsync of the directory); only then does a small row in ``snapshots`` point to it
+(its position, file name and SHA-256), in one short transaction. A snapshot of tens of MB
+(the ensemble's members) so never holds the lock, nor SQLite's one writer, nor the WAL, while
+the worker commits the next events: the blob in the database did (93-150 ms of waiting in
+``append`` at each snapshot, ``benchmarks/daemon.py``). A crash before the row leaves an
+unreferenced file (removed at the next open) and the older snapshots; the row exists only
+once its file is durable, and a file goes only after its row is deleted. Databases written
+before keep their snapshots in the ``data`` column (``file`` NULL): read as before, and
+compacted away as new snapshots come.
 
 Integrity: every journal row carries a CRC32 of its line, kind, topic and payload
 (``events.crc32``) and every snapshot a SHA-256 of its data (``snapshots.sha256``), both
@@ -21,6 +33,7 @@ pages are returned to the file system a bounded number at a time (incremental va
 import hashlib
 import logging
 import os
+import re
 import sqlite3
 import threading
 import time
@@ -29,6 +42,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +111,19 @@ class StorageFull(JournalError):
 # ----- integrity (kept apart from the store's queries) ------------------------------------
 # Columns added to databases made before checksums existed; NULL there means "unchecked".
 CHECKSUM_COLUMNS = (("events", "crc32", "INTEGER"), ("snapshots", "sha256", "TEXT"))
+# The snapshot's file (relative to SNAPSHOT_DIR), added later: NULL = data in the row's blob.
+FILE_COLUMNS = (("snapshots", "file", "TEXT"),)
+SNAPSHOT_DIR = "snapshots"
+"""Directory of the snapshot files, beside the journal's database."""
+SNAPSHOT_SUFFIX = ".snap"
+SNAPSHOT_READ_CHUNK = 1 << 20
+"""Bytes read at a time when a written snapshot file is checksummed."""
+_SAFE_LINE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
 def add_checksum_columns(db: sqlite3.Connection) -> None:
-    """Add the checksum columns to an older database (its rows keep NULL: read unchecked)."""
-    for table, column, kind in CHECKSUM_COLUMNS:
+    """Add the checksum and file columns to an older database (its rows keep NULL)."""
+    for table, column, kind in CHECKSUM_COLUMNS + FILE_COLUMNS:
         have = {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
         if column not in have:
             db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
@@ -116,6 +138,38 @@ def row_crc32(line: str, kind: str, topic: str, payload: bytes) -> int:
 def snapshot_sha256(data: bytes) -> str:
     """SHA-256 (hex) of a snapshot's bytes."""
     return hashlib.sha256(data).hexdigest()
+
+
+def snapshot_file_name(line: str, pos: int, taken_ns: int) -> str:
+    """A snapshot's file, relative to ``SNAPSHOT_DIR``: ``<line>/<pos>-<taken_ns>.snap``.
+
+    A line name that is not a plain identifier is hex-encoded (``x<hex>``) for the directory.
+    """
+    folder = line if _SAFE_LINE.match(line) else "x" + line.encode().hex()
+    return f"{folder}/{pos:012d}-{taken_ns}{SNAPSHOT_SUFFIX}"
+
+
+def read_snapshot_data(snapshot_dir: Path, blob: bytes | None, file: str | None) -> bytes:
+    """A snapshot row's bytes: its file's (``file`` set) or the blob (written before files).
+
+    A file that is missing or unreadable gives ``b""``, which fails its checksum.
+    """
+    if file is None:
+        return b"" if blob is None else bytes(blob)
+    try:
+        return (snapshot_dir / file).read_bytes()
+    except OSError as exc:
+        log.warning("snapshot file %s unreadable: %s", snapshot_dir / file, exc)
+        return b""
+
+
+def fsync_directory(path: Path) -> None:
+    """Make a rename or unlink in ``path`` durable (POSIX: fsync of the directory)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _malformed(path: Path, exc: sqlite3.DatabaseError) -> JournalCorrupt:
@@ -147,9 +201,15 @@ class Journal:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
         add_checksum_columns(self._db)
+        self.snapshot_dir = path.parent / SNAPSHOT_DIR
+        self.snapshot_dir.mkdir(mode=0o700, exist_ok=True)
+        self._remove_unreferenced_files()
         # test hook at the storage boundary: called inside every write transaction, before
         # COMMIT, with the operation's name; what it raises fails the write like SQLite would
         self.fault_hook: Callable[[str], None] | None = None
+        # test hook: called once a snapshot's file is durable, before its row is written
+        # (no lock held); what it raises fails the save like a crash there would
+        self.file_hook: Callable[[str], None] | None = None
 
     def close(self) -> None:
         """Close the database (a WAL checkpoint happens on close)."""
@@ -255,28 +315,124 @@ class Journal:
         return int(row[0] or 0)
 
     # ----- snapshots ---------------------------------------------------------------------
-    def save_snapshot(self, line: str, pos: int, data: bytes, keep: int = 3) -> None:
-        """Store a snapshot that includes every message up to ``pos``; keep the newest few."""
-        with self._lock, self._write("save_snapshot"):
-            self._db.execute(
-                "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data, sha256) "
-                "VALUES (?, ?, ?, ?, ?)",
-                (line, pos, time.time_ns(), data, snapshot_sha256(data)),
-            )
-            self._db.execute(
-                "DELETE FROM snapshots WHERE line = ? AND pos NOT IN "
-                "(SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?)",
-                (line, line, keep),
-            )
+    def save_snapshot(
+        self, line: str, pos: int, data: bytes | Callable[[IO[bytes]], None], keep: int = 3,
+    ) -> int:
+        """Store a snapshot that includes every message up to ``pos``; keep the newest few.
+
+        ``data``: the bytes, or what writes them to a file (``CapturedState.write_to``:
+        tens of MB never held in memory). The file is written and made durable first,
+        without the lock; then its row, in one short transaction, replaces one at the same
+        position and drops those beyond ``keep``; their files go after the commit.
+        ``StorageFull`` if the disk refuses either (nothing of this snapshot is kept then).
+        Returns the snapshot's size (bytes).
+        """
+        taken_ns = time.time_ns()
+        name = snapshot_file_name(line, pos, taken_ns)
+        size, sha = self._write_file(name, data)
+        try:
+            if self.file_hook is not None:
+                self.file_hook(name)
+            with self._lock, self._write("save_snapshot"):
+                before = set(self._files_where("line = ?", (line,)))
+                self._db.execute(
+                    "INSERT OR REPLACE INTO snapshots (line, pos, taken_ns, data, sha256, file) "
+                    "VALUES (?, ?, ?, X'', ?, ?)",
+                    (line, pos, taken_ns, sha, name),
+                )
+                self._db.execute(
+                    "DELETE FROM snapshots WHERE line = ? AND pos NOT IN "
+                    "(SELECT pos FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT ?)",
+                    (line, line, keep),
+                )
+                dropped = sorted(before - set(self._files_where("line = ?", (line,))))
+        except BaseException:
+            self._unlink([name])  # not referenced: the older snapshots stand
+            raise
+        self._unlink(dropped)
+        return size
+
+    def _write_file(self, name: str, data: bytes | Callable[[IO[bytes]], None]) -> tuple[int, str]:
+        """Write a snapshot file durably; its size and SHA-256.
+
+        A temporary name, fsync, an atomic rename, fsync of the directory. What was written
+        is read back for its checksum: what the disk holds is checked.
+        """
+        target = self.snapshot_dir / name
+        temporary = target.with_name(target.name + ".tmp")
+        try:
+            target.parent.mkdir(mode=0o700, exist_ok=True)
+            fd = os.open(temporary, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+            with open(fd, "w+b") as file:
+                if callable(data):
+                    data(file)
+                else:
+                    file.write(data)
+                file.flush()
+                os.fsync(file.fileno())
+                size = file.tell()
+                file.seek(0)
+                digest = hashlib.sha256()
+                while chunk := file.read(SNAPSHOT_READ_CHUNK):
+                    digest.update(chunk)
+            os.replace(temporary, target)
+            fsync_directory(target.parent)
+        except OSError as exc:
+            temporary.unlink(missing_ok=True)
+            raise _storage_failed(self.path, exc) from exc
+        except BaseException:
+            temporary.unlink(missing_ok=True)
+            raise
+        return size, digest.hexdigest()
+
+    def _files_where(self, where: str, parameters: tuple[object, ...]) -> list[str]:
+        """The files of the snapshot rows matching ``where`` (the caller holds the lock)."""
+        return [str(r[0]) for r in self._db.execute(
+            f"SELECT file FROM snapshots WHERE file IS NOT NULL AND {where}", parameters
+        )]
+
+    def _unlink(self, names: list[str]) -> None:
+        """Remove snapshot files no row refers to any more (a failure only leaves the file)."""
+        folders = set()
+        for name in names:
+            try:
+                (self.snapshot_dir / name).unlink(missing_ok=True)
+                folders.add((self.snapshot_dir / name).parent)
+            except OSError as exc:
+                log.warning("snapshot file %s not removed: %s", name, exc)
+        for folder in folders:
+            try:
+                fsync_directory(folder)
+            except OSError:
+                log.debug("fsync of %s failed", folder, exc_info=True)
+
+    def _remove_unreferenced_files(self) -> None:
+        """Remove snapshot files no row refers to: a crash between a file and its row."""
+        referenced = {str(r[0]) for r in self._db.execute(
+            "SELECT file FROM snapshots WHERE file IS NOT NULL"
+        )}
+        stray = [
+            str(path.relative_to(self.snapshot_dir))
+            for path in self.snapshot_dir.glob("*/*")
+            if path.is_file() and str(path.relative_to(self.snapshot_dir)) not in referenced
+            and (path.name.endswith(SNAPSHOT_SUFFIX) or path.name.endswith(SNAPSHOT_SUFFIX + ".tmp"))
+        ]
+        if stray:
+            log.warning("%s: removing %d snapshot files no row refers to (an interrupted "
+                        "snapshot): %s", self.snapshot_dir, len(stray), ", ".join(sorted(stray)))
+            self._unlink(stray)
+
+    def _data(self, blob: bytes | None, file: str | None) -> bytes:
+        return read_snapshot_data(self.snapshot_dir, blob, file)
 
     def latest_snapshot(self, line: str) -> tuple[int, bytes] | None:
         """(position, data) of the line's newest snapshot, or None."""
         with self._lock:
             row = self._db.execute(
-                "SELECT pos, data FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT 1",
+                "SELECT pos, data, file FROM snapshots WHERE line = ? ORDER BY pos DESC LIMIT 1",
                 (line,),
             ).fetchone()
-        return None if row is None else (int(row[0]), bytes(row[1]))
+        return None if row is None else (int(row[0]), self._data(row[1], row[2]))
 
     def snapshots_newest_first(self, line: str) -> Iterator[tuple[int, bytes, bool]]:
         """(position, data, checksum ok) of the line's snapshots, newest first.
@@ -294,7 +450,8 @@ class Journal:
             with self._lock:
                 try:
                     row = self._db.execute(
-                        "SELECT data, sha256 FROM snapshots WHERE line = ? AND pos = ?", (line, pos)
+                        "SELECT data, sha256, file FROM snapshots WHERE line = ? AND pos = ?",
+                        (line, pos),
                     ).fetchone()
                 except sqlite3.DatabaseError as exc:
                     log.warning("%s: snapshot of line %s at %d unreadable: %s", self.path, line, pos, exc)
@@ -302,7 +459,7 @@ class Journal:
                     continue
             if row is None:
                 continue
-            data = bytes(row[0])
+            data = self._data(row[0], row[2])
             yield pos, data, row[1] is None or snapshot_sha256(data) == row[1]
 
     # ----- retention ---------------------------------------------------------------------
@@ -328,6 +485,7 @@ class Journal:
                 return Compaction(line, 0, 0, 0, 0)
             upto = int(kept[-1][0])
             with self._write("compact"):
+                files = self._files_where("line = ? AND pos < ?", (line, upto))
                 snapshots = self._db.execute(
                     "DELETE FROM snapshots WHERE line = ? AND pos < ?", (line, upto)
                 ).rowcount
@@ -340,6 +498,7 @@ class Journal:
             if free_before and self._pragma_int("auto_vacuum") == 2:
                 self._db.execute(f"PRAGMA incremental_vacuum({max(1, int(max_rows))})").fetchall()
             freed = free_before - self._pragma_int("freelist_count")
+        self._unlink(files)
         return Compaction(line, upto, events, snapshots, freed)
 
     def _pragma_int(self, name: str) -> int:
@@ -350,10 +509,10 @@ class Journal:
         """(position, taken_ns, data) of the line's kept snapshots, newest first."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT pos, taken_ns, data FROM snapshots WHERE line = ? ORDER BY pos DESC",
+                "SELECT pos, taken_ns, data, file FROM snapshots WHERE line = ? ORDER BY pos DESC",
                 (line,),
             ).fetchall()
-        return [(int(r[0]), int(r[1]), bytes(r[2])) for r in rows]
+        return [(int(r[0]), int(r[1]), self._data(r[2], r[3])) for r in rows]
 
     def first_pos(self, line: str) -> int:
         """Position of the line's oldest stored message (0 if none)."""

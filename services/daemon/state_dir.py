@@ -2,7 +2,8 @@
 
 The journal is opened read-only (``inspect``, ``verify``) or copied with SQLite's online
 backup API (``export``), so all of it works beside a running daemon. An export is one
-``.tar.gz``: ``journal.sqlite3`` (a consistent copy), the MCAP day logs under ``mcap/`` and
+``.tar.gz``: ``journal.sqlite3`` (a consistent copy), the snapshot files it refers to under
+``snapshots/`` (``services.daemon.journal``), the MCAP day logs under ``mcap/`` and
 ``MANIFEST.json`` (what it holds, the journal's SHA-256). ``import_state`` restores it into
 an empty directory only.
 """
@@ -23,7 +24,7 @@ from typing import Any
 from schemas.line import LineConfig
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.state_codec import StateError, restore_handler, state_model_version
-from services.daemon.journal import row_crc32, snapshot_sha256
+from services.daemon.journal import SNAPSHOT_DIR, read_snapshot_data, row_crc32, snapshot_sha256
 from services.daemon.state_lock import LOCK_NAME, StateDirLocked, StateLock
 from services.log.retention import line_day_logs
 from twin.line_model import LineModel
@@ -95,10 +96,13 @@ def inspect_state(state_dir: Path, log_dir: Path | None = None) -> StateInfo:
             ).fetchone()
             snapshots = [
                 {"pos": int(pos), "taken": _utc(int(taken)), "bytes": len(data),
-                 "model": _model_of(bytes(data))}
-                for pos, taken, data in db.execute(
-                    "SELECT pos, taken_ns, data FROM snapshots WHERE line = ? "
-                    "ORDER BY pos DESC", (line,)
+                 "model": _model_of(data)}
+                for pos, taken, data in (
+                    (pos, taken, read_snapshot_data(state_dir / SNAPSHOT_DIR, blob, file))
+                    for pos, taken, blob, file in db.execute(
+                        f"SELECT pos, taken_ns, data, {_file_column(db)} FROM snapshots "
+                        "WHERE line = ? ORDER BY pos DESC", (line,)
+                    ).fetchall()
                 )
             ]
             entry = LineInfo(line, geometry, int(first or 0), int(last or 0), int(count), snapshots)
@@ -136,13 +140,14 @@ def verify_state(state_dir: Path, settings: HandlerSettings | None = None) -> li
         compacted_upto = max(bounds.values(), default=0)
         present = {int(p) for (p,) in db.execute("SELECT pos FROM events")}
         for line, config_json in lines:
-            problems += _verify_line(db, line, config_json, bounds.get(line, 0), compacted_upto,
-                                     present, settings)
+            problems += _verify_line(db, Path(state_dir) / SNAPSHOT_DIR, line, config_json,
+                                     bounds.get(line, 0), compacted_upto, present, settings)
     return problems
 
 
 def _verify_line(
-    db: sqlite3.Connection, line: str, config_json: str, oldest: int, compacted_upto: int,
+    db: sqlite3.Connection, snapshot_dir: Path, line: str, config_json: str, oldest: int,
+    compacted_upto: int,
     present: set[int], settings: HandlerSettings | None,
 ) -> list[str]:
     problems: list[str] = []
@@ -157,9 +162,13 @@ def _verify_line(
             f"line {line}: journal positions missing after the oldest snapshot (pos {oldest}): "
             f"{_ranges(missing)}"
         )
-    snapshots = db.execute(
-        "SELECT pos, data, sha256 FROM snapshots WHERE line = ? ORDER BY pos DESC", (line,)
-    ).fetchall()
+    snapshots = [
+        (pos, read_snapshot_data(snapshot_dir, blob, file), sha)
+        for pos, blob, sha, file in db.execute(
+            f"SELECT pos, data, sha256, {_file_column(db)} FROM snapshots WHERE line = ? "
+            "ORDER BY pos DESC", (line,),
+        ).fetchall()
+    ]
     entries = db.execute(
         "SELECT pos, kind, topic, payload, crc32 FROM events WHERE line = ? AND pos > ? "
         "ORDER BY pos",
@@ -173,11 +182,11 @@ def _verify_line(
     if bad_rows:
         problems.append(f"line {line}: journal entries failing their checksum: {_ranges(bad_rows)}")
     starts: list[tuple[int, bytes | None]] = []
-    for pos, data, sha in snapshots:
-        if sha is not None and snapshot_sha256(bytes(data)) != sha:
+    for pos, stored, sha in snapshots:
+        if sha is not None and snapshot_sha256(stored) != sha:
             problems.append(f"line {line}: the snapshot at pos {pos} fails its checksum")
             continue
-        starts.append((int(pos), bytes(data)))
+        starts.append((int(pos), stored))
     if not snapshots:  # the whole journal is the state: the missing check covered it from 1
         starts = [(0, None)]
     states: list[tuple[int, bytes]] = []
@@ -250,10 +259,7 @@ def export_state(state_dir: Path, out: Path, log_dir: Path | None = None) -> dic
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="lubtwin-export-") as tmp:
         copy = Path(tmp) / JOURNAL_NAME
-        with closing(sqlite3.connect(state_dir / JOURNAL_NAME)) as source, \
-                closing(sqlite3.connect(copy)) as target:
-            source.backup(target)
-            target.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
+        snapshot_files = _copy_journal(state_dir, copy, Path(tmp) / SNAPSHOT_DIR)
         digest = hashlib.sha256(copy.read_bytes()).hexdigest()
         with closing(sqlite3.connect(copy)) as db:
             lines = {
@@ -278,10 +284,63 @@ def export_state(state_dir: Path, out: Path, log_dir: Path | None = None) -> dic
             member.size = len(body)
             tar.addfile(member, io.BytesIO(body))
             tar.add(copy, arcname=JOURNAL_NAME)
+            for name in snapshot_files:
+                tar.add(Path(tmp) / SNAPSHOT_DIR / name, arcname=f"{SNAPSHOT_DIR}/{name}")
             for path in day_logs:
                 tar.add(path, arcname=f"mcap/{path.relative_to(logs)}")
         partial.replace(out)
     return manifest
+
+
+EXPORT_ATTEMPTS = 5
+"""Journal copies an export makes at most when a daemon's retention removes a snapshot file
+between the copy and the file's copy (each new one refers to newer files)."""
+
+
+def _copy_journal(state_dir: Path, copy: Path, snapshots: Path) -> list[str]:
+    """Copy the journal consistently to ``copy``, its snapshot files under ``snapshots``.
+
+    Returns the files' names.
+
+    A file is removed only after its row is gone, so a file missing after the copy was
+    dropped by retention meanwhile: the journal is copied again (newer rows, newer files).
+    """
+    for _ in range(EXPORT_ATTEMPTS):
+        copy.unlink(missing_ok=True)
+        with closing(sqlite3.connect(state_dir / JOURNAL_NAME)) as source, \
+                closing(sqlite3.connect(copy)) as target:
+            source.backup(target)
+            target.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
+            names = _snapshot_files(target)
+        try:
+            for name in names:
+                (snapshots / name).parent.mkdir(parents=True, exist_ok=True)
+                (snapshots / name).write_bytes((state_dir / SNAPSHOT_DIR / name).read_bytes())
+        except FileNotFoundError:
+            continue
+        return names
+    raise StateDirError(
+        f"{state_dir}: snapshot files kept disappearing while they were copied "
+        f"({EXPORT_ATTEMPTS} attempts); export again, or while the daemon is stopped"
+    )
+
+
+def _file_column(db: sqlite3.Connection) -> str:
+    """``file``, or ``NULL`` in a journal written before snapshot files.
+
+    Such a journal is opened read-only here; the daemon adds the column when it opens it.
+    """
+    columns = {row[1] for row in db.execute("PRAGMA table_info(snapshots)")}
+    return "file" if "file" in columns else "NULL"
+
+
+def _snapshot_files(db: sqlite3.Connection) -> list[str]:
+    """The snapshot files a journal refers to (none in one written before snapshot files)."""
+    if _file_column(db) == "NULL":
+        return []
+    return sorted(str(r[0]) for r in db.execute(
+        "SELECT file FROM snapshots WHERE file IS NOT NULL"
+    ))
 
 
 def import_state(archive: Path, state_dir: Path) -> dict[str, Any]:
@@ -330,7 +389,11 @@ def _import_locked(archive: Path, state_dir: Path) -> dict[str, Any]:
         raise StateDirError(f"{archive}: the journal does not match its checksum (damaged export)")
     with closing(sqlite3.connect(journal)) as db:
         check = db.execute("PRAGMA integrity_check").fetchone()[0]
+        missing = [n for n in _snapshot_files(db) if not (state_dir / SNAPSHOT_DIR / n).is_file()]
     if check != "ok":
         raise StateDirError(f"{archive}: the journal fails SQLite's integrity check: {check}")
+    if missing:
+        raise StateDirError(f"{archive}: the snapshot files {', '.join(missing)} the journal "
+                            "refers to are not in the export (damaged export)")
     (state_dir / MANIFEST_NAME).unlink(missing_ok=True)
     return dict(manifest)

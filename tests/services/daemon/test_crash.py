@@ -30,6 +30,7 @@ import zenoh
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.state_codec import restore_handler
+from services.daemon.journal import SNAPSHOT_DIR, read_snapshot_data
 from services.log.layout import day_files
 from services.log.reader import read_day
 from services.log.recovery import is_unfinished
@@ -161,7 +162,7 @@ def durable(state_dir: Path) -> tuple[set[str], list[str]]:
     db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     try:
         oldest = db.execute(
-            "SELECT pos, data FROM snapshots WHERE line = 'demo' ORDER BY pos LIMIT 1"
+            "SELECT pos, data, file FROM snapshots WHERE line = 'demo' ORDER BY pos LIMIT 1"
         ).fetchone()
         after = -1 if oldest is None else int(oldest[0])
         rows = db.execute(
@@ -169,7 +170,9 @@ def durable(state_dir: Path) -> tuple[set[str], list[str]]:
         ).fetchall()
     finally:
         db.close()
-    base = set() if oldest is None else set(restore_handler(demo_line(), bytes(oldest[1])).seen_ids)
+    base = set() if oldest is None else set(restore_handler(
+        demo_line(), read_snapshot_data(state_dir / SNAPSHOT_DIR, oldest[1], oldest[2])
+    ).seen_ids)
     return base, [json.loads(bytes(r[0]))["event_id"] for r in rows]
 
 

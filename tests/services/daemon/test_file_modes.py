@@ -1,5 +1,5 @@
-"""The twin's files are its owner's alone (issue 17): the journal (snapshots inside) and its
-WAL, the lock file and the MCAP day logs are created 0600 whatever the umask, by a real daemon
+"""The twin's files are its owner's alone (issue 17): the journal and its WAL, the snapshot
+files beside it, the lock file and the MCAP day logs are created 0600 whatever the umask, by a real daemon
 fed over real Zenoh on loopback, and the offline writers do the same."""
 
 import os
@@ -52,6 +52,7 @@ def test_the_daemons_files_are_owner_only(tmp_path: Path, open_umask: object) ->
     files = [p for p in state.rglob("*") if p.is_file()]
     names = {p.name for p in files}
     assert "journal.sqlite3" in names and any(n.endswith(".mcap") for n in names), names
+    assert any(n.endswith(".snap") for n in names), names  # the snapshot at stop
     assert any("lock" in n for n in names), names
     for path in files:
         assert mode(path) == 0o600, f"{path.relative_to(state)} is {oct(mode(path))}"

@@ -24,6 +24,7 @@ from services.bus.ports import free_loopback_port
 from services.bus.settings import ZenohSettings
 from services.core.handler import TwinHandler
 from services.core.state_codec import encode_handler, restore_handler
+from services.daemon.journal import SNAPSHOT_DIR, read_snapshot_data
 from services.daemon.multi import FleetDaemon
 from services.daemon.settings import DaemonSettings
 from services.daemon.startup import handler_settings
@@ -63,11 +64,12 @@ def snapshots_match(journal: Path, line: LineModel, want: dict[int, str]) -> int
     here is accepted: the journal's n-th is the state's seq n)."""
     with closing(sqlite3.connect(f"file:{journal}?mode=ro", uri=True)) as db:
         rows = db.execute(
-            "SELECT s.data, (SELECT COUNT(*) FROM events e WHERE e.pos <= s.pos) "
+            "SELECT s.data, s.file, (SELECT COUNT(*) FROM events e WHERE e.pos <= s.pos) "
             "FROM snapshots s ORDER BY s.pos"
         ).fetchall()
-    for data, events_up_to in rows:
-        seq, digest = state_digest(restore_handler(line, bytes(data)))
+    for blob, file, events_up_to in rows:
+        data = read_snapshot_data(journal.parent / SNAPSHOT_DIR, blob, file)
+        seq, digest = state_digest(restore_handler(line, data))
         assert seq == events_up_to, f"a snapshot of seq {seq} claims {events_up_to} events"
         assert want[seq] == digest, f"the snapshot at seq {seq} is not the state of that seq"
     return len(rows)

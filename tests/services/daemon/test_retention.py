@@ -15,7 +15,7 @@ from services.cli.main import main
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.daemon.daemon import Daemon
-from services.daemon.journal import Journal
+from services.daemon.journal import SNAPSHOT_DIR, Journal
 from services.daemon.settings import DaemonSettings
 from services.daemon.state_dir import StateDirError, export_state, import_state, verify_state
 from services.log.retention import prune_day_logs
@@ -189,9 +189,13 @@ def test_a_restart_after_compaction_and_an_export_taken_while_writing_give_the_u
         held = manifest["lines"]["demo"]  # events in the backup
         feed(daemon, stream)
         journal = daemon.journal
-        kept = journal.snapshots("demo")
+
+        def compacted() -> bool:  # the worker compacts once it collects the stored snapshot
+            kept = journal.snapshots("demo")
+            return len(kept) == 2 and journal.first_pos("demo") == kept[-1][0] + 1
+
         # compaction ran: two snapshots kept, the journal starts right after the older one
-        assert len(kept) == 2 and journal.first_pos("demo") == kept[-1][0] + 1
+        wait_for(compacted, what="the journal compacted back to the older kept snapshot")
         assert journal.last_pos("demo") - journal.first_pos("demo") < 3 * SNAPSHOT_EVERY
         # a crash now: a consistent copy of the running daemon's directory
         crashed = tmp_path / "crashed"
@@ -221,6 +225,12 @@ def test_a_restart_after_compaction_and_an_export_taken_while_writing_give_the_u
         daemon.stop()
 
 
+def snapshot_file(db: sqlite3.Connection, state_dir: Path, pos: int) -> Path:
+    """The file a snapshot row points to (``services.daemon.journal``: snapshots as files)."""
+    name, = db.execute("SELECT file FROM snapshots WHERE pos = ?", (pos,)).fetchone()
+    return state_dir / SNAPSHOT_DIR / name
+
+
 def test_verify_names_a_journal_gap_and_a_snapshot_that_does_not_restore(tmp_path: Path) -> None:
     state_dir = tmp_path / "state"
     daemon = Daemon(settings(state_dir, mcap_log=False), [load_line("demo")])
@@ -236,8 +246,9 @@ def test_verify_names_a_journal_gap_and_a_snapshot_that_does_not_restore(tmp_pat
             "SELECT pos FROM snapshots WHERE line = 'demo' ORDER BY pos DESC"))
         db.execute("DELETE FROM events WHERE pos = ?", (oldest + 2,))
         # garbage under a matching checksum: stored so, it must still fail to restore
-        db.execute("UPDATE snapshots SET data = ?, sha256 = ? WHERE pos = ?",
-                   (b"garbage", hashlib.sha256(b"garbage").hexdigest(), newest))
+        snapshot_file(db, state_dir, newest).write_bytes(b"garbage")
+        db.execute("UPDATE snapshots SET sha256 = ? WHERE pos = ?",
+                   (hashlib.sha256(b"garbage").hexdigest(), newest))
     problems = verify_state(state_dir)
     assert any(f"missing after the oldest snapshot (pos {oldest}): {oldest + 2}" in p
                for p in problems), problems
@@ -256,10 +267,10 @@ def test_verify_checks_the_stored_checksums_of_snapshots_and_journal_entries(tmp
     assert verify_state(state_dir) == []
     with sqlite3.connect(state_dir / "journal.sqlite3") as db:
         oldest = min(p for (p,) in db.execute("SELECT pos FROM snapshots WHERE line = 'demo'"))
-        data, = db.execute("SELECT data FROM snapshots WHERE pos = ?", (oldest,)).fetchone()
-        flipped = bytearray(data)
+        path = snapshot_file(db, state_dir, oldest)
+        flipped = bytearray(path.read_bytes())
         flipped[len(flipped) // 2] ^= 0x01  # one bit, the checksum left as it was
-        db.execute("UPDATE snapshots SET data = ? WHERE pos = ?", (bytes(flipped), oldest))
+        path.write_bytes(bytes(flipped))
         payload, = db.execute("SELECT payload FROM events WHERE pos = ?", (oldest + 1,)).fetchone()
         db.execute("UPDATE events SET payload = ? WHERE pos = ?",
                    (bytes(payload).replace(b"0", b"1", 1), oldest + 1))

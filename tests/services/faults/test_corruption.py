@@ -1,7 +1,8 @@
-"""A corrupted newest snapshot or journal row, damaged in the SQLite file itself.
+"""A corrupted newest snapshot or journal row, damaged on disk.
 
-The daemon runs with small snapshot intervals, stops, and a byte of the file is changed
-where a snapshot's or an event's bytes lie. A bad snapshot is passed over for the one
+The daemon runs with small snapshot intervals, stops, and a byte is changed where a
+snapshot's bytes lie (its own file, ``services.daemon.journal``) or an event's (the SQLite
+file itself). A bad snapshot is passed over for the one
 before it plus the journal (the state is exactly that of an uninterrupted run); a bad row
 stops the start with a message naming its position.
 """
@@ -15,7 +16,7 @@ import pytest
 
 from schemas.loading import load_line
 from services.daemon.daemon import Daemon, DaemonError
-from services.daemon.journal import Journal, JournalCorrupt
+from services.daemon.journal import SNAPSHOT_DIR, Journal, JournalCorrupt
 from services.daemon.settings import DaemonSettings
 from tests.services.demo_day import event_stream
 from tests.services.faults.common import journaled_ids, reference
@@ -63,12 +64,14 @@ def snapshot_positions(state_dir: Path) -> list[int]:
         db.close()
 
 
-def snapshot_bytes(state_dir: Path, pos: int) -> bytes:
+def snapshot_path(state_dir: Path, pos: int) -> Path:
+    """The file a snapshot row points to (snapshots are files beside the journal)."""
     db = sqlite3.connect(state_dir / "journal.sqlite3")
     try:
-        return bytes(db.execute("SELECT data FROM snapshots WHERE pos = ?", (pos,)).fetchone()[0])
+        name = db.execute("SELECT file FROM snapshots WHERE pos = ?", (pos,)).fetchone()[0]
     finally:
         db.close()
+    return state_dir / SNAPSHOT_DIR / name
 
 
 def restored_state(state_dir: Path) -> tuple[bytes, int]:
@@ -100,21 +103,10 @@ def test_a_corrupt_newest_snapshot_falls_back_to_the_previous_one_and_the_journa
     positions = snapshot_positions(state)
     assert len(positions) >= 2
     newest = positions[-1]
-    # rebuilt without free pages, so each snapshot's bytes lie in the file once (freed pages
-    # keep stale copies, and retention's incremental vacuum moves pages)
-    db = sqlite3.connect(state / "journal.sqlite3")
-    db.execute("VACUUM")
-    db.close()
-    data = snapshot_bytes(state, newest)
-    # a run of bytes of the newest snapshot's blob found nowhere else in the file (the
-    # snapshots before it share most of their bytes)
-    raw = (state / "journal.sqlite3").read_bytes()
-    others = [snapshot_bytes(state, pos) for pos in positions[:-1]]
-    window = next(
-        w for start in range(len(data) // 2, len(data) - 64, 64)
-        if raw.count(w := data[start:start + 64]) == 1 and not any(w in o for o in others)
-    )
-    flip_byte_in_file(state / "journal.sqlite3", window, 20)
+    path = snapshot_path(state, newest)
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x01  # one bit in the middle of the newest snapshot's file
+    path.write_bytes(bytes(raw))
     journal = Journal(state / "journal.sqlite3")
     try:  # the damage is where it was meant to be: the newest snapshot, only
         assert [ok for _, _, ok in journal.snapshots_newest_first("demo")] == [
