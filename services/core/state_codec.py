@@ -31,8 +31,8 @@ import threading
 import weakref
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import asdict, dataclass, fields
+from typing import IO, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -356,6 +356,16 @@ class CapturedState:
 
     def to_bytes(self) -> bytes:
         """The ``.npz`` bytes ``encode_handler`` gives for the captured state."""
+        buffer = io.BytesIO()
+        self.write_to(buffer)
+        return buffer.getvalue()
+
+    def write_to(self, file: IO[bytes]) -> None:
+        """Write the ``to_bytes`` bytes to ``file`` (seekable), without holding them all.
+
+        The daemon's snapshot thread writes a snapshot file so: no copy of tens of MB in
+        memory, and the writes leave the GIL to the worker (``services.daemon.journal``).
+        """
         arrays: dict[str, npt.NDArray[Any]] = {
             "model": np.frombuffer(self.model.to_bytes(), dtype=np.uint8),
         }
@@ -364,9 +374,23 @@ class CapturedState:
                 arrays[f"{key}/{name}"] = array
         header = json.dumps(self.meta)[:-1] + ', "horizon": ' + self.horizon_text + "}"
         arrays["meta"] = np.frombuffer(header.encode(), dtype=np.uint8)
-        buffer = io.BytesIO()
-        np.savez(buffer, allow_pickle=False, **arrays)
-        return buffer.getvalue()
+        np.savez(file, allow_pickle=False, **arrays)
+
+
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _plain(event: Passage | Dispense | Weather) -> dict[str, Any]:
+    """``dataclasses.asdict`` of a model event, without its deep copy.
+
+    ``Passage``, ``Dispense`` and ``Weather`` are frozen and hold plain values (str, int,
+    float, None, a tuple of str), so their fields as they are give the same JSON; the
+    worker's capture spent most of its time in ``asdict``'s copies of every history item.
+    """
+    names = _FIELD_NAMES.get(type(event))
+    if names is None:
+        names = _FIELD_NAMES.setdefault(type(event), tuple(f.name for f in fields(event)))
+    return {name: getattr(event, name) for name in names}
 
 
 def capture_handler(handler: TwinHandler) -> CapturedState:
@@ -384,9 +408,9 @@ def capture_handler(handler: TwinHandler) -> CapturedState:
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
-                "passage": None if item.passage is None else asdict(item.passage),
-                "dispenses": [asdict(d) for d in item.dispenses],
-                "weather": None if item.weather is None else asdict(item.weather),
+                "passage": None if item.passage is None else _plain(item.passage),
+                "dispenses": [_plain(d) for d in item.dispenses],
+                "weather": None if item.weather is None else _plain(item.weather),
                 # a field reading's item only (states without readings keep their bytes)
                 **({"measurement": item.measurement.model_dump(mode="json")}
                    if item.measurement is not None else {}),
@@ -401,7 +425,7 @@ def capture_handler(handler: TwinHandler) -> CapturedState:
         "counters": asdict(handler.counters),
         "last_event_id": handler.last_event_id,
         "order": memory.order,
-        "pending": {t: [asdict(d) for d in ds] for t, ds in memory.pending.items()},
+        "pending": {t: [_plain(d) for d in ds] for t, ds in memory.pending.items()},
         "history": history,
         "applied_trains": {
             train: [track, memory.tracks[track].index(item)]
@@ -491,20 +515,55 @@ def _horizon_text(horizon: ReadingHorizon, pre_states: list[tuple[str, TrackStat
                 json.dumps(_horizon_item_meta(item)) for item in segment.items[len(cached):]
             )
             segments.append('{"pre": ' + _pre_meta_text(segment.pre, key) + ', "items": ['
-                            + ", ".join(cached[:len(segment.items)]) + "]}")
+                            + _joined_items(segment) + "]}")
         floor = None if held.floor_key is None else list(held.floor_key)
         out.append(json.dumps(track) + ': {"floor_key": ' + json.dumps(floor)
                    + ', "segments": [' + ", ".join(segments) + "]}")
     return "{" + ", ".join(out) + "}"
 
 
+_JOINED: dict[int, tuple["weakref.ref[HorizonSegment]", int, str]] = {}
+"""Per segment alive (by ``id``): how many of its items' texts are joined, and the join."""
+_JOINED_LOCK = threading.RLock()  # reentrant: a segment freed inside the block calls forget
+
+
+def _joined_items(segment: HorizonSegment) -> str:
+    """``", ".join(segment.item_meta[:len(segment.items)])``, extended from the last one made.
+
+    A segment's items are only ever appended (``services.core.reading_horizon``), so the
+    join of its first n texts never changes: a snapshot joins only the new ones (the worker
+    joined every segment's texts again at every snapshot, 7-10 ms of its capture).
+    """
+    count = len(segment.items)
+    key = id(segment)
+    with _JOINED_LOCK:
+        found = _JOINED.get(key)
+        if found is not None and found[0]() is segment and found[1] <= count:
+            ref, done, text = found
+            if done < count:
+                more = ", ".join(segment.item_meta[done:count])
+                text = more if not text else text + ", " + more
+        else:
+            text = ", ".join(segment.item_meta[:count])
+
+            def forget(_: object) -> None:
+                with _JOINED_LOCK:
+                    entry = _JOINED.get(key)
+                    if entry is not None and entry[0]() is None:
+                        del _JOINED[key]
+
+            ref = weakref.ref(segment, forget)
+        _JOINED[key] = (ref, count, text)
+    return text
+
+
 def _horizon_item_meta(item: HorizonItem) -> dict[str, Any]:
     """A kept change's JSON form (``_restore_horizon`` reads it back)."""
     return {
         "key": list(item.key),
-        "passage": None if item.passage is None else asdict(item.passage),
-        "dispenses": [asdict(d) for d in item.dispenses],
-        "weather": None if item.weather is None else asdict(item.weather),
+        "passage": None if item.passage is None else _plain(item.passage),
+        "dispenses": [_plain(d) for d in item.dispenses],
+        "weather": None if item.weather is None else _plain(item.weather),
         "wheels_in": None if item.wheels_in is None
         else wheels_to_meta({"": [item.wheels_in]})[""][0],
         **({"measurement": item.measurement.model_dump(mode="json")}

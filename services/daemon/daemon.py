@@ -85,16 +85,16 @@ from services.daemon.settings import STANDBY_MAX_MESSAGE_BYTES, DaemonSettings
 from services.daemon.standby import Standby, StandbyError
 from services.daemon.startup import StartError, load_line_state
 from services.daemon.state_lock import StateLock
+from services.daemon.warmup import warm_up, warm_up_daemon
 from services.log.layout import event_time_of
 from services.log.writer import McapDayLog
-from twin.controllers import controller_dispenses
 from twin.ensemble import with_members
-from twin.events import Passage
 from twin.line_model import LineModel
-from twin.model import TwinModel
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+__all__ = ["Daemon", "DaemonError", "EventTiming", "LineRuntime", "residual_query", "warm_up"]
+"""``warm_up`` is ``services.daemon.warmup``'s, imported from here by the API and replay."""
 
 
 class DaemonError(RuntimeError):
@@ -148,15 +148,6 @@ class LineRuntime:
     def keys(self) -> LineKeys:
         """The line's key expressions."""
         return LineKeys(self.name)
-
-
-def warm_up(line: LineModel) -> None:
-    """Compile the kernel and fill the contact cache before the daemon says it is ready."""
-    model = TwinModel(line)
-    for run in line.config.traffic.runs:
-        for consist in run.consists:
-            passage = Passage("warm-up", run.track, consist, "warm-up", 0, 0, run.direction)
-            model.apply_passage(passage, controller_dispenses(model, passage))
 
 
 class Daemon:
@@ -246,7 +237,7 @@ class Daemon:
             for config in self.configs:
                 self.lines[config.id] = self._load_line(config)
             for runtime in self.lines.values():
-                warm_up(runtime.line)
+                warm_up_daemon(runtime.line)
                 if self.standby is not None:
                     self._declare_inputs(runtime)
                     continue
@@ -958,8 +949,9 @@ class Daemon:
         """Snapshot the line: its state taken now, encoded and stored on the snapshot thread.
 
         The worker only takes the state (``capture_handler``: a copy of the model, references
-        to the pre-states, which never change); encoding and the journal's write (tens of MB
-        with the ensemble on) run off the passage path. The snapshot claims the journal
+        to the pre-states, which never change); encoding and the write of its file (tens of
+        MB with the ensemble on; ``services.daemon.journal``: the journal's lock is held only
+        for the small row that points to it) run off the passage path. The snapshot claims the journal
         position of the last event applied, which is committed already (events are journaled
         before they are applied), so a crash mid-write leaves the older snapshots and the
         whole journal. One snapshot per line at a time: while one is being written the next
@@ -968,11 +960,20 @@ class Daemon:
         self._collect_snapshot(runtime, wait=wait)
         if runtime.snapshot_job is not None:
             return
+        started = time.perf_counter()
         captured = capture_handler(runtime.handler)
+        captured_s = time.perf_counter() - started
         name, pos, keep = runtime.name, runtime.journal_pos, self.settings.snapshots_keep
-        runtime.snapshot_job = self._snapshotter.submit(
-            lambda: self.journal.save_snapshot(name, pos, captured.to_bytes(), keep=keep)
-        )
+
+        def store() -> None:  # on the snapshot thread: encoded straight into its file
+            begun = time.perf_counter()
+            size = self.journal.save_snapshot(name, pos, captured.write_to, keep=keep)
+            # the timing a reader of benchmarks/daemon.py lines up with the slow passages
+            log.info("snapshot of line %s at position %d stored: %.1f MB, written in %.0f ms "
+                     "(captured in %.1f ms on the worker)", name, pos, size / 1e6,
+                     (time.perf_counter() - begun) * 1e3, captured_s * 1e3)
+
+        runtime.snapshot_job = self._snapshotter.submit(store)
         runtime.since_snapshot = 0
         if wait:
             self._collect_snapshot(runtime, wait=True)
