@@ -11,6 +11,7 @@ import textwrap
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import pytest
 
@@ -89,16 +90,18 @@ def test_an_append_does_not_wait_for_a_snapshot_being_written(journal: Journal) 
     """The journal's lock and SQLite's one writer are free while a snapshot's file is written.
 
     The worker's next commit goes on (it waited 93-150 ms behind the blob in the database).
+    The snapshot's writer (the daemon's: the encoding itself) is held halfway.
     """
     release = threading.Event()
     writing = threading.Event()
 
-    def slow_file(name: str) -> None:  # the file is durable, its row not yet written
+    def slow_writer(file: IO[bytes]) -> None:
+        file.write(b"big" * 50_000)
         writing.set()
         release.wait(10.0)
+        file.write(b"big" * 50_000)
 
-    journal.file_hook = slow_file
-    saver = threading.Thread(target=journal.save_snapshot, args=("a", 0, b"big" * 100_000))
+    saver = threading.Thread(target=journal.save_snapshot, args=("a", 0, slow_writer))
     saver.start()
     try:
         assert writing.wait(5.0)
@@ -106,7 +109,7 @@ def test_an_append_does_not_wait_for_a_snapshot_being_written(journal: Journal) 
         appender = threading.Thread(target=lambda: (journal.append(
             [("a", "passage", "t", b"next")]), done.set()))
         appender.start()
-        # the append commits while the snapshot is still held in its write
+        # the append commits while the snapshot is still being written
         assert done.wait(5.0), "append waited for the snapshot being written"
         assert saver.is_alive()
     finally:
