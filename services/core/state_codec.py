@@ -46,6 +46,7 @@ from services.core.outputs import Counters
 from services.core.reading_horizon import (
     HorizonItem,
     HorizonSegment,
+    ItemKey,
     ReadingHorizon,
     item_bytes,
 )
@@ -351,8 +352,8 @@ class CapturedState:
     model: TwinSnapshot
     pre_states: tuple[tuple[str, TrackState], ...]
     meta: dict[str, Any]
-    horizon_text: str
-    """The header's last entry, ``horizon``, as JSON text (``_horizon_text``)."""
+    horizon: "HorizonCapture"
+    """The header's last entry, ``horizon``: its JSON text is made by ``to_bytes``."""
 
     def to_bytes(self) -> bytes:
         """The ``.npz`` bytes ``encode_handler`` gives for the captured state."""
@@ -372,7 +373,7 @@ class CapturedState:
         for key, pre in self.pre_states:
             for name, array in _packed_arrays(pre).items():
                 arrays[f"{key}/{name}"] = array
-        header = json.dumps(self.meta)[:-1] + ', "horizon": ' + self.horizon_text + "}"
+        header = json.dumps(self.meta)[:-1] + ', "horizon": ' + self.horizon.text() + "}"
         arrays["meta"] = np.frombuffer(header.encode(), dtype=np.uint8)
         np.savez(file, allow_pickle=False, **arrays)
 
@@ -447,7 +448,7 @@ def capture_handler(handler: TwinHandler) -> CapturedState:
     # the reading horizon (services.core.reading_horizon), the header's last entry; always
     # written, so a state without one is known to be older than the horizon (its forgotten
     # changes are gone)
-    horizon = _horizon_text(handler.horizon, pre_states)
+    horizon = capture_horizon(handler.horizon, pre_states)
     return CapturedState(handler.model.snapshot(), tuple(pre_states), meta, horizon)
 
 
@@ -494,15 +495,51 @@ def _decode(line: LineModel, data: bytes, settings: HandlerSettings | None) -> T
     return handler
 
 
-def _horizon_text(horizon: ReadingHorizon, pre_states: list[tuple[str, TrackState]]) -> str:
-    """The horizon's JSON text; its pre-states go into ``pre_states`` (``horizon/...``).
+CapturedSegment = tuple[str, HorizonSegment, tuple[HorizonItem, ...]]
+"""A horizon segment's key in the snapshot, the segment, and its items when captured."""
 
-    The text is what ``json.dumps`` gives for the horizon's JSON form, made of pieces made
-    once: a kept change never changes (its text is cached, ``HorizonSegment.item_meta``), nor
-    does a kept pre-state (``_cached``). So a snapshot spends little on the horizon (it is
-    most of the header), and nothing long under the GIL (the daemon's snapshot thread).
+
+@dataclass(frozen=True)
+class HorizonCapture:
+    """The reading horizon at one instant; its JSON text made later (``text``).
+
+    Per track: its floor key and, per segment, its key, the segment and its items then (a
+    tuple: the horizon appends to the list afterwards). Kept changes and pre-states never
+    change, so the text can be made on the snapshot thread: the worker's capture only copies
+    the lists (the items' JSON was most of its 20-30 ms with 16 members).
     """
-    out: list[str] = []
+
+    tracks: tuple[tuple[str, ItemKey | None, tuple[CapturedSegment, ...]], ...]
+
+    def text(self) -> str:
+        """What ``json.dumps`` gives for the horizon's JSON form, made of pieces made once.
+
+        A kept change's text is cached (``HorizonSegment.item_meta``), as is a kept
+        pre-state's (``_cached``) and the join of a segment's item texts (``_joined_items``).
+        """
+        out: list[str] = []
+        for track, floor_key, held in self.tracks:
+            segments = []
+            for key, segment, items in held:
+                with _JOINED_LOCK:  # the texts a segment caches: one thread at a time
+                    cached = segment.item_meta
+                    cached.extend(
+                        json.dumps(_horizon_item_meta(item)) for item in items[len(cached):]
+                    )
+                    joined = _joined_items(segment, len(items))
+                segments.append('{"pre": ' + _pre_meta_text(segment.pre, key) + ', "items": ['
+                                + joined + "]}")
+            floor = None if floor_key is None else list(floor_key)
+            out.append(json.dumps(track) + ': {"floor_key": ' + json.dumps(floor)
+                       + ', "segments": [' + ", ".join(segments) + "]}")
+        return "{" + ", ".join(out) + "}"
+
+
+def capture_horizon(
+    horizon: ReadingHorizon, pre_states: list[tuple[str, TrackState]]
+) -> HorizonCapture:
+    """The horizon now (``HorizonCapture``); its pre-states go into ``pre_states``."""
+    tracks = []
     for track, held in horizon.tracks.items():
         if not held.segments and held.floor_key is None:
             continue
@@ -510,16 +547,9 @@ def _horizon_text(horizon: ReadingHorizon, pre_states: list[tuple[str, TrackStat
         for k, segment in enumerate(held.segments):
             key = f"horizon/{track}/{k}"
             pre_states.append((key, segment.pre))
-            cached = segment.item_meta
-            cached.extend(
-                json.dumps(_horizon_item_meta(item)) for item in segment.items[len(cached):]
-            )
-            segments.append('{"pre": ' + _pre_meta_text(segment.pre, key) + ', "items": ['
-                            + _joined_items(segment) + "]}")
-        floor = None if held.floor_key is None else list(held.floor_key)
-        out.append(json.dumps(track) + ': {"floor_key": ' + json.dumps(floor)
-                   + ', "segments": [' + ", ".join(segments) + "]}")
-    return "{" + ", ".join(out) + "}"
+            segments.append((key, segment, tuple(segment.items)))
+        tracks.append((track, held.floor_key, tuple(segments)))
+    return HorizonCapture(tuple(tracks))
 
 
 _JOINED: dict[int, tuple["weakref.ref[HorizonSegment]", int, str]] = {}
@@ -527,14 +557,13 @@ _JOINED: dict[int, tuple["weakref.ref[HorizonSegment]", int, str]] = {}
 _JOINED_LOCK = threading.RLock()  # reentrant: a segment freed inside the block calls forget
 
 
-def _joined_items(segment: HorizonSegment) -> str:
-    """``", ".join(segment.item_meta[:len(segment.items)])``, extended from the last one made.
+def _joined_items(segment: HorizonSegment, count: int) -> str:
+    """``", ".join(segment.item_meta[:count])``, extended from the last one made.
 
     A segment's items are only ever appended (``services.core.reading_horizon``), so the
     join of its first n texts never changes: a snapshot joins only the new ones (the worker
     joined every segment's texts again at every snapshot, 7-10 ms of its capture).
     """
-    count = len(segment.items)
     key = id(segment)
     with _JOINED_LOCK:
         found = _JOINED.get(key)
