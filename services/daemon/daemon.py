@@ -236,8 +236,9 @@ class Daemon:
                     self._claim(config.id)
             for config in self.configs:
                 self.lines[config.id] = self._load_line(config)
+            self._snapshotter.submit(lambda: None).result()  # its thread, before the first day file
             for runtime in self.lines.values():
-                warm_up_daemon(runtime.line)
+                warm_up_daemon(runtime.line, day_log=self.settings.mcap_log)
                 if self.standby is not None:
                     self._declare_inputs(runtime)
                     continue

@@ -11,13 +11,16 @@ snapshot's code), where later ones take 2-10 ms (``benchmarks/daemon.py``).
 """
 
 import datetime as dt
+import tempfile
+from pathlib import Path
 
 from services.bus.codec import encode_field, encode_spread, json_bytes
-from services.bus.keys import QUANTITIES
+from services.bus.keys import QUANTITIES, LineKeys
 from services.core.handler import TwinHandler
-from services.core.inputs import dispense_event, passage_event
+from services.core.inputs import dispense_event, event_json, passage_event
 from services.core.state_codec import capture_handler
 from services.core.summaries import line_summary, track_summary
+from services.log.writer import McapDayLog
 from twin.controllers import apply_with_controllers, controller_dispenses
 from twin.events import Passage
 from twin.line_model import LineModel
@@ -39,25 +42,53 @@ def warm_up(line: LineModel) -> None:
             model.apply_passage(passage, controller_dispenses(model, passage))
 
 
-def warm_up_daemon(line: LineModel) -> None:
-    """``warm_up``, then a daemon's whole passage path on a throwaway handler of ``line``."""
+def warm_up_daemon(line: LineModel, *, day_log: bool = True) -> None:
+    """``warm_up``, then a daemon's whole passage path on a throwaway handler of ``line``.
+
+    ``day_log``: through a throwaway MCAP day log too (in a temporary directory, removed):
+    its writer, compression and channel schemas (made once, ``schema_bytes``) were 90 ms of
+    the first input and 46 ms of the first passage's fields.
+    """
     warm_up(line)
     handler = TwinHandler(TwinModel(line))
     planned = warm_up_passages(line)
     controlled = apply_with_controllers(TwinModel(line), planned)
-    for passage, dispenses in controlled:
-        for dispense in dispenses:
-            handler.handle(dispense_event(dispense))
-        outputs = handler.handle(passage_event(passage))
-        for update in outputs.fields:
-            for quantity in QUANTITIES:
-                encode_field(update, line.config.id, quantity, line.dx_m)
-    summaries = {track: track_summary(handler, track) for track in line.geometry}
-    json_bytes(line_summary(handler, summaries, None))
-    for track in line.geometry:
-        for update in handler.current_fields(track):
-            if update.mu_spread is not None:
-                encode_spread(update, line.config.id, line.dx_m)
+    name, keys = line.config.id, LineKeys(line.config.id)
+    with tempfile.TemporaryDirectory(prefix="lubtwin-warm-up-") as folder:
+        log = McapDayLog(Path(folder), line.config, handler, recover=False) if day_log else None
+        try:
+            for passage, dispenses in controlled:
+                for dispense in dispenses:
+                    event = dispense_event(dispense)
+                    if log is not None:
+                        log.log_input("dispense", keys.event("dispense"), event_json(event),
+                                      dispense.time_ns)
+                    handler.handle(event)
+                arrived = passage_event(passage)
+                if log is not None:
+                    log.log_input("passage", keys.event("passage"), event_json(arrived),
+                                  passage.exit_time_ns)
+                outputs = handler.handle(arrived)
+                for update in outputs.fields:
+                    for quantity in QUANTITIES:
+                        payload, attachment = encode_field(update, name, quantity, line.dx_m)
+                        if log is not None:
+                            log.log_output(keys.field(quantity, update.track, update.rail),
+                                           payload, attachment, update.event_time_ns)
+            summaries = {track: track_summary(handler, track) for track in line.geometry}
+            summary = json_bytes(line_summary(handler, summaries, None))
+            if log is not None:
+                log.log_output(keys.summary, summary)
+            for track in line.geometry:
+                for update in handler.current_fields(track):
+                    if update.mu_spread is not None:
+                        payload, attachment = encode_spread(update, name, line.dx_m)
+                        if log is not None:
+                            log.log_output(keys.spread(track, update.rail), payload, attachment,
+                                           update.event_time_ns)
+        finally:
+            if log is not None:
+                log.close()
     capture_handler(handler).to_bytes()
 
 
