@@ -211,8 +211,10 @@ def rss_bytes(pid: int) -> tuple[int, int]:
 
 
 def journal_bytes(state_dir: Path) -> int:
-    """The journal database with its write-ahead log and shared-memory index (bytes)."""
-    return sum(p.stat().st_size for p in state_dir.glob("journal.sqlite3*") if p.is_file())
+    """The journal database with its write-ahead log and shared-memory index, and the
+    snapshot files beside it (``snapshots/``; they were in the database before), in bytes."""
+    files = [*state_dir.glob("journal.sqlite3*"), *state_dir.glob("snapshots/*/*")]
+    return sum(p.stat().st_size for p in files if p.is_file())
 
 
 def log_sizes(log_dir: Path) -> tuple[int, int]:
