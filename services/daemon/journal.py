@@ -407,7 +407,11 @@ class Journal:
                 log.debug("fsync of %s failed", folder, exc_info=True)
 
     def _remove_unreferenced_files(self) -> None:
-        """Remove snapshot files no row refers to: a crash between a file and its row."""
+        """Remove snapshot files no row refers to: a crash between a file and its row.
+
+        At open: a ``Journal`` is opened by the state directory's one owner (the daemon or
+        an import, under ``StateLock``), so no other process is between a file and its row.
+        """
         referenced = {str(r[0]) for r in self._db.execute(
             "SELECT file FROM snapshots WHERE file IS NOT NULL"
         )}
