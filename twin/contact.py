@@ -131,7 +131,12 @@ def estimate_contact(
     normal = np.zeros(shape)
     creep = np.zeros(shape)
     area = np.zeros(shape)
+    done: dict[tuple[float, float, float], int] = {}  # a wheelset's inputs -> its row
     for row, ws in enumerate(wheelsets):
+        same = done.setdefault((ws.semi_wheelbase_m, ws.axle_mass_kg, ws.wheel_radius_m), row)
+        if same != row:  # the same inputs give the same bits: a copy (cars of one type)
+            normal[row], creep[row], area[row] = normal[same], creep[same], area[same]
+            continue
         psi = ws.semi_wheelbase_m * abs_kappa
         axle_load_n = ws.axle_mass_kg * params.gravity_m_s2
         steering = params.tread_friction * axle_load_n * np.minimum(1.0, psi / params.psi_saturation_rad)

@@ -36,6 +36,7 @@ from twin.wheels import physical_wheel, tread_wheel
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 RailKey = tuple[str, str]
 ItemKey = tuple[int, int]  # (event time ns, arrival order) of the passage that left a version
 
@@ -284,6 +285,52 @@ class Ledger(_Ledgered):
             self.wheels_in_mg, self.wheels_out_mg,
         )
 
+
+
+_FIRST = np.zeros(1, dtype=np.int64)  # reduceat of a whole slice: the one index 0
+
+
+def region_slices(regions: RailRegions) -> tuple[IntArray, IntArray]:
+    """``[lo, hi)`` of the slice ``RailRegions.sums``' ``np.add.reduceat`` sums for each region.
+
+    ``reduceat`` sums ``values[first[k]:first[k + 1]]``, or the one element ``values[first[k]]``
+    where the next index is not larger, and ``values[first[-1]:]`` last; an empty region
+    (set to 0 there) gets an empty slice.
+    """
+    first = regions.first
+    n = regions.n_segments
+    nxt = np.append(first[1:], n)
+    hi = np.where(nxt > first, nxt, first + 1)
+    hi = np.where(regions.empty, first, np.minimum(hi, n))
+    return first.astype(np.int64), hi.astype(np.int64)
+
+
+def region_sums(regions: RailRegions, values: FloatArray) -> list[float]:
+    """``regions.sums(values)`` of one row, as Python floats, without stacking rows.
+
+    ``np.add.reduceat`` of a row gives the bits of that row in a stacked array's
+    (tests/twin/test_offline_speedups.py); the stack was a copy of every row per booking.
+    """
+    if regions.n_segments == 0:
+        return [0.0] * len(regions.zones)
+    summed = np.add.reduceat(values, regions.first)
+    summed[regions.empty] = 0.0
+    result: list[float] = summed.tolist()
+    return result
+
+
+def _any_bit(array: FloatArray) -> bool:
+    """``array.view(np.uint64).any()``: whether some element is not +0.0 (the bits).
+
+    The unsigned maximum is a SIMD reduction, some 4x faster than ``any`` on a clean rail
+    (all +0.0: most top-of-rail arrays, checked on every event).
+    """
+    return array.size > 0 and bool(array.view(np.uint64).max())
+
+
+def _nonzero(array: FloatArray) -> bool:
+    """``array.any()`` (some element != 0.0), answered at once where every bit is 0."""
+    return _any_bit(array) and bool(array.any())
 
 
 def wheels_to_meta(wheels: dict[str, list[WheelVersion]]) -> dict[str, Any]:
@@ -543,6 +590,10 @@ class TwinModel:
         self._forget_checked_ns = -(2**63)  # no train's newest exit is before this (ns)
         self._names: dict[tuple[str, str, str], dict[str, list[str]]] = {}
         self._spreads: dict[tuple[str, float], tuple[int, int, FloatArray, float]] = {}
+        # per rail: each region's np.add.reduceat slice (``region_slices``), found once
+        self._region_slices: dict[tuple[str, str], tuple[IntArray, IntArray]] = {}
+        # per RailRegions (by id, the object kept to check): its zone keys and edges as lists
+        self._zone_index: dict[int, tuple[RailRegions, list[str], list[int], list[int]]] = {}
         self._track_lubricators: dict[str, list[str]] = {}  # lubricator ids per track
         self._clean: dict[int, FloatArray] = {}  # read-only zeros per length (_copy_or_clean)
         # the assimilation ensemble (twin.ensemble): members of the gauge face, or None
@@ -858,7 +909,7 @@ class TwinModel:
         A clean top of rail (most lines have no top-of-rail unit) is all +0.0: its pre-states
         share one array of the same bytes instead of copying the track each item.
         """
-        if array.view(np.uint64).any():
+        if _any_bit(array):
             return array.copy()
         zeros = self._clean.get(array.shape[0])
         if zeros is None:
@@ -970,7 +1021,8 @@ class TwinModel:
             if self.ensemble is not None:
                 self.ensemble.deposit(lubricator.track, rail, added[rail])
             self.ledgers[lubricator.track].dispensed_mg += mass_mg
-            self._book_zones(lubricator.track, rail, dispensed=added[rail])
+            first, end = self._spread_shape(lubricator, lubricator.applicator_length_m)[:2]
+            self._book_dispensed(lubricator.track, rail, added[rail], first, end)
         self._draw_reservoir(dispense)
         return added
 
@@ -1103,7 +1155,7 @@ class TwinModel:
             self.ensemble.settle(track, RAILS, self.climate[track], time_ns)
         # the top of rail ages and washes off as the gauge face does (an assumption: no
         # friction modifier's own figure), and only where there is some (a dry line: nothing)
-        with_tor = any(a.any() for a in tor)
+        with_tor = any(_nonzero(a) for a in tor)
         self.climate[track], aged_seg, washed_seg = settle_segments(
             rails + tor if with_tor else rails, self.climate[track], time_ns, self.line.params
         )
@@ -1305,10 +1357,12 @@ class TwinModel:
                 deposit += self._deposit_profile(lub.id, mass_mg)
                 continue
             # the wheels take the dose over the applicator's metres, as a rail deposit lies
-            spread = self._deposit_profile(lub.id, mass_mg)
-            for segment in np.flatnonzero(spread).tolist():
-                per_wheel = doses.setdefault(segment, np.zeros(n_wheels))
-                per_wheel[list(wheels)] += spread[segment] / len(wheels)
+            # (the spread's own segments: ``_spread``'s values there, not a track-long profile)
+            first, _, overlap, total = self._spread_shape(lub, lub.applicator_length_m)
+            spread = mass_mg * overlap / total
+            for k in np.flatnonzero(spread).tolist():
+                per_wheel = doses.setdefault(first + k, np.zeros(n_wheels))
+                per_wheel[list(wheels)] += spread[k] / len(wheels)
         return deposit, doses, dosed_by
 
     def _advance(
@@ -1426,27 +1480,58 @@ class TwinModel:
         """
         regions: RailRegions = (self.line.tor_regions if tor else self.line.regions)[(track, rail)]
         ledgers = (self.tor_ledgers if tor else self.ledgers)[track].zones
-        rows: list[FloatArray] = []
-        names: list[str] = []
+        index = self._zone_index.get(id(regions))
+        if index is None or index[0] is not regions:
+            index = self._zone_index[id(regions)] = (
+                regions, [z.key for z in regions.zones],
+                regions.lo_edge.tolist(), regions.hi_edge.tolist(),
+            )
+        zones = [ledgers[key] for key in index[1]]
+        # one flow at a time over the zones (each zone's ledger gets its flows in the order
+        # given, as zone by zone): Python floats, no numpy scalars, in the loops
         for name, values in (("dispensed", dispensed), ("consumed", consumed),
                              *(lost or {}).items()):
-            if values is not None:
-                rows.append(values)
-                names.append(name)
-        sums = regions.sums(np.stack(rows)).tolist() if rows else []
-        for k, zone in enumerate(regions.zones):
-            ledger = ledgers[zone.key]
-            for name, row in zip(names, sums, strict=True):
-                if name == "dispensed":
-                    ledger.dispensed_mg += row[k]
-                elif name == "consumed":
-                    ledger.consumed_mg += row[k]
-                elif row[k]:
-                    ledger.lose(name, row[k])
-            if flux is not None:
-                lo, hi = float(flux[regions.lo_edge[k]]), float(flux[regions.hi_edge[k]])
-                ledger.carried_in_mg += hi if reverse else lo
-                ledger.carried_out_mg += lo if reverse else hi
+            if values is None:
+                continue
+            sums = region_sums(regions, values)
+            if name == "dispensed":
+                for ledger, mg in zip(zones, sums, strict=True):
+                    ledger.dispensed_mg += mg
+            elif name == "consumed":
+                for ledger, mg in zip(zones, sums, strict=True):
+                    ledger.consumed_mg += mg
+            else:
+                for ledger, mg in zip(zones, sums, strict=True):
+                    if mg:
+                        ledger.lose(name, mg)
+        if flux is not None:
+            carried = flux.tolist()
+            for ledger, lo, hi in zip(zones, index[2], index[3], strict=True):
+                ledger.carried_in_mg += carried[hi] if reverse else carried[lo]
+                ledger.carried_out_mg += carried[lo] if reverse else carried[hi]
+
+    def _book_dispensed(
+        self, track: str, rail: str, dispensed: FloatArray, first: int, end: int
+    ) -> None:
+        """``_book_zones(track, rail, dispensed=...)`` of a profile that is +0.0 off ``[first, end)``.
+
+        Only the regions whose ``np.add.reduceat`` slice meets ``[first, end)`` are summed, each
+        by ``reduceat`` on its own slice (the same bits as the whole rail's: checked in
+        tests/twin/test_offline_speedups.py); every other region's sum is +0.0, and adding
+        +0.0 to a zone's ``dispensed_mg`` (never -0.0: sums of shots >= 0) changes no bit.
+        A shot spans a few metres of a rail of thousands of segments and some ten zones.
+        """
+        regions: RailRegions = self.line.regions[(track, rail)]
+        found = self._region_slices.get((track, rail))
+        if found is None:
+            found = self._region_slices[(track, rail)] = region_slices(regions)
+        lo, hi = found
+        ledgers = self.ledgers[track].zones
+        zones = regions.zones
+        for k in np.flatnonzero((lo < end) & (hi > first) & (hi > lo)).tolist():
+            ledgers[zones[k].key].dispensed_mg += float(
+                np.add.reduceat(dispensed[lo[k]:hi[k]], _FIRST)[0]
+            )
 
     def _advance_tor(
         self, passage: Passage, contact: PassageContact, dispenses: list[Dispense],
@@ -1460,7 +1545,7 @@ class TwinModel:
         track = passage.track
         shots = [d for d in dispenses if self._lubricator(d).kind == "top_of_rail"]
         if not shots and not any(tor_carried.values()) and not any(
-            self._tor_mg[(track, rail)].any() for rail in RAILS
+            _nonzero(self._tor_mg[(track, rail)]) for rail in RAILS
         ):
             return None
         if not contact.tread:

@@ -162,7 +162,15 @@ def tread_contact(
     q = {rail: np.zeros(shape) for rail in RAILS}
     load = np.zeros(len(wheelsets))
     area = np.zeros(len(wheelsets))
+    done: dict[tuple[float, float, float, bool], int] = {}  # a wheelset's inputs -> its row
     for row, ws in enumerate(wheelsets):
+        same = done.setdefault((ws.axle_mass_kg, ws.wheel_radius_m, ws.semi_wheelbase_m,
+                                ws.leading), row)
+        if same != row:  # the same inputs give the same bits: a copy (cars of one type)
+            load[row], area[row] = load[same], area[same]
+            for rail in RAILS:
+                q[rail][row] = q[rail][same]
+            continue
         load[row] = 0.5 * ws.axle_mass_kg * contact.gravity_m_s2
         area[row] = float(tread_contact_area_mm2(load[row], contact, ws.wheel_radius_m))
         xi_c = np.maximum(

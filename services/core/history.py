@@ -140,6 +140,11 @@ class AppliedItem:
     pre: TrackState | None = None
     weather: Weather | None = None
     measurement: Measurement | None = None
+    spare: TrackState | None = field(default=None, repr=False, compare=False)
+    """The track's state before the item as it was applied, kept although the item is no
+    checkpoint (``EventTimeline.keep_spares``, offline replay): what ``_ensure_pre`` would
+    re-apply the items from the checkpoint to rebuild. Never part of a snapshot; dropped
+    when a roll-back re-applies the item (its state before may then change)."""
 
     @property
     def key(self) -> tuple[int, int]:

@@ -101,6 +101,10 @@ class EventTimeline:
         # the items the history forgets, and a reading too old for its place in the history
         self.forget: Callable[[str, list[AppliedItem]], None] | None = None
         self.late_reading: Callable[[str, AppliedItem], None] | None = None
+        # offline replay: an item that stops being the newest keeps the pre-state it had as
+        # a spare (``AppliedItem.spare``) instead of dropping it, so pruning to it copies
+        # nothing and re-applies nothing; memory for CPU (a daemon keeps 1/K of them)
+        self.keep_spares = False
 
     def advance(self, time_ns: int) -> None:
         """Move the watermark to ``time_ns`` if that is later (ns)."""
@@ -287,6 +291,7 @@ class EventTimeline:
         last = start
         for index in range(start, len(items)):
             item = items[index]
+            item.spare = None  # its state before is re-computed here: one of its own
             if index > start:
                 if index - last >= self.checkpoint_every:
                     item.pre = self.model.track_state(track)
@@ -312,6 +317,10 @@ class EventTimeline:
         Re-applies the items from the checkpoint before it, then puts the track back.
         """
         items = self.history.tracks[track]
+        spare = items[position].spare
+        if spare is not None:  # the state before it as it was applied: the same bits
+            items[position].pre, items[position].spare = spare, None
+            return
         start = self._checkpoint_at_or_before(items, position)
         now = self.model.track_state(track)
         self.model.restore_track_state(items[start].pre)  # type: ignore[arg-type]
@@ -324,6 +333,8 @@ class EventTimeline:
         items = self.history.tracks[track]
         item.pre = self.model.track_state(track)  # the newest holds one while it is the newest
         if items and not self._is_checkpoint(items, len(items) - 1):
+            if self.keep_spares:
+                items[-1].spare = items[-1].pre
             items[-1].pre = None  # no longer the newest, and not a checkpoint
         self._apply(track, item)
         items.append(item)

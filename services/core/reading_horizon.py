@@ -32,7 +32,7 @@ a reading is predicted from the newest state and its residual says so (``as_of:
 
 import bisect
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from schemas.measurements import Measurement
 from services.core.history import NS, AppliedItem, state_bytes
@@ -64,6 +64,20 @@ MAX_HORIZON_LINE_ITEM_BYTES = 16 << 20
 handler snapshot's JSON header, which a restore accepts up to ``state_codec.MAX_META_BYTES``
 (64 MiB); a quarter of it leaves the rest of the header its room. Over it, the oldest hour of
 any track goes first."""
+
+def event_fields(event: Passage | Dispense | Weather) -> dict[str, object]:
+    """``dataclasses.asdict`` of an event, for its JSON form: the same keys, order and values.
+
+    An event's fields are scalars and tuples of str, which ``json.dumps`` writes as asdict's
+    copies; asdict's recursive deep copy made a third of a long line's end snapshot.
+    """
+    names = _FIELD_NAMES.get(type(event))
+    if names is None:
+        names = _FIELD_NAMES[type(event)] = tuple(f.name for f in fields(event))
+    return {name: getattr(event, name) for name in names}
+
+
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
 
 ReapplyReading = Callable[[TwinModel, str, Measurement], object]
 """Re-apply a reading's change of the state on a scratch model (assimilation only)."""

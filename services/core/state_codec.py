@@ -47,6 +47,7 @@ from services.core.reading_horizon import (
     HorizonItem,
     HorizonSegment,
     ReadingHorizon,
+    event_fields,
     item_bytes,
 )
 from services.core.residuals import ResidualStore
@@ -502,9 +503,9 @@ def _horizon_item_meta(item: HorizonItem) -> dict[str, Any]:
     """A kept change's JSON form (``_restore_horizon`` reads it back)."""
     return {
         "key": list(item.key),
-        "passage": None if item.passage is None else asdict(item.passage),
-        "dispenses": [asdict(d) for d in item.dispenses],
-        "weather": None if item.weather is None else asdict(item.weather),
+        "passage": None if item.passage is None else event_fields(item.passage),
+        "dispenses": [event_fields(d) for d in item.dispenses],
+        "weather": None if item.weather is None else event_fields(item.weather),
         "wheels_in": None if item.wheels_in is None
         else wheels_to_meta({"": [item.wheels_in]})[""][0],
         **({"measurement": item.measurement.model_dump(mode="json")}

@@ -142,10 +142,12 @@ def replay_offline(
     areas = CurveAreas(line)
     source = file_line(day)
     handler.fields_in_outputs = False  # nobody reads an event's fields here: the end state
+    handler.timeline.keep_spares = True  # pruning takes kept pre-states, re-applies nothing
     try:
         _feed(day, run, handler, source, selection, overridden, areas, progress)
     finally:
         handler.fields_in_outputs = True
+        handler.timeline.keep_spares = False
     run.results.add_losses_between(lost_before, model.losses_mg())
     run.elapsed_s = time.perf_counter() - started
     log.info("replayed %d inputs of %s offline in %.2f s", run.fed, day.path, run.elapsed_s)

@@ -6,6 +6,7 @@ line totals of the day (``run_totals``), the lubricators and the handler's own s
 
 import datetime as dt
 import json
+import zipfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -217,8 +218,27 @@ def write_state_npz(run: DayRun, path: Path) -> Path:
             "watermark_ns": run.handler.watermark_ns, "segment_length_m": line.dx_m,
             "units": {"rail_mg": "mg per segment", "mu": "-", "chainage_m": "m"}}
     arrays["meta"] = np.array(json.dumps(meta))
-    np.savez_compressed(path, allow_pickle=False, **arrays)
+    save_npz_fast(path, arrays)
     return path
+
+
+STATE_NPZ_LEVEL = 1
+"""zlib level of ``state.npz`` (``np.savez_compressed`` uses 6). Its arrays are mostly runs
+(clean rail, the dry mu, chainage steps): level 1 writes them some times faster for a file a
+little larger; the arrays read back are the same bits (the golden digests read arrays)."""
+
+
+def save_npz_fast(path: Path, arrays: dict[str, npt.NDArray[Any]]) -> None:
+    """``np.savez_compressed(path, **arrays)`` at zlib level ``STATE_NPZ_LEVEL``.
+
+    An ``.npz`` that ``np.load`` reads as numpy's own: one ``<name>.npy`` member per array,
+    zip64, deflated.
+    """
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=STATE_NPZ_LEVEL) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 def write_offline_outputs(
