@@ -81,3 +81,20 @@ def test_fields_are_off_only_while_the_file_is_fed(
     passage = next(r for r in day.inputs() if r.kind == "passage")
     out = run.handler.handle_raw("passage", passage.payload.replace(b'"event_id":"', b'"event_id":"x'))
     assert out.accepted and out.fields  # a handler resumed from the replay publishes fields
+
+
+def test_spare_pre_states_are_kept_only_while_the_file_is_fed(
+    day_file: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    day = read_day(day_file)
+    handlers: list[TwinHandler] = []
+
+    def start(*args: Any, **kwargs: Any) -> TwinHandler:
+        handlers.append(start_handler(*args, **kwargs))
+        return handlers[-1]
+
+    monkeypatch.setattr(offline, "start_handler", start)
+    during: list[bool] = []
+    run = replay_offline(day, progress=lambda: during.append(handlers[0].timeline.keep_spares))
+    assert len(during) == run.fed > 0 and all(during)
+    assert not run.handler.timeline.keep_spares  # a handler resumed from it runs as a daemon's
