@@ -80,9 +80,12 @@ class RailContact:
 
     def dry_wear_ug(self, params: TransportParameters, dx_m: float) -> FloatArray:
         """Wear per segment of a dry passage, summed over wheels (µg), thesis eq. 22."""
-        energy = params.mu_dry * self.q_max_j
-        rate = wear_rate_array(energy / (dx_m * self.area_mm2))
-        wear = np.where(self.q_max_j > 0.0, rate * dx_m * self.area_mm2, 0.0)
+        # where the flange touches only (elsewhere 0): the same elementwise bits as the rate
+        # of the whole wheels x segments array, masked (tests/twin/test_offline_speedups.py)
+        touch = self.q_max_j > 0.0
+        area = self.area_mm2[touch]
+        wear = np.zeros(self.q_max_j.shape)
+        wear[touch] = wear_rate_array(params.mu_dry * self.q_max_j[touch] / (dx_m * area)) * dx_m * area
         return np.asarray(np.sum(wear, axis=0), dtype=np.float64)
 
 
@@ -103,6 +106,23 @@ class PassageContact:
     def travel_index(self, segment: int, n_segments: int) -> int:
         """Column in travel order of track segment ``segment``."""
         return n_segments - 1 - segment if self.reverse else segment
+
+
+def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """``[first, end)`` of every run of True in ``mask`` (the outer rail's curves)."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([False], mask, [False])).astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def _on_runs(values: FloatArray, runs: list[tuple[int, int]], fill: float) -> FloatArray:
+    """``np.where(mask[np.newaxis, :], values, fill)`` for the mask's ``runs``.
+
+    Slice copies instead of a broadcast choice over every element: the same bits.
+    """
+    out = np.full(values.shape, fill)
+    for first, end in runs:
+        out[:, first:end] = values[:, first:end]
+    return out
 
 
 def estimate_contact(
@@ -152,10 +172,10 @@ def estimate_contact(
     for rail in RAILS:
         # kappa > 0 bends left: the right rail is outside and takes the flange (SPEC §1).
         outer = kappa > 0.0 if rail == "right" else kappa < 0.0
-        mask = outer[np.newaxis, :]
+        runs = _runs(outer)
         rails[rail] = RailContact.build(
-            np.where(mask, q_max, 0.0), np.where(mask, normal, 0.0), np.where(mask, creep, 0.0),
-            np.where(mask, area, params.contact_area_mm2),
+            _on_runs(q_max, runs, 0.0), _on_runs(normal, runs, 0.0), _on_runs(creep, runs, 0.0),
+            _on_runs(area, runs, params.contact_area_mm2),
         )
     return PassageContact(
         track_id=geometry.track_id,

@@ -16,7 +16,7 @@ import pytest
 
 from schemas.parameters import TopOfRailParameters
 from services.core.reading_horizon import event_fields
-from twin.contact import estimate_contact
+from twin.contact import _on_runs, _runs, estimate_contact
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.hertz import flange_contact_area_mm2, tread_contact_area_mm2
@@ -24,6 +24,7 @@ from twin.line_model import LineModel
 from twin.model import TwinModel, _any_bit, _nonzero, region_slices
 from twin.speed import speed_profile
 from twin.tread import tread_wheelsets
+from twin.wear import wear_rate_array
 from twin.wheels import guiding_wheelsets
 
 from ._helpers import METRO_CAR, small_line
@@ -79,6 +80,8 @@ def test_rows_of_alike_wheelsets_are_the_formulas_row_by_row(reverse: bool) -> N
                 outer, normal * creep * geometry.dx_m, 0.0).tobytes()
             assert got.area_mm2[row].tobytes() == np.where(
                 outer, area, params.contact_area_mm2).tobytes()
+            assert got.normal_force_n[row].tobytes() == np.where(outer, normal, 0.0).tobytes()
+            assert got.creepage[row].tobytes() == np.where(outer, creep, 0.0).tobytes()
     accel = v * np.gradient(v, geometry.dx_m)
     wheelsets = tread_wheelsets(consist, reverse=reverse)
     assert len({(w.axle_mass_kg, w.wheel_radius_m, w.leading) for w in wheelsets}) < len(wheelsets)
@@ -216,3 +219,32 @@ def test_a_wheel_shots_doses_are_the_track_long_profiles_segments() -> None:
             expected[segment] = per_wheel.tobytes()
         assert {s: d.tobytes() for s, d in doses.items()} == expected
         assert bool(expected) == (mass_g > 0.0)
+
+
+@pytest.mark.parametrize("dx_m", [1.0, 0.7, 2.5])
+def test_the_dry_wear_where_the_flange_touches_is_the_whole_arrays(dx_m: float) -> None:
+    model = LineModel(line().config.model_copy(update={"segment_length_m": dx_m}))
+    params = model.params.transport
+    for direction in ("forward", "reverse"):
+        for scale in (1.0, 0.8, 1.3):
+            contact = model.contact("T1", direction, "train", scale)
+            for rail in RAILS:
+                rc = contact.rails[rail]
+                energy = params.mu_dry * rc.q_max_j  # the formula over every element
+                rate = wear_rate_array(energy / (model.dx_m * rc.area_mm2))
+                wear = np.where(rc.q_max_j > 0.0, rate * model.dx_m * rc.area_mm2, 0.0)
+                expected = np.sum(wear, axis=0)
+                got = rc.dry_wear_ug(params, model.dx_m)
+                assert got.tobytes() == expected.tobytes()
+                assert got.any()
+
+
+def test_values_on_the_masks_runs_are_numpys_choice() -> None:
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 17, 400):
+        values = rng.normal(size=(3, n))
+        for _ in range(20):
+            mask = rng.random(n) < rng.random()
+            for fill in (0.0, 50.0):
+                expected = np.where(mask[np.newaxis, :], values, fill)
+                assert _on_runs(values, _runs(mask), fill).tobytes() == expected.tobytes()
