@@ -122,6 +122,8 @@ def main() -> int:
             # speed-up the work's split allows is total CPU over the busiest worker's
             print("  CPU per worker " + ", ".join(f"{v:.1f} s" for v in per_worker.values())
                   + f": CPU-bound speed-up {timing['cpu_s'] / max(per_worker.values()):.2f}x")
+        lines_cpu = {name: timing["lines"][name]["cpu_s"] for name in sorted(run["lines"])}
+        print("  CPU per line (s): " + ", ".join(f"{n} {c:.1f}" for n, c in lines_cpu.items()))
         ok &= same
         if jobs == 2:
             ok &= run["process_wall_s"] <= TARGET_WALL_S and speedup >= TARGET_SPEEDUP
