@@ -31,7 +31,7 @@ import threading
 import weakref
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import IO, Any
 
 import numpy as np
@@ -48,6 +48,7 @@ from services.core.reading_horizon import (
     HorizonSegment,
     ItemKey,
     ReadingHorizon,
+    event_fields,
     item_bytes,
 )
 from services.core.residuals import ResidualStore
@@ -385,22 +386,6 @@ class CapturedState:
         np.savez(file, allow_pickle=False, **arrays)
 
 
-_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
-
-
-def _plain(event: Passage | Dispense | Weather) -> dict[str, Any]:
-    """``dataclasses.asdict`` of a model event, without its deep copy.
-
-    ``Passage``, ``Dispense`` and ``Weather`` are frozen and hold plain values (str, int,
-    float, None, a tuple of str), so their fields as they are give the same JSON; the
-    worker's capture spent most of its time in ``asdict``'s copies of every history item.
-    """
-    names = _FIELD_NAMES.get(type(event))
-    if names is None:
-        names = _FIELD_NAMES.setdefault(type(event), tuple(f.name for f in fields(event)))
-    return {name: getattr(event, name) for name in names}
-
-
 def capture_handler(handler: TwinHandler) -> CapturedState:
     """The state of ``handler`` now, to encode later (``CapturedState.to_bytes``)."""
     pre_states: list[tuple[str, TrackState]] = []
@@ -416,9 +401,9 @@ def capture_handler(handler: TwinHandler) -> CapturedState:
             rows.append({
                 "time_ns": item.time_ns,
                 "order": item.order,
-                "passage": None if item.passage is None else _plain(item.passage),
-                "dispenses": [_plain(d) for d in item.dispenses],
-                "weather": None if item.weather is None else _plain(item.weather),
+                "passage": None if item.passage is None else event_fields(item.passage),
+                "dispenses": [event_fields(d) for d in item.dispenses],
+                "weather": None if item.weather is None else event_fields(item.weather),
                 # a field reading's item only (states without readings keep their bytes)
                 **({"measurement": item.measurement.model_dump(mode="json")}
                    if item.measurement is not None else {}),
@@ -433,7 +418,7 @@ def capture_handler(handler: TwinHandler) -> CapturedState:
         "counters": asdict(handler.counters),
         "last_event_id": handler.last_event_id,
         "order": memory.order,
-        "pending": {t: [_plain(d) for d in ds] for t, ds in memory.pending.items()},
+        "pending": {t: [event_fields(d) for d in ds] for t, ds in memory.pending.items()},
         "history": history,
         "applied_trains": {
             train: [track, memory.tracks[track].index(item)]
@@ -597,9 +582,9 @@ def _horizon_item_meta(item: HorizonItem) -> dict[str, Any]:
     """A kept change's JSON form (``_restore_horizon`` reads it back)."""
     return {
         "key": list(item.key),
-        "passage": None if item.passage is None else _plain(item.passage),
-        "dispenses": [_plain(d) for d in item.dispenses],
-        "weather": None if item.weather is None else _plain(item.weather),
+        "passage": None if item.passage is None else event_fields(item.passage),
+        "dispenses": [event_fields(d) for d in item.dispenses],
+        "weather": None if item.weather is None else event_fields(item.weather),
         "wheels_in": None if item.wheels_in is None
         else wheels_to_meta({"": [item.wheels_in]})[""][0],
         **({"measurement": item.measurement.model_dump(mode="json")}
