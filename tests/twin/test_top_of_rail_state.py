@@ -11,7 +11,7 @@ from pydantic import ValidationError
 from schemas.lubricator import Lubricator
 from twin.events import Dispense, Passage
 from twin.line_model import LineModel
-from twin.model import TwinError, TwinModel, TwinSnapshot
+from twin.model import SNAPSHOT_FORMAT, TwinError, TwinModel, TwinSnapshot
 from twin.wheels import tread_wheel
 
 from ._helpers import small_line
@@ -164,7 +164,7 @@ def test_a_format_3_snapshot_opens_with_a_clean_top_of_rail_and_says_so(
     with caplog.at_level("INFO", logger="twin.model"):
         old = TwinSnapshot.from_bytes(_as_format_3(model.snapshot().to_bytes()))
     assert old.migrated_from == 3
-    assert "format 3 migrated to format 6: the top of rail opens clean" in caplog.text
+    assert f"format 3 migrated to format {SNAPSHOT_FORMAT}: the top of rail opens clean" in caplog.text
     restored = TwinModel.restore(lm, old)
     assert restored.total_tor_mg() == 0.0
     assert all(not v.tor_mg for vs in restored.wheels.values() for v in vs)
