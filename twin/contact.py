@@ -50,18 +50,61 @@ FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
+class PackedArray:
+    """A float64 array kept as a bit per value that is not +0.0, then those values, in order.
+
+    Exact (every bit of every value, -0.0 and NaN included, comes back), and small for the
+    contact's flange forces, which are zero off the outer rail's curves (85-90 % of a
+    generated line's columns): a daemon caches a contact per passage type and speed bin, and
+    the forces are read only to export a contact file, never by the model (issue 18's memory
+    per km of track).
+    """
+
+    shape: tuple[int, ...]
+    bits: npt.NDArray[np.uint8]
+    values: FloatArray
+
+    @classmethod
+    def pack(cls, array: npt.ArrayLike) -> "PackedArray":
+        """Pack ``array`` (as float64)."""
+        dense = np.ascontiguousarray(array, dtype=np.float64)
+        kept = dense.view(np.uint64) != 0  # +0.0 is the only all-zero float64
+        return cls(dense.shape, np.packbits(kept.ravel()), dense[kept])
+
+    def unpack(self) -> FloatArray:
+        """The array again, a new one on each call."""
+        size = int(np.prod(self.shape, dtype=np.int64))
+        kept = np.unpackbits(self.bits, count=size).astype(bool)
+        dense = np.zeros(size)
+        dense[kept] = self.values
+        return dense.reshape(self.shape)
+
+
+@dataclass(frozen=True)
 class RailContact:
     """Contact conditions of one rail for one passage type, arrays wheels × segments.
 
-    Columns are in travel order (column 0 is the first segment the train meets).
+    Columns are in travel order (column 0 is the first segment the train meets). The flange
+    normal force and creepage are kept packed (``PackedArray``): ``normal_force_n`` and
+    ``creepage`` unpack them on each read.
     """
 
     q_max_j: FloatArray
-    normal_force_n: FloatArray
-    creepage: FloatArray
+    packed_normal_force_n: PackedArray
+    packed_creepage: PackedArray
     area_mm2: FloatArray
     runs: ContactRuns
     flange_wheels: tuple[int, ...]  # rows with flange contact somewhere on the rail
+
+    @property
+    def normal_force_n(self) -> FloatArray:
+        """Flange normal force per wheel and segment (N), unpacked (a new array)."""
+        return self.packed_normal_force_n.unpack()
+
+    @property
+    def creepage(self) -> FloatArray:
+        """Flange creepage per wheel and segment (-), unpacked (a new array)."""
+        return self.packed_creepage.unpack()
 
     @classmethod
     def build(
@@ -72,7 +115,8 @@ class RailContact:
         q = np.ascontiguousarray(q_max_j, dtype=np.float64)
         check_contact(q, area_mm2)
         flange = tuple(int(w) for w in np.flatnonzero(np.any(q > 0.0, axis=1)))
-        return cls(q, normal_force_n, creepage, area_mm2, ContactRuns.from_q_max(q), flange)
+        return cls(q, PackedArray.pack(normal_force_n), PackedArray.pack(creepage), area_mm2,
+                   ContactRuns.from_q_max(q), flange)
 
     def dry_energy_j(self, params: TransportParameters) -> FloatArray:
         """Frictional energy per segment of a dry passage, summed over wheels (J)."""

@@ -126,23 +126,28 @@ def test_a_pinned_multibody_contact_is_never_evicted() -> None:
 
 
 def test_the_lru_keeps_the_most_recently_used_bins_within_its_cap() -> None:
-    """Against a naive LRU over the same sequence of bins (every bin is the same size)."""
+    """Against a naive LRU by bytes over the same sequence of bins.
+
+    Bins differ a little in size (the flange forces are packed: their non-zero count moves
+    with the speed), so the naive LRU weighs each bin by its own ``contact_nbytes``.
+    """
     size = _bin_bytes()
     line = LineModel(load_line("demo"), contact_cache_bytes=3 * size)
     consist = line.config.consists[0].id
     sequence = [52, 53, 54, 52, 55, 56, 53, 52, 57, 54, 54, 58]
-    naive: OrderedDict[int, None] = OrderedDict()
+    naive: OrderedDict[int, int] = OrderedDict()
     evicted = 0
     cache = line.contact_cache
     for step, b in enumerate(sequence):
-        line.contact("T1", "forward", consist, b * SPEED_BIN)
-        naive[b] = None
+        contact = line.contact("T1", "forward", consist, b * SPEED_BIN)
+        naive[b] = contact_nbytes(contact)
         naive.move_to_end(b)
-        while len(naive) > 3:
+        while sum(naive.values()) > 3 * size:
             naive.popitem(last=False)
             evicted += 1
         assert [k[3] for k in cache._lru] == list(naive), f"after step {step} (bin {b})"
-    assert cache.sizes()["lru_bytes"] == 3 * size
+    assert cache.sizes()["lru_bytes"] == sum(naive.values()) <= 3 * size
+    assert len(naive) >= 2
     assert cache.sizes()["evictions"] == evicted
 
 
