@@ -27,6 +27,7 @@ import zenoh
 from schemas.line import LineConfig
 from schemas.loading import ConfigError, load_line
 from services.bus.settings import DAEMON_MAX_MESSAGE_BYTES
+from services.daemon.allocator import TRIM_EVERY_S, AllocatorTrim
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.settings import DaemonSettings
 
@@ -130,7 +131,15 @@ def line_settings(settings: DaemonSettings, line: str) -> DaemonSettings:
 class FleetDaemon:
     """Several lines, a ``Daemon`` each (own state directory), on one Zenoh session."""
 
-    def __init__(self, settings: DaemonSettings, configs: list[LineConfig]) -> None:
+    def __init__(
+        self, settings: DaemonSettings, configs: list[LineConfig], *,
+        trim_every_s: float | None = TRIM_EVERY_S,
+    ) -> None:
+        """Load the lines (each state directory locked); ``start`` serves them.
+
+        ``trim_every_s``: give the allocator's free pages back that often (None: never, and
+        the allocator's heaps are not capped; ``services.daemon.allocator``).
+        """
         names = [c.id for c in configs]
         if not names:
             raise DaemonError("a fleet daemon needs at least one line")
@@ -143,6 +152,8 @@ class FleetDaemon:
         self.settings = settings
         self.session: zenoh.Session | None = None
         self.daemons: dict[str, Daemon] = {}
+        # before the lines' threads exist: the heap cap holds for the threads made after it
+        self.allocator = (AllocatorTrim(trim_every_s) if trim_every_s is not None else None)
         try:  # every state directory locked before any line starts: all or nothing
             for config in configs:
                 self.daemons[config.id] = Daemon(line_settings(settings, config.id), [config])
@@ -180,10 +191,14 @@ class FleetDaemon:
             self._release(skip=started)
             self._close_session()
             raise
+        if self.allocator is not None:
+            self.allocator.start()
         log.info("lubtwin fleet daemon ready: %d lines %s", len(self.daemons), self.lines)
 
     def stop(self) -> None:
         """Stop every line (each saves its state), then leave the network."""
+        if self.allocator is not None:
+            self.allocator.stop()
         for name in self.lines:
             try:
                 self.daemons[name].stop()
