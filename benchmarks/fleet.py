@@ -228,10 +228,13 @@ def main() -> None:
                 watching.undeclare()  # type: ignore[no-untyped-call]
             rss = {k: rss_mb(p.pid) for k, p in daemons.items()}
             peak = {k: peak_rss_mb(p.pid) for k, p in daemons.items()}
+            peak_others = {name: peak_rss_mb(pid) for name, pid in others.items()}
             api_seq = {} if args.no_api else {n: api_last_seq(http, n) for n in result.reports}
     report(args, result, shares, km, cpu0, cpu1, rss, base_rss)
     print("peak RSS per daemon (VmHWM): " + ", ".join(
         f"{k}/{args.daemons} {mb:,.0f} MB" for k, mb in peak.items()))
+    print("peak RSS of the rest (VmHWM): " + ", ".join(
+        f"{name} {mb:,.0f} MB" for name, mb in peak_others.items()))
     end_seq = {n: r.last_seq for n, r in result.reports.items()}
     print(f"summaries on lubtwin/*/summary: {sum(summaries.count.values())} from "
           f"{len(summaries.count)} lines; at the end state: "
@@ -281,7 +284,7 @@ def report(args: argparse.Namespace, result: object, shares: dict[int, list[str]
               f"  {np.percentile(lat, 99):6.1f}")
     p99 = [float(np.percentile(np.array(v) * 1000.0, 99)) for v in result.latencies_s.values()]
     print(f"latency over all lines: p50 {np.percentile(every, 50):.1f} ms, p99 "
-          f"{np.percentile(every, 99):.1f} ms; worst line p99 {max(p99):.1f} ms")
+          f"{np.percentile(every, 99):.1f} ms; p99 per line {min(p99):.1f}-{max(p99):.1f} ms")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -108,19 +109,44 @@ def lubtwin(*args: str, ready: str = " ready") -> subprocess.Popen[str]:
         proc.kill()
         _, err = proc.communicate(timeout=30)
         raise AssertionError(f"lubtwin {' '.join(args)} did not start: {said!r} {err[-2000:]}")
+    # read its output from now on: a long run's logs would fill the pipe and block the process
+    _DRAINS[proc.pid] = [_drain(proc.stdout), _drain(proc.stderr)]
     return proc
 
 
+_DRAINS: dict[int, list[tuple[threading.Thread, deque[str]]]] = {}
+"""Per started process (pid): the threads reading its stdout and stderr, and their tails."""
+DRAIN_LINES = 200
+"""Lines of a process's stdout and stderr kept (the tail ``stop`` returns)."""
+
+
+def _drain(stream: Any) -> tuple[threading.Thread, deque[str]]:
+    tail: deque[str] = deque(maxlen=DRAIN_LINES)
+    thread = threading.Thread(target=lambda: tail.extend(stream), daemon=True)
+    thread.start()
+    return thread, tail
+
+
 def stop(proc: subprocess.Popen[str]) -> str:
-    """SIGTERM (SIGKILL after 30 s) and wait; its stderr."""
+    """SIGTERM (SIGKILL after 30 s) and wait; the tail of its stderr."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
+    drains = _DRAINS.pop(proc.pid, None)
+    if drains is None:
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate(timeout=30)
+        return err
     try:
-        _, err = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
-        _, err = proc.communicate(timeout=30)
-    return err
+        proc.wait(timeout=30)
+    for thread, _ in drains:
+        thread.join(timeout=10)
+    return "".join(drains[1][1])
 
 
 @contextmanager
