@@ -84,6 +84,11 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
         "re-applies up to K - 1 items more; the result is the same for every K",
     )
     parser.add_argument(
+        "--contact-cache-mb", type=float, default=None, metavar="MB",
+        help="cap of each line's cached off-nominal contact bins in MiB (default 64; "
+        "LUBTWIN_CONTACT_CACHE_MB): less memory, more re-estimates, the same results",
+    )
+    parser.add_argument(
         "--reading-horizon-h", type=float, default=None, metavar="H",
         help="event time behind the watermark within which a late field reading is predicted "
         "from the state as of its time (default 48 h; LUBTWIN_READING_HORIZON_S in s); older "
@@ -200,6 +205,7 @@ def settings_from_args(args: argparse.Namespace) -> DaemonSettings:
         "dedupe_horizon": "dedupe_horizon_s", "snapshots_keep": "snapshots_keep",
         "confirm_timeout": "confirm_timeout_s", "checkpoint_every": "checkpoint_every",
         "ensemble_members": "ensemble_members",
+        "contact_cache_mb": "contact_cache_mb",
         "max_future_skew": "max_future_skew_s", "max_past_age": "max_past_age_s",
         "queue_max": "queue_max", "queue_block": "queue_block_s",
         "log_keep_days": "log_keep_days", "log_max_mb": "log_max_mb",

@@ -393,7 +393,8 @@ class Daemon:
         )
 
     def _load_line(self, config: LineConfig) -> LineRuntime:
-        line = LineModel(config)
+        cap_mb = self.settings.contact_cache_mb
+        line = LineModel(config, contact_cache_bytes=None if cap_mb is None else int(cap_mb * 2**20))
         try:
             loaded = load_line_state(self.journal, self.settings, line)
         except StartError as exc:

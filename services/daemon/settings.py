@@ -65,6 +65,12 @@ class DaemonSettings(BaseSettings):
         "is about 1/K of a pre-state per item, a late event re-applies at most K - 1 items "
         "more. Every value gives the same result; 1 keeps a state on every item.",
     )
+    contact_cache_mb: float | None = Field(
+        None, ge=0.0, le=1_000_000.0,
+        description="Cap of each line's cached off-nominal contact bins (MiB; "
+        "twin.contact_cache, default 64). A miss re-estimates the bin, identically: the cap "
+        "trades memory for CPU, never a result. None: the default.",
+    )
     reading_horizon_s: float = Field(
         READING_HORIZON_S, ge=0.0, le=30 * 86_400.0,
         description="Event time behind the watermark within which a late field reading is "
