@@ -22,6 +22,8 @@ from services.tools.replay.day import open_day
 
 MAX_LINES = 1000
 """Most day files one network replay sends (a thread each)."""
+SETTLE_S = 10.0
+"""Longest wait after the replays for their last acks to reach the latency clock (s)."""
 
 
 @dataclass
@@ -30,6 +32,9 @@ class AckClock:
 
     sent: dict[tuple[str, str], float] = field(default_factory=dict)
     acked: dict[tuple[str, str], float] = field(default_factory=dict)
+    ack_samples: dict[str, int] = field(default_factory=dict)
+    """Per line, the event acks seen (re-sent duplicates included): what a line's replay
+    counts as its ``BusReport.acks``, from the same samples on another subscriber."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_event(self, sample: zenoh.Sample) -> None:
@@ -55,6 +60,13 @@ class AckClock:
             return
         with self.lock:
             self.acked.setdefault((line, ack.event_id), now)
+            if ack.kind != "command":  # as the line's replay counts them
+                self.ack_samples[line] = self.ack_samples.get(line, 0) + 1
+
+    def caught_up(self, reports: dict[str, BusReport]) -> bool:
+        """Whether every ack each line's replay counted has reached this clock too."""
+        with self.lock:
+            return all(self.ack_samples.get(n, 0) >= r.acks for n, r in reports.items())
 
     def latencies(self) -> dict[str, list[float]]:
         """Per line, ack minus first publication of every event acked (s)."""
@@ -121,6 +133,12 @@ def replay_network(
         for thread in threads:
             thread.join()
     finally:
+        finished = time.perf_counter()
+        # the replays' own ack subscribers and this clock's get the same samples on
+        # different callbacks: the last acks of a line may reach the clock a moment later
+        settle_by = time.monotonic() + SETTLE_S
+        while not clock.caught_up(reports) and time.monotonic() < settle_by:
+            time.sleep(0.01)
         for entity in declared:
             entity.undeclare()  # type: ignore[no-untyped-call]
-    return NetworkReplay(reports, clock.latencies(), time.perf_counter() - started, failures)
+    return NetworkReplay(reports, clock.latencies(), finished - started, failures)
