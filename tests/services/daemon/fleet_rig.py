@@ -146,6 +146,9 @@ def stop(proc: subprocess.Popen[str]) -> str:
         proc.wait(timeout=30)
     for thread, _ in drains:
         thread.join(timeout=10)
+    for stream in (proc.stdout, proc.stderr):
+        if stream is not None:
+            stream.close()
     return "".join(drains[1][1])
 
 
