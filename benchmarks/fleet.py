@@ -13,7 +13,8 @@ Printed: events/s in total and per daemon; CPU per daemon (``/proc/<pid>/stat`` 
 system time over the replay, as cores busy) and events per CPU-second (what one daemon core
 takes); latency (first publication to ack, on the sender's clock) p50/p99 per line and over
 all; RSS per daemon after the day and its peak (``VmHWM``), and memory per km of track (RSS
-above an idle daemon of a 1 km line, divided by the km the daemon serves); the load average
+above an idle daemon of a 1 km line, divided by the km the daemon serves), and the peak of the
+routers, the API and the sender; the load average
 (``/proc/loadavg``) before and after, since the machine may be shared.
 
 ``--daemon-arg`` passes an option to every daemon (repeatable, e.g. ``--daemon-arg=
