@@ -13,7 +13,8 @@ Printed: events/s in total and per daemon; CPU per daemon (``/proc/<pid>/stat`` 
 system time over the replay, as cores busy) and events per CPU-second (what one daemon core
 takes); latency (first publication to ack, on the sender's clock) p50/p99 per line and over
 all; RSS per daemon after the day and its peak (``VmHWM``), and memory per km of track (RSS
-above an idle daemon of a 1 km line, divided by the km the daemon serves); the load average
+above an idle daemon of a 1 km line, divided by the km the daemon serves), and the peak of the
+routers, the API and the sender; the load average
 (``/proc/loadavg``) before and after, since the machine may be shared.
 
 ``--daemon-arg`` passes an option to every daemon (repeatable, e.g. ``--daemon-arg=
@@ -228,10 +229,13 @@ def main() -> None:
                 watching.undeclare()  # type: ignore[no-untyped-call]
             rss = {k: rss_mb(p.pid) for k, p in daemons.items()}
             peak = {k: peak_rss_mb(p.pid) for k, p in daemons.items()}
+            peak_others = {name: peak_rss_mb(pid) for name, pid in others.items()}
             api_seq = {} if args.no_api else {n: api_last_seq(http, n) for n in result.reports}
     report(args, result, shares, km, cpu0, cpu1, rss, base_rss)
     print("peak RSS per daemon (VmHWM): " + ", ".join(
         f"{k}/{args.daemons} {mb:,.0f} MB" for k, mb in peak.items()))
+    print("peak RSS of the rest (VmHWM): " + ", ".join(
+        f"{name} {mb:,.0f} MB" for name, mb in peak_others.items()))
     end_seq = {n: r.last_seq for n, r in result.reports.items()}
     print(f"summaries on lubtwin/*/summary: {sum(summaries.count.values())} from "
           f"{len(summaries.count)} lines; at the end state: "
@@ -281,7 +285,7 @@ def report(args: argparse.Namespace, result: object, shares: dict[int, list[str]
               f"  {np.percentile(lat, 99):6.1f}")
     p99 = [float(np.percentile(np.array(v) * 1000.0, 99)) for v in result.latencies_s.values()]
     print(f"latency over all lines: p50 {np.percentile(every, 50):.1f} ms, p99 "
-          f"{np.percentile(every, 99):.1f} ms; worst line p99 {max(p99):.1f} ms")
+          f"{np.percentile(every, 99):.1f} ms; p99 per line {min(p99):.1f}-{max(p99):.1f} ms")
 
 
 if __name__ == "__main__":
