@@ -12,6 +12,7 @@ from services.bus.settings import ZenohSettings
 from services.cli.exits import fail
 from services.cli.signals import stop_on_signals, wait_until
 from services.cli.zenoh_options import add_zenoh_arguments, zenoh_endpoints, zenoh_settings
+from services.daemon.collector import freeze_start_objects
 from services.daemon.daemon import Daemon, DaemonError
 from services.daemon.journal import JournalError
 from services.daemon.multi import FleetDaemon, network_share, parse_share
@@ -360,6 +361,7 @@ def command(args: argparse.Namespace) -> int:
             daemon, server = start_with_api(settings, configs, args.http, serve=not args.no_http)
         except START_ERRORS as exc:
             return fail("daemon", exc)
+        freeze_start_objects()  # before "ready": no collection over them on a passage
         role = "" if daemon.standby is None else f" (hot standby of {daemon.standby.leader})"
         print(f"lubtwin daemon ready: lines {', '.join(sorted(daemon.lines))}{role}", flush=True)
         print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}", flush=True)
@@ -383,6 +385,7 @@ def run_fleet(settings: DaemonSettings, configs: list[LineConfig]) -> int:
             fleet.start()
         except START_ERRORS as exc:
             return fail("daemon", exc)
+        freeze_start_objects()
         print(f"lubtwin daemon ready: lines {', '.join(fleet.lines)}", flush=True)
         print(f"lubtwin daemon: {zenoh_endpoints(settings.zenoh)}; each line's state in "
               f"{settings.state_dir}/<line>", flush=True)
