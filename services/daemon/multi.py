@@ -29,7 +29,7 @@ from schemas.loading import ConfigError, load_line
 from services.bus.settings import DAEMON_MAX_MESSAGE_BYTES
 from services.daemon.allocator import TRIM_EVERY_S, AllocatorTrim
 from services.daemon.daemon import Daemon, DaemonError
-from services.daemon.settings import DaemonSettings
+from services.daemon.settings import STANDBY_MAX_MESSAGE_BYTES, DaemonSettings
 
 log = logging.getLogger(__name__)
 
@@ -175,9 +175,13 @@ class FleetDaemon:
 
     def start(self) -> None:
         """Open the session, then start every line on it (all or nothing)."""
-        # timestamped, as a single daemon's: the fields' advanced publishers need it
+        # timestamped, as a single daemon's: the fields' advanced publishers need it; a
+        # standby takes each leader's whole state as one message, as a single one does
+        # (with the daemon's 1 MiB a line's state of a few hours was dropped: the follower
+        # never started and the line went unserved after the take-over, test_standby_fleet)
+        largest = STANDBY_MAX_MESSAGE_BYTES if self.settings.standby else DAEMON_MAX_MESSAGE_BYTES
         self.session = zenoh.open(self.settings.zenoh.zenoh_config(
-            timestamping=True, max_message_bytes=DAEMON_MAX_MESSAGE_BYTES
+            timestamping=True, max_message_bytes=largest
         ))
         started: list[Daemon] = []
         try:

@@ -161,3 +161,36 @@ def test_a_standby_with_members_follows_and_takes_over_in_the_leaders_state(tmp_
     assert taken_over.model.ensemble is not None
     assert state_digest(taken_over) == (len(events), want[len(events)])
     assert journaled_ids(tmp_path / "standby") == [event_id for _, event_id, _ in events]
+
+
+def test_a_fleet_standby_takes_a_leaders_state_of_several_mib(tmp_path: Path) -> None:
+    """A fleet standby that starts beside a leader with a day's state behind it takes that
+    state as one message: 8 members after 24 passages make 3.5 MB, past the 1 MiB a
+    daemon's session takes (with it the follower never started)."""
+    events = event_stream(24)
+    line = LineModel(with_members(load_line("demo"), MEMBERS))
+    want = reference_digests(line, [(kind, payload) for kind, _, payload in events])
+    port = free_loopback_port()
+    common = {"mcap_log": False, "max_future_skew_s": None, "ensemble_members": MEMBERS}
+    leader = FleetDaemon(DaemonSettings(
+        state_dir=tmp_path / "leader", zenoh=listen_settings(port), **common), [load_line("demo")])
+    leader.start()
+    standby = None
+    try:
+        for kind, _, payload in events:
+            leader.daemons["demo"].submit("demo", kind, payload)  # type: ignore[arg-type]
+        final = (len(events), want[len(events)])
+        wait_for(lambda: leader.daemons["demo"].read("demo", state_digest) == final, 60.0,
+                 "every event applied by the leader")
+        size = len(leader.daemons["demo"].read("demo", encode_handler))
+        assert size > 2 << 20, size  # the case: several MiB
+        standby = FleetDaemon(DaemonSettings(
+            state_dir=tmp_path / "standby", standby=True, standby_wait_s=20.0,
+            zenoh=ZenohSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",)),
+            **common), [load_line("demo")])
+        standby.start()  # raises if the leader's state never comes
+        assert standby.daemons["demo"].read("demo", state_digest) == final
+    finally:
+        if standby is not None:
+            standby.stop()
+        leader.stop()

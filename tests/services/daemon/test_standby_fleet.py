@@ -34,8 +34,9 @@ from tests.services.daemon.fleet_rig import (
     router,
     write_network,
 )
+from tests.services.daemon.test_device_settings import snapshot_when_served
 from tests.services.daemon.test_fleet import model_digest
-from tests.services.zenoh_util import Collector
+from tests.services.zenoh_util import Collector, wait_for
 
 LINES = 3
 
@@ -73,6 +74,12 @@ def test_a_fleet_standby_takes_over_every_line_of_the_share(tmp_path: Path) -> N
             result = replay_killing(days, sender, acks, total, leader, max_in_flight=4,
                                     what="the leader's loss")
             assert result.failures == {}
+            # the events can all be answered before the standby has taken over every line
+            # (a line whose last events the old leader acked): its take-over is given time
+            def taken_over() -> bool:
+                holders = {n: TwinClient(sender, n, timeout_s=5.0).holders() for n in share}
+                return all(h and h != [before[n]] for n, h in holders.items())
+            wait_for(taken_over, timeout=30.0, what="the standby serving every line of the share")
             after = {n: TwinClient(sender, n, timeout_s=5.0).holder() for n in share}
             (new_leader,) = set(after.values())  # every line of the share: one session
             assert new_leader != before[share[0]]
@@ -81,7 +88,7 @@ def test_a_fleet_standby_takes_over_every_line_of_the_share(tmp_path: Path) -> N
                 # the new leader sends again the acks of its newest events: acks >= events
                 assert report.acks >= inputs and (report.errors, report.unanswered) == (0, 0), (
                     name, report.lines())
-                answer = TwinClient(sender, name, timeout_s=10.0).require_snapshot()
+                answer = snapshot_when_served(TwinClient(sender, name, timeout_s=5.0))
                 assert answer.seq == seq, name  # none lost, none applied twice
                 assert model_digest(line, answer.data) == digest, name
             assert all(result.reports[n].outages == 0 for n in other)  # untouched
