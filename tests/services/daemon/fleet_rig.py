@@ -154,13 +154,23 @@ def stop(proc: subprocess.Popen[str]) -> str:
 
 @contextmanager
 def processes() -> Iterator[list[subprocess.Popen[str]]]:
-    """A list to put started processes in; each stopped (last first) on the way out."""
+    """A list to put started processes in; each stopped (last first) on the way out.
+
+    On a failure the tail of each one's stderr is printed (pytest shows it with the failure).
+    """
     started: list[subprocess.Popen[str]] = []
+    failed = False
     try:
         yield started
+    except BaseException:
+        failed = True
+        raise
     finally:
         for proc in reversed(started):
-            stop(proc)
+            tail = stop(proc)
+            if failed:
+                print(f"--- {proc.args!s} (exit {proc.returncode}), "
+                      f"stderr tail:\n{tail}")
 
 
 def router(port: int, *mesh: int) -> list[str]:
