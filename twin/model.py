@@ -1193,23 +1193,20 @@ class TwinModel:
         by ``cause`` in the track's ledger and its zones' (what it adds, negative), so the
         mass balance holds. Returns the mg added (negative: removed).
         """
-        state = self._rail_mg[(track, rail)]
-        end = first + increment_mg.shape[0]
-        before = state[first:end].copy()
-        state[first:end] = np.maximum(before + increment_mg, 0.0)
-        removed = np.zeros_like(state)
-        removed[first:end] = before - state[first:end]
-        total = float(removed.sum())
-        if total:
-            self.ledgers[track].lose(cause, total)
-        self._book_zones(track, rail, lost={cause: removed})
-        return -total
+        return self._shift(track, rail, first, increment_mg, cause, tor=False)
 
     def shift_tor(
         self, track: str, rail: str, first: int, increment_mg: FloatArray, cause: str
     ) -> float:
         """``shift_rail`` on the top of rail: its ledger and zones book what it removes."""
-        state = self._tor_mg[(track, rail)]
+        return self._shift(track, rail, first, increment_mg, cause, tor=True)
+
+    def _shift(
+        self, track: str, rail: str, first: int, increment_mg: FloatArray, cause: str, *,
+        tor: bool,
+    ) -> float:
+        """``shift_rail`` / ``shift_tor``: the interface's state, ledger and zones."""
+        state = (self._tor_mg if tor else self._rail_mg)[(track, rail)]
         end = first + increment_mg.shape[0]
         before = state[first:end].copy()
         state[first:end] = np.maximum(before + increment_mg, 0.0)
@@ -1217,8 +1214,8 @@ class TwinModel:
         removed[first:end] = before - state[first:end]
         total = float(removed.sum())
         if total:
-            self.tor_ledgers[track].lose(cause, total)
-        self._book_zones(track, rail, lost={cause: removed}, tor=True)
+            (self.tor_ledgers if tor else self.ledgers)[track].lose(cause, total)
+        self._book_zones(track, rail, lost={cause: removed}, tor=tor)
         return -total
 
     def apply_weather(self, track: str, weather: Weather) -> dict[str, float]:
