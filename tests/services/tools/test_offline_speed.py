@@ -7,18 +7,19 @@ once: the end state (every array of the snapshot) and the snapshot written are t
 """
 
 import datetime as dt
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from services.core.handler import TwinHandler
-from services.log.reader import read_day
+from services.log.reader import DayLog, read_day
 from services.tools.network.day import generate_network_day
 from services.tools.network.generate import NetworkSettings, generate_network
 from services.tools.replay import offline
 from services.tools.replay.day import start_handler
-from services.tools.replay.offline import replay_offline
+from services.tools.replay.offline import DayRun, replay_offline
 from services.tools.replay.parallel import replay_line, state_digest
 from twin.line_model import LineModel
 from twin.model import TwinModel
@@ -63,10 +64,11 @@ def test_the_offline_replay_ends_in_the_state_of_a_plain_handler_fed_the_same_fi
     assert state_digest(written) == expected  # the snapshot taken once is the one written
 
 
-def test_fields_are_off_only_while_the_file_is_fed(
-    day_file: Path, monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    day = read_day(day_file)
+def replay_watching(
+    day: DayLog, monkeypatch: pytest.MonkeyPatch, flag: Callable[[TwinHandler], bool],
+) -> tuple[DayRun, TwinHandler, list[bool]]:
+    """An offline replay of ``day``, the handler it started, and ``flag`` of that handler
+    after each input it fed."""
     handlers: list[TwinHandler] = []
 
     def start(*args: Any, **kwargs: Any) -> TwinHandler:
@@ -75,9 +77,17 @@ def test_fields_are_off_only_while_the_file_is_fed(
 
     monkeypatch.setattr(offline, "start_handler", start)
     during: list[bool] = []
-    run = replay_offline(day, progress=lambda: during.append(handlers[0].fields_in_outputs))
+    run = replay_offline(day, progress=lambda: during.append(flag(handlers[0])))
+    return run, handlers[0], during
+
+
+def test_fields_are_off_only_while_the_file_is_fed(
+    day_file: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    day = read_day(day_file)
+    run, first, during = replay_watching(day, monkeypatch, lambda h: h.fields_in_outputs)
     assert len(during) == run.fed > 0 and not any(during)
-    assert run.handler is handlers[0] and run.handler.fields_in_outputs  # on again after
+    assert run.handler is first and run.handler.fields_in_outputs  # on again after
     passage = next(r for r in day.inputs() if r.kind == "passage")
     out = run.handler.handle_raw("passage", passage.payload.replace(b'"event_id":"', b'"event_id":"x'))
     assert out.accepted and out.fields  # a handler resumed from the replay publishes fields
@@ -86,15 +96,7 @@ def test_fields_are_off_only_while_the_file_is_fed(
 def test_spare_pre_states_are_kept_only_while_the_file_is_fed(
     day_file: Path, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    day = read_day(day_file)
-    handlers: list[TwinHandler] = []
-
-    def start(*args: Any, **kwargs: Any) -> TwinHandler:
-        handlers.append(start_handler(*args, **kwargs))
-        return handlers[-1]
-
-    monkeypatch.setattr(offline, "start_handler", start)
-    during: list[bool] = []
-    run = replay_offline(day, progress=lambda: during.append(handlers[0].timeline.keep_spares))
+    run, _, during = replay_watching(read_day(day_file), monkeypatch,
+                                     lambda h: h.timeline.keep_spares)
     assert len(during) == run.fed > 0 and all(during)
     assert not run.handler.timeline.keep_spares  # a handler resumed from it runs as a daemon's
