@@ -56,12 +56,19 @@ def greased(h: TwinHandler) -> list[float]:
     return [(int(i) + 0.5) * LINE.dx_m for i in segments[:: max(1, len(segments) // 6)][:6]]
 
 
-def readings_between(inputs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
-    """Six readings timed between T1 passages of the stream, at greased places."""
+def reading_slots(inputs: list[tuple[str, bytes]]) -> tuple[list[int], TwinHandler]:
+    """Six times halfway between T1 passages of the stream (from the sixth on), and a handler
+    fed every input before the first of them (where readings there would be taken)."""
     times = sorted(event_time(p) for k, p in inputs if k == "passage" and b'"T1"' in p)
     slots = [(a + b) // 2 for a, b in zip(times[5:], times[6:], strict=False)][:6]
     probe = handler()
     feed(probe, [(k, p) for k, p in inputs if event_time(p) < slots[0]])
+    return slots, probe
+
+
+def readings_between(inputs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    """Six readings timed between T1 passages of the stream, at greased places."""
+    slots, probe = reading_slots(inputs)
     places = greased(probe)  # no ageing on this line: still greased at the later slots
     return [reading(f"r{k}", t, x, 0.3) for k, (t, x) in enumerate(zip(slots, places, strict=False))]
 

@@ -17,7 +17,13 @@ import numpy as np
 from services.core.handler import HandlerSettings, TwinHandler
 from services.core.inputs import dispense_event, passage_event
 from services.core.state_codec import StateError, restore_handler
-from tests.services.core.test_assimilation import handler, same_state, stream
+from tests.services.core.test_assimilation import (
+    handler,
+    reading,
+    reading_slots,
+    same_state,
+    stream,
+)
 from tests.services.core.test_weather import event_time, feed
 from tests.services.demo_day import controlled_day
 from tests.twin.test_climate import line_with
@@ -29,12 +35,8 @@ OPEN = line_with()
 
 
 def tor_reading(event_id: str, at_ns: int, chainage_m: float, mu: float, **kw: Any) -> tuple[str, bytes]:
-    body: dict[str, Any] = {
-        "kind": "friction", "event_id": event_id, "time_ns": at_ns, "track": "T1",
-        "rail": "right", "chainage_m": chainage_m, "interface": "top_of_rail", "mu": mu,
-        "sigma": 0.02, "instrument": "hand_tribometer", **kw,
-    }
-    return "measurement", json.dumps(body).encode()
+    """``reading`` of the gauge-face tests on the top of rail."""
+    return reading(event_id, at_ns, chainage_m, mu, **{"interface": "top_of_rail", **kw})
 
 
 def differing(h: TwinHandler, rail: str = "right") -> list[float]:
@@ -47,10 +49,7 @@ def differing(h: TwinHandler, rail: str = "right") -> list[float]:
 
 def tor_readings_between(inputs: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
     """Six top-of-rail readings timed between T1 passages, where the members differ."""
-    times = sorted(event_time(p) for k, p in inputs if k == "passage" and b'"T1"' in p)
-    slots = [(a + b) // 2 for a, b in zip(times[5:], times[6:], strict=False)][:6]
-    probe = handler()
-    feed(probe, [(k, p) for k, p in inputs if event_time(p) < slots[0]])
+    slots, probe = reading_slots(inputs)
     places = differing(probe)
     assert places, "the unit's product should make the members differ somewhere"
     return [tor_reading(f"t{k}", t, places[k % len(places)], 0.42) for k, t in enumerate(slots)]
