@@ -132,8 +132,9 @@ class ApiSettings(BaseSettings):
         description="Largest incomplete HTTP event (request line and headers) uvicorn buffers "
         "(bytes); a slow or huge header is dropped beyond it.",
     )
-    dispense_wait_s: float = Field(
-        1800.0, ge=0.0, le=86_400.0,
+    dispense_wait_s: float | None = Field(
+        None, ge=0.0, le=86_400.0,
         validation_alias=AliasChoices("dispense_wait_s", "LUBTWIN_DISPENSE_WAIT_S"),
-        description="The daemon's dispense wait, for what-if copies read over Zenoh (s).",
+        description="The daemon's dispense wait, for what-if copies read over Zenoh (s; "
+        "default: the line's own, as the daemon's default).",
     )

@@ -72,7 +72,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     parser.add_argument(
         "--dispense-wait", type=float, default=None, metavar="S",
-        help="event time a dispense waits for its train's passage (default 1800 s)",
+        help="event time a dispense waits for its train's passage (default: the line's own, "
+        "1800 s or twice its longest nominal run time, whichever is longer)",
     )
     parser.add_argument(
         "--dedupe-horizon", type=float, default=None, metavar="S",

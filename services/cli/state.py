@@ -47,7 +47,8 @@ def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]"
     )
     verify.add_argument(
         "--dispense-wait", type=float, default=None, metavar="S",
-        help="the daemon's dispense wait, if not the default 1800 s",
+        help="the daemon's dispense wait, if not the default (the line's own: 1800 s or "
+        "twice its longest nominal run time)",
     )
     verify.add_argument(
         "--dedupe-horizon", type=float, default=None, metavar="S",

@@ -26,6 +26,7 @@ from schemas.events import (
 )
 from schemas.measurements import EnergyAttributionReport, EnergyReading, Measurement, Residual
 from services.core.device import CONFIRM_TIMEOUT_S, DeviceSettings
+from services.core.dispense_wait import line_dispense_wait_s
 from services.core.health import LineHealth, expected_grease_g
 from services.core.history import (
     CHECKPOINT_EVERY,
@@ -67,7 +68,7 @@ class HandlerSettings:
     """Event-time windows of the handler (s) and health thresholds."""
 
     reorder_window_s: float = 120.0
-    dispense_wait_s: float = 1800.0
+    dispense_wait_s: float | None = None  # None: the line's own (services.core.dispense_wait)
     dedupe_horizon_s: float = DEDUPE_HORIZON_S
     health_window_trains: int = 12
     health_tolerance: float = 0.25
@@ -93,11 +94,14 @@ class TwinHandler:
         self.counters = Counters()
         self.last_event_id: str | None = None
         self.history = History.empty(model.line.geometry)
+        self.dispense_wait_s = line_dispense_wait_s(model.line, self.settings.dispense_wait_s)
+        """The event time a dispense waits for its train's passage (s), as configured or the
+        line's own."""
         self.timeline = EventTimeline(
             model,
             self.history,
             reorder_window_ns=int(self.settings.reorder_window_s * NS),
-            dispense_wait_ns=int(self.settings.dispense_wait_s * NS),
+            dispense_wait_ns=int(self.dispense_wait_s * NS),
             apply=self._apply,
             checkpoint_every=self.settings.checkpoint_every,
             replay=self._replay,

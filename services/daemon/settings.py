@@ -42,9 +42,11 @@ class DaemonSettings(BaseSettings):
         120.0, ge=0.0, le=86_400.0,
         description="Event time within which late events are put in their place (s).",
     )
-    dispense_wait_s: float = Field(
-        1800.0, ge=0.0, le=86_400.0,
-        description="Event time a dispense waits for its train's passage (s).",
+    dispense_wait_s: float | None = Field(
+        None, ge=0.0, le=86_400.0,
+        description="Event time a dispense waits for its train's passage (s). Default: the "
+        "line's own, 1800 s or twice its longest nominal run time, whichever is longer "
+        "(services.core.dispense_wait).",
     )
     dedupe_horizon_s: float = Field(
         DEDUPE_HORIZON_S, ge=60.0, le=366 * 86_400.0,

@@ -17,7 +17,7 @@ def test_options_override_the_daemons_environment_and_zero_is_a_value(
     monkeypatch.setenv("LUBTWIN_REORDER_WINDOW_S", "60")
     monkeypatch.setenv("LUBTWIN_DEDUPE_HORIZON_S", "3600")
     settings = event_time_settings(args())
-    assert (settings.reorder_window_s, settings.dispense_wait_s) == (60.0, 1800.0)
+    assert (settings.reorder_window_s, settings.dispense_wait_s) == (60.0, None)  # the line's own
     assert settings.dedupe_horizon_s == 3600.0  # a command without the option still reads it
     settings = event_time_settings(args(reorder_window=0.0, dispense_wait=5.0))
     assert (settings.reorder_window_s, settings.dispense_wait_s) == (0.0, 5.0)

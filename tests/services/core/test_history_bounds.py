@@ -92,7 +92,7 @@ def test_a_waiting_dispense_expires_after_restore(demo_line: LineModel) -> None:
     handler = TwinHandler(TwinModel(demo_line))
     handler.handle(shot(1, T0, train="ghost"))
     handler = restore_handler(demo_line, handler.snapshot())
-    wait_ns = int(handler.settings.dispense_wait_s * NS)
+    wait_ns = int(handler.dispense_wait_s * NS)
     handler.handle(DispenseEvent(event_id="later", time_ns=T0 + wait_ns + NS, lubricator=LUB,
                                  mass_g=1.0))
     assert handler.counters.orphan_dispenses == 1 and not handler.history.pending
@@ -106,7 +106,7 @@ def test_waiting_dispenses_expire_one_by_one_as_the_watermark_passes_each(
     handler.handle(shot(0, T0 - NS))  # nothing waits yet: the index says so
     handler.handle(shot(1, T0, train="A"))
     handler.handle(shot(2, T0 + 10 * NS, train="B"))
-    wait_ns = int(handler.settings.dispense_wait_s * NS)
+    wait_ns = int(handler.dispense_wait_s * NS)
     handler.handle(shot(3, T0 + wait_ns + 5 * NS))
     assert handler.counters.orphan_dispenses == 1 and list(handler.history.pending) == ["B"]
     handler.handle(shot(4, T0 + wait_ns + 9 * NS))
