@@ -50,10 +50,11 @@ from services.api.routers import (
     state,
     whatif,
 )
-from services.api.service import TwinService, package_version
+from services.api.service import TwinService
 from services.api.settings import ApiSettings
 from services.api.sources.base import TwinSource
 from services.api.stream import LiveHub
+from services.version import package_version
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,6 @@ failure is an ``ApiError`` that says what was wrong.
 """
 
 import datetime as dt
-import importlib.metadata
 import logging
 import math
 import os
@@ -69,6 +68,7 @@ from services.bus.auth import key_matches
 from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
 from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
 from services.tools.whatif.runs import StateCopy
+from services.version import package_version
 from twin.line_model import LineModel, clip_spans
 from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 
@@ -79,14 +79,6 @@ TANGENT = "tangent"
 
 JSON_DECIMALS = 6
 """Decimals of field values in JSON (the binary format is exact float32)."""
-
-
-def package_version(name: str) -> str:
-    """Installed version of a distribution, or 'unknown'."""
-    try:
-        return importlib.metadata.version(name)
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
 
 
 SPREAD_QUANTITIES = ("mu_p10", "mu_p50", "mu_p90")

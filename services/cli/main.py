@@ -2,54 +2,38 @@
 
 One module per subcommand; each provides ``add_parser(subparsers)``, which registers its
 arguments and sets ``run`` to a function ``(args) -> exit code``; a new subcommand is one
-more entry in ``SUBCOMMANDS``. Domain errors (a bad config, an impossible
+more name in ``SUBCOMMANDS``. Domain errors (a bad config, an impossible
 request) are printed as one clear message with exit code 2, never as a traceback.
 """
 
 import argparse
+import importlib
 import logging
 import sys
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 from schemas.loading import ConfigError
-from services.api.service import package_version
-from services.cli import (
-    api,
-    calibrate,
-    daemon,
-    demo,
-    gateway,
-    log,
-    measurements,
-    network,
-    optimise,
-    record,
-    replay,
-    router,
-    secure,
-    simulate,
-    state,
-    traffic,
-)
 from services.cli.exits import fail
 from services.tools.simulate.plan import SimulationError
+from services.version import package_version
 from twin.model import TwinError
 
-SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
-    demo.add_parser, simulate.add_parser, daemon.add_parser, api.add_parser,
-    traffic.add_parser, record.add_parser, replay.add_parser, state.add_parser,
-    gateway.add_parser, log.add_parser, secure.add_parser, measurements.add_parser,
-    calibrate.add_parser, optimise.add_parser, router.add_parser, network.add_parser,
+SUBCOMMANDS: tuple[str, ...] = (
+    "demo", "simulate", "daemon", "api", "traffic", "record", "replay", "state", "gateway",
+    "log", "secure", "measurements", "calibrate", "optimise", "router", "network",
 )
-"""``add_parser`` of every subcommand, in the order ``--help`` lists them."""
+"""Every subcommand, in the order ``--help`` lists them: ``services.cli.<name>`` registers it.
+
+A command line naming one imports only that module (``lubtwin replay`` does not load the
+API, the calibrator's scipy and emcee, ...: a second or two of every start, and of every
+worker process of a parallel replay, which imports its parent's main module again)."""
 
 DOMAIN_ERRORS = (ConfigError, TwinError, SimulationError)
 """Errors that say what was wrong with the input: reported without a traceback."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the argument parser with every subcommand registered."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """Build the argument parser with every subcommand registered (``only``: just that one)."""
     parser = argparse.ArgumentParser(
         prog="lubtwin", description="Digital twin of railway wheel-flange lubrication.",
     )
@@ -61,15 +45,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the package version (as the API's /version reports it) and exit",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add_parser in SUBCOMMANDS:
-        add_parser(subparsers)
+    for name in SUBCOMMANDS if only is None else (only,):
+        importlib.import_module(f"services.cli.{name}").add_parser(subparsers)
     return parser
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is not an option), if it is one."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in SUBCOMMANDS else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``lubtwin`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    given = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command(given))  # no known command: all of them, for the help
+    args = parser.parse_args(given)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -3,6 +3,8 @@
 import argparse
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -97,8 +99,24 @@ def test_log_dir_help_states_the_settings_default(tmp_path: Path) -> None:
     assert log_dir.help is not None and "<state-dir>/mcap" in log_dir.help
 
 
+def test_a_command_line_imports_only_its_own_command() -> None:
+    # every worker of a parallel replay imports its parent's main module again: the API,
+    # fastapi and the calibrator's emcee cost it over a second each time (issue 18)
+    probe = (
+        "import sys\n"
+        "from services.cli.main import main\n"
+        "try:\n    main(['replay', '--help'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in ('services.api', 'services.cli.api', 'services.cli.calibrate',"
+        " 'fastapi', 'emcee') if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          check=True, cwd=Path(__file__).resolve().parents[3])
+    assert done.stdout.strip().splitlines()[-1] == "[]"
+    assert "--offline" in done.stdout  # the replay command's own help
+
+
 def test_version_prints_the_package_version(capsys: pytest.CaptureFixture[str]) -> None:
-    from services.api.service import package_version
+    from services.version import package_version
 
     with pytest.raises(SystemExit) as stopped:
         build_parser().parse_args(["--version"])
