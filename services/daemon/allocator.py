@@ -90,3 +90,22 @@ class AllocatorTrim:
                 self.trim()
             except Exception:  # noqa: BLE001 - memory housekeeping never stops a daemon
                 log.exception("malloc_trim failed; the allocator keeps its free pages")
+
+
+def no_huge_pages_for_arrays() -> bool:
+    """Stop NumPy asking the kernel for transparent huge pages for its large arrays.
+
+    NumPy marks every array of 4 MiB or more ``madvise(MADV_HUGEPAGE)``. Where the kernel's
+    THP ``defrag`` setting is ``madvise`` (this machine's), a first write to such an array
+    stalls while the kernel finds, compacts and zeroes 2 MiB pages. An offline replay of a
+    long line at 1 m segments makes thousands of such arrays (a contact per passage type
+    and speed bin: wheels × segments, 4.5 MB on an 80 km line): on the seed-18 network's
+    n22 a contact estimate took 85-105 ms with the advice, 90 % of it in the kernel, and a
+    stable 33 ms without (``benchmarks/README.md``). Values are unchanged (only which pages
+    hold them). True if NumPy had the advice on. A batch process's choice: a daemon keeps
+    NumPy's default.
+    """
+    import numpy._core.multiarray as multiarray  # noqa: PLC0415 - NumPy >= 2; only here
+
+    advise = getattr(multiarray, "_set_madvise_hugepage", None)  # private, NumPy >= 1.20
+    return bool(advise(False)) if advise is not None else False

@@ -196,11 +196,13 @@ def replay_line(path: Path, out: Path | None = None, overrides: Path | None = No
     ``T1-*`` name lubricators of every line): the day is run with them (the what-if on a
     recorded day) and once as recorded (the baseline, its totals in ``baseline_totals``).
     """
+    from services.daemon.allocator import no_huge_pages_for_arrays
     from services.tools.replay.offline import replay_offline
     from services.tools.replay.outputs import day_totals, write_offline_outputs
     from services.tools.replay.overrides import load_overrides
     from twin.line_model import LineModel
 
+    no_huge_pages_for_arrays()  # this process replays lines: contact arrays without THP stalls
     started, cpu = time.perf_counter(), time.process_time()
     day = open_day(path)
     line_model = LineModel(day.config(), contact_cache_bytes=OFFLINE_CONTACT_CACHE_BYTES)

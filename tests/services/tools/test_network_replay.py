@@ -7,6 +7,8 @@ full-size day is ``benchmarks/network.py``'s.
 import datetime as dt
 import io
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -174,3 +176,20 @@ def test_a_what_if_of_the_network_day_on_two_processes(network_day: Path, tmp_pa
     assert what_if.totals["grease_g"] > what_if.baseline_totals["grease_g"] > 0.0
     recorded = replay_many(folder, jobs=1).totals  # the baseline is the day as recorded
     assert {k: what_if.baseline_totals[k] for k in TOTAL_KEYS} == {k: recorded[k] for k in TOTAL_KEYS}
+
+
+def test_a_line_is_replayed_without_numpys_huge_page_advice(network_day: Path) -> None:
+    # a worker's contact arrays stalled in the kernel's huge-page compaction (the allocator's
+    # docs); the advice is process-wide, so the probe runs in a fresh interpreter
+    day = sorted((network_day / "days" / DAY.isoformat()).glob("*.mcap"))[0]
+    probe = (
+        "from pathlib import Path\n"
+        "import numpy._core.multiarray as m\n"
+        "from services.tools.replay.parallel import replay_line\n"
+        "print(m._set_madvise_hugepage(True))\n"  # NumPy's default: on
+        f"replay_line(Path({str(day)!r}))\n"
+        "print(m._set_madvise_hugepage(True))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          check=True, cwd=Path(__file__).resolve().parents[3])
+    assert done.stdout.split()[-2:] == ["True", "False"], done.stdout
