@@ -83,7 +83,7 @@ class RailResult:
 
     ``records_mu``/``records_wheel_mg`` have one row per entry of ``recorded_wheels`` (the
     first and the last flange-contact wheel): mu met (NaN out of flange contact) and the
-    lubricant brought into each segment (mg).
+    lubricant brought into each segment (mg); none when ``TwinModel.record_wheels`` is off.
     """
 
     track: str
@@ -580,6 +580,12 @@ class TwinModel:
         """
         self.line = line
         self._transport = transport
+        self.record_wheels = True
+        """Whether each passage's result records the first and last flange wheels' mu and
+        load along the rail (``RailResult.records_mu``, seed 000 Figures 4-7: the
+        simulator's). Off, they are empty and the kernel writes no records: the state is
+        the same to the bit (a recorded wheel takes the same steps; it only writes them
+        down), and the handler, which publishes none of them, turns them off."""
         self._rail_mg: dict[RailKey, FloatArray] = {
             key: np.zeros(line.geometry[key[0]].n_segments) for key in line.rails
         }
@@ -1481,7 +1487,7 @@ class TwinModel:
             else np.zeros((rail_contact.q_max_j.shape[0], 0))
         )
         wheels = rail_contact.flange_wheels
-        recorded = (wheels[0], wheels[-1]) if wheels else ()
+        recorded = (wheels[0], wheels[-1]) if wheels and self.record_wheels else ()
         unique = tuple(dict.fromkeys(recorded))  # one kernel row per wheel
         regions = self.line.regions[(passage.track, rail)]
         out = self._transport(

@@ -87,6 +87,7 @@ class TwinHandler:
 
     def __init__(self, model: TwinModel, settings: HandlerSettings | None = None) -> None:
         self.model = model
+        model.record_wheels = False  # published nowhere; the state is the same without them
         self.settings = settings or HandlerSettings()
         self.seq = 0
         self.seen_ids = SeenIds()

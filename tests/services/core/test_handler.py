@@ -61,6 +61,11 @@ def test_in_order_events_give_the_model_state_and_fields_carry_sequence_numbers(
     assert same_rails(handler.model, expected)
     assert seqs == sorted(seqs) and len(seqs) == 2 * len(groups)
     assert handler.counters.passages_applied == 40
+    # the reference model records its wheels (the simulator's figures); the handler, which
+    # publishes none, does not, and its state is the same to the bit (same_rails above)
+    assert expected.record_wheels and not handler.model.record_wheels
+    for result in handler.last_results.values():
+        assert all(r.records_mu.shape[0] == 0 == len(r.recorded_wheels) for r in result.rails.values())
 
 
 def test_dispense_after_its_passage_is_reapplied_from_the_kept_state() -> None:
