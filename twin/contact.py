@@ -71,6 +71,19 @@ class PackedArray:
         kept = dense.view(np.uint64) != 0  # +0.0 is the only all-zero float64
         return cls(dense.shape, np.packbits(kept.ravel()), dense[kept])
 
+    @classmethod
+    def on_columns(cls, rows: int, n_columns: int, columns: npt.NDArray[np.int64],
+                   values: FloatArray) -> "PackedArray":
+        """``pack`` of a ``rows × n_columns`` array that is +0.0 but on ``columns``.
+
+        ``values`` (``rows × len(columns)``) are its values there, ``columns`` increasing: the
+        same bits and values as packing the dense array, without making it.
+        """
+        kept = values.view(np.uint64) != 0
+        dense = np.zeros((rows, n_columns), dtype=np.bool_)
+        dense[:, columns] = kept
+        return cls((rows, n_columns), np.packbits(dense.ravel()), values[kept])
+
     def unpack(self) -> FloatArray:
         """The array again, a new one on each call."""
         size = int(np.prod(self.shape, dtype=np.int64))
@@ -108,14 +121,21 @@ class RailContact:
 
     @classmethod
     def build(
-        cls, q_max_j: FloatArray, normal_force_n: FloatArray, creepage: FloatArray,
-        area_mm2: FloatArray,
+        cls, q_max_j: FloatArray, normal_force_n: FloatArray | PackedArray,
+        creepage: FloatArray | PackedArray, area_mm2: FloatArray,
     ) -> "RailContact":
-        """Assemble, deriving the contact runs and the flange-contact wheels."""
+        """Assemble, deriving the contact runs and the flange-contact wheels.
+
+        The normal force and creepage come dense or already packed (``PackedArray``).
+        """
         q = np.ascontiguousarray(q_max_j, dtype=np.float64)
         check_contact(q, area_mm2)
         flange = tuple(int(w) for w in np.flatnonzero(np.any(q > 0.0, axis=1)))
-        return cls(q, PackedArray.pack(normal_force_n), PackedArray.pack(creepage), area_mm2,
+
+        def packed(values: FloatArray | PackedArray) -> PackedArray:
+            return values if isinstance(values, PackedArray) else PackedArray.pack(values)
+
+        return cls(q, packed(normal_force_n), packed(creepage), area_mm2,
                    ContactRuns.from_q_max(q), flange)
 
     def dry_energy_j(self, params: TransportParameters) -> FloatArray:
@@ -158,15 +178,31 @@ def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
-def _on_runs(values: FloatArray, runs: list[tuple[int, int]], fill: float) -> FloatArray:
-    """``np.where(mask[np.newaxis, :], values, fill)`` for the mask's ``runs``.
+def _outer_rail_contact(
+    n_segments: int, columns: npt.NDArray[np.int64], q_max: FloatArray, normal: FloatArray,
+    creep: FloatArray, area: FloatArray, fill_area_mm2: float,
+) -> RailContact:
+    """A rail's contact from its values on its outer-curve segments ``columns`` (increasing).
 
-    Slice copies instead of a broadcast choice over every element: the same bits.
+    Elsewhere ``q_max`` is 0 (no flange contact), the normal force and creepage +0.0 and the
+    area ``fill_area_mm2`` (it does not count there: ``twin.hertz``); slice copies over the
+    runs of ``columns``.
     """
-    out = np.full(values.shape, fill)
-    for first, end in runs:
-        out[:, first:end] = values[:, first:end]
-    return out
+    rows = q_max.shape[0]
+    dense_q = np.zeros((rows, n_segments))
+    dense_area = np.full((rows, n_segments), fill_area_mm2)
+    mask = np.zeros(n_segments, dtype=np.bool_)
+    mask[columns] = True
+    start = 0
+    for first, end in _runs(mask):  # the runs of columns: contiguous in both index spaces
+        stop = start + end - first
+        dense_q[:, first:end] = q_max[:, start:stop]
+        dense_area[:, first:end] = area[:, start:stop]
+        start = stop
+    return RailContact.build(
+        dense_q, PackedArray.on_columns(rows, n_segments, columns, normal),
+        PackedArray.on_columns(rows, n_segments, columns, creep), dense_area,
+    )
 
 
 def estimate_contact(
@@ -186,12 +222,18 @@ def estimate_contact(
     profile = speed_profile(geometry, consist, params, reverse=reverse, scale=speed_scale)
     wheelsets = tuple(guiding_wheelsets(consist, reverse=reverse))
     kappa = geometry.curvature_1_m[::-1] if reverse else geometry.curvature_1_m
-    cant = geometry.cant_m[::-1] if reverse else geometry.cant_m
-    abs_kappa = np.abs(kappa)
-    v = profile.speed_m_s
+    # A flange touches only on the outer rail of a curve (kappa > 0: the right rail, SPEC
+    # §1), so every flange quantity is computed on the curved segments only, each value by
+    # the same elementwise operations as over the whole track (tests/twin/
+    # test_contact_curved_only.py holds every array to the dense computation, bit for bit):
+    # 15-40 % of a generated line's segments, and no dense masked temporaries.
+    curved = np.flatnonzero(kappa != 0.0)
+    abs_kappa = np.abs(kappa[curved])
+    cant = (geometry.cant_m[::-1] if reverse else geometry.cant_m)[curved]
+    v = profile.speed_m_s[curved]
     a_q = v**2 * abs_kappa - params.gravity_m_s2 * cant / params.contact_spacing_m
     sin_gamma = math.sin(math.radians(params.flange_angle_deg))
-    shape = (len(wheelsets), geometry.n_segments)
+    shape = (len(wheelsets), curved.shape[0])
     normal = np.zeros(shape)
     creep = np.zeros(shape)
     area = np.zeros(shape)
@@ -215,11 +257,10 @@ def estimate_contact(
     rails = {}
     for rail in RAILS:
         # kappa > 0 bends left: the right rail is outside and takes the flange (SPEC §1).
-        outer = kappa > 0.0 if rail == "right" else kappa < 0.0
-        runs = _runs(outer)
-        rails[rail] = RailContact.build(
-            _on_runs(q_max, runs, 0.0), _on_runs(normal, runs, 0.0), _on_runs(creep, runs, 0.0),
-            _on_runs(area, runs, params.contact_area_mm2),
+        outer = kappa[curved] > 0.0 if rail == "right" else kappa[curved] < 0.0
+        rails[rail] = _outer_rail_contact(
+            geometry.n_segments, curved[outer], q_max[:, outer], normal[:, outer],
+            creep[:, outer], area[:, outer], params.contact_area_mm2,
         )
     return PassageContact(
         track_id=geometry.track_id,

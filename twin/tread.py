@@ -35,6 +35,7 @@ Rows are every wheelset of the consist front to back in the direction of travel,
 segments in travel order (column 0 met first).
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,7 @@ from schemas.consist import Consist
 from schemas.parameters import ContactParameters, TopOfRailParameters
 from twin.geometry import RAILS, TrackGeometry
 from twin.hertz import tread_contact_area_mm2
+from twin.jit import jit
 from twin.speed import SpeedProfile
 
 FloatArray = npt.NDArray[np.float64]
@@ -152,8 +154,7 @@ def tread_contact(
 ) -> dict[str, TreadContact]:
     """The tread contact of both rails (module docstring), keyed by rail."""
     wheelsets = tread_wheelsets(consist, reverse=reverse)
-    kappa = geometry.curvature_1_m[::-1] if reverse else geometry.curvature_1_m
-    abs_kappa = np.abs(kappa)
+    kappa = np.ascontiguousarray(geometry.curvature_1_m[::-1] if reverse else geometry.curvature_1_m)
     v = np.asarray(speed.speed_m_s, dtype=np.float64)
     dx = geometry.dx_m
     accel = v * np.gradient(v, dx) if v.shape[0] > 1 else np.zeros_like(v)  # a = v dv/ds
@@ -173,15 +174,39 @@ def tread_contact(
             continue
         load[row] = 0.5 * ws.axle_mass_kg * contact.gravity_m_s2
         area[row] = float(tread_contact_area_mm2(load[row], contact, ws.wheel_radius_m))
-        xi_c = np.maximum(
-            0.0, b * abs_kappa - params.rolling_radius_difference_m / (2.0 * ws.wheel_radius_m)
+        _tread_rows(
+            q["right"][row], q["left"][row], kappa, accel, b,
+            params.rolling_radius_difference_m / (2.0 * ws.wheel_radius_m),
+            0.5 * ws.axle_mass_kg, params.longitudinal_creep_coefficient_n,
+            ws.semi_wheelbase_m if ws.leading else 0.0, float(load[row]), dx,
         )
-        xi_t = 0.5 * ws.axle_mass_kg * accel / params.longitudinal_creep_coefficient_n
-        xi_y = ws.semi_wheelbase_m * abs_kappa if ws.leading else np.zeros_like(abs_kappa)
-        for rail in RAILS:
-            # kappa > 0 bends left: the right rail is outside (SPEC §1)
-            outer = kappa > 0.0 if rail == "right" else kappa < 0.0
-            xi_x = np.where(outer, xi_c, -xi_c) + xi_t
-            q[rail][row] = load[row] * np.sqrt(xi_x**2 + xi_y**2) * dx
     return {rail: TreadContact.build(q[rail], load, area) for rail in RAILS}
 
+
+@jit
+def _tread_rows(
+    right: FloatArray, left: FloatArray, kappa: FloatArray, accel: FloatArray, b: float,
+    rolling_share: float, half_axle_mass_kg: float, creep_coefficient_n: float,
+    semi_wheelbase_m: float, load_n: float, dx_m: float,
+) -> None:
+    """One wheelset's ``q_tor`` on both rails (module docstring), one segment at a time.
+
+    The operations of the whole-array NumPy form, in its order, on each segment (the same
+    bits: ``tests/twin/test_contact_curved_only.py``): ``xi_c = max(0, b |kappa| - dr / 2r0)``,
+    ``xi_t = (m_axle / 2) a / f11``, ``xi_y = a_w |kappa|`` (0 for a trailing axle: its
+    ``semi_wheelbase_m`` is given as 0), ``q = W sqrt(xi_x² + xi_y²) dx`` with
+    ``xi_x = ±xi_c + xi_t``, + on the outer rail (kappa > 0: the right one, SPEC §1).
+    """
+    for i in range(kappa.shape[0]):
+        k = kappa[i]
+        abs_k = abs(k)
+        xi_c = b * abs_k - rolling_share
+        if not xi_c > 0.0:  # np.maximum(0.0, x): 0.0 unless x is larger (no NaN here)
+            xi_c = 0.0
+        xi_t = half_axle_mass_kg * accel[i] / creep_coefficient_n
+        xi_y = semi_wheelbase_m * abs_k
+        yy = xi_y * xi_y
+        x_right = (xi_c if k > 0.0 else -xi_c) + xi_t
+        x_left = (xi_c if k < 0.0 else -xi_c) + xi_t
+        right[i] = load_n * math.sqrt(x_right * x_right + yy) * dx_m
+        left[i] = load_n * math.sqrt(x_left * x_left + yy) * dx_m

@@ -16,7 +16,7 @@ import pytest
 
 from schemas.parameters import TopOfRailParameters
 from services.core.reading_horizon import event_fields
-from twin.contact import _on_runs, _runs, estimate_contact
+from twin.contact import _runs, estimate_contact
 from twin.events import Dispense, Passage, Weather
 from twin.geometry import RAILS
 from twin.hertz import flange_contact_area_mm2, tread_contact_area_mm2
@@ -239,12 +239,16 @@ def test_the_dry_wear_where_the_flange_touches_is_the_whole_arrays(dx_m: float) 
                 assert got.any()
 
 
-def test_values_on_the_masks_runs_are_numpys_choice() -> None:
+def test_the_runs_of_a_mask_cover_its_true_segments_exactly() -> None:
+    # the contact's slice copies (twin.contact._outer_rail_contact) walk these runs
     rng = np.random.default_rng(5)
     for n in (0, 1, 2, 17, 400):
-        values = rng.normal(size=(3, n))
         for _ in range(20):
             mask = rng.random(n) < rng.random()
-            for fill in (0.0, 50.0):
-                expected = np.where(mask[np.newaxis, :], values, fill)
-                assert _on_runs(values, _runs(mask), fill).tobytes() == expected.tobytes()
+            covered = np.zeros(n, dtype=np.bool_)
+            runs = _runs(mask)
+            for first, end in runs:
+                assert first < end and not covered[first:end].any()
+                covered[first:end] = True
+            assert np.array_equal(covered, mask)
+            assert all(a[1] < b[0] for a, b in zip(runs, runs[1:], strict=False))  # apart
