@@ -25,9 +25,19 @@ distributions are meant to look like a regional/suburban network, not to match o
   maximum); the speed profile's cant-deficiency cap does the rest (``twin.speed``).
 - **Stations** every 2–5 km (uniform), dwell 30 s (45 s at the termini).
 - **Gradients**: sections of 3–10 km at a uniform −12…+12 ‰.
-- **Lubricators**: seed 000's placement rule (``twin.placement``), the demo line's flange
-  greasers: the thesis' pulses controller "2×3" (seed 001), 15 m into the curve, a 2 m
-  applicator, a 25 kg reservoir.
+- **Lubricators**: seed 000's placement rule (``twin.placement``: a unit where every curve
+  under 1000 m starts, another every 500 m inside it) read on the circular arc, as listed
+  lubricators: the first 15 m past the entry transition (``ARC_OFFSET_M``), more every 500 m
+  while the applicator stays on the arc (never, with arcs of at most 500 m); the demo line's
+  flange greasers: the thesis' pulses controller "2×3" (seed 001), a 2 m applicator, a
+  25 kg reservoir. They pump onto the rail, and the model's wheels take up rail grease only in
+  flange contact (seed 000 §2), so an applicator must lie where the flange touches: 15 m into
+  the *curve* (the rule's ``offset_m``, as before) put it 15 m into a 55-120 m transition,
+  where the guiding force crosses the flange-contact threshold (``twin.contact``). There a
+  unit's grease was used or left on the rail depending on which segment the contact's onset
+  fell in (0, 50 or 100 % of the 2 m applicator at dx 0.5, 1, 2 m): single lines moved by up
+  to 10 % between 1 m and 2 m segments, and on some lines half the units lay wholly out of
+  contact (docs/transport.md, "Generated lines").
 - **Traffic**: service 05:00–23:30 local; a peak headway ``h`` drawn uniformly in 2.5–3.5 min
   for 06:30–09:00 and 16:00–19:00, ``1.5 h`` 09:00–16:00, ``2 h`` before 06:30 and ``2.5 h``
   after 19:00, on both tracks (T2 offset by ``h / 2``), trains circulating with a 6 min
@@ -36,6 +46,7 @@ distributions are meant to look like a regional/suburban network, not to match o
   contact, rail ageing with a 24 h time constant.
 """
 
+import copy
 import math
 import random
 import shutil
@@ -56,7 +67,7 @@ from services.tools.network.manifest import (
 )
 from twin.placement import line_lubricators
 
-GENERATOR = "lubtwin network generate 1"
+GENERATOR = "lubtwin network generate 2"
 """Names the generator and its version in the manifest (bump when the output changes)."""
 
 MAX_LINES = 400
@@ -77,6 +88,21 @@ STATION_MIN_M, STATION_MAX_M = 2000.0, 5000.0
 GRADIENT_MIN_M, GRADIENT_MAX_M, GRADIENT_MAX_PERMILLE = 3000.0, 10000.0, 12.0
 PEAK_HEADWAY_MIN = (2.5, 3.5)
 TURNAROUND_MIN = 6.0
+TRANSITION_BASE_M, TRANSITION_PER_RADIUS, TRANSITION_MAX_M = 30.0, 0.1, 120.0
+LUBRICATION_RADIUS_BELOW_M, LUBRICATOR_SPACING_M = 1000.0, 500.0
+"""Seed 000's placement rule: a unit in every curve under 1000 m, another every 500 m."""
+ARC_OFFSET_M = 15.0
+"""How far past a curve's entry transition its first lubricator sits (m; assumption: on the
+arc, where the flange is in contact whatever the segment length, not at the contact's onset)."""
+APPLICATOR_LENGTH_M = 2.0
+"""A unit's applicator (m; the demo line's Hy-Power bars)."""
+LUBRICATOR = {
+    "controller": {"type": "pulses", "pulses": 2, "every_n_trains": 3,
+                   "pulse_volume_cm3": 1.4, "grease_density_g_cm3": 0.9},
+    "applicator_length_m": APPLICATOR_LENGTH_M,
+    "reservoir": {"capacity_kg": 25.0, "low_level_kg": 2.5},
+}
+"""Every generated unit: the demo line's flange greasers (thesis seed 001's "2×3" pulses)."""
 
 
 @dataclass(frozen=True)
@@ -187,6 +213,7 @@ def _line(line_id: str, length_m: float, draw: _Draw, s: NetworkSettings) -> dic
     consist = "metro_3car" if metro else "emu_4car"
     speed_kmh = 80.0 if metro else (100.0 if draw.chance(0.5) else 120.0)
     peak = round(draw.uniform(*PEAK_HEADWAY_MIN), 1)
+    curves = _curves(length_m, speed_kmh, draw)
     return {
         "id": line_id,
         "name": f"Generated line {line_id}",
@@ -198,18 +225,12 @@ def _line(line_id: str, length_m: float, draw: _Draw, s: NetworkSettings) -> dic
         "consists": [f"../consists/{CONSISTS[consist]}"],
         "tracks": [
             {"id": "T1", "length_m": length_m, "line_speed_kmh": speed_kmh,
-             "curves": _curves(length_m, speed_kmh, draw),
+             "curves": curves,
              "gradients": _gradients(length_m, draw),
              "stations": _stations(length_m, draw)},
             {"id": "T2", "reverse_of": "T1"},
         ],
-        "lubricator_placement": {
-            "radius_below_m": 1000, "spacing_m": 500, "offset_m": 15,
-            "controller": {"type": "pulses", "pulses": 2, "every_n_trains": 3,
-                           "pulse_volume_cm3": 1.4, "grease_density_g_cm3": 0.9},
-            "applicator_length_m": 2.0,
-            "reservoir": {"capacity_kg": 25.0, "low_level_kg": 2.5},
-        },
+        "lubricators": _lubricators(curves, length_m),
         "traffic": {
             "time_zone": s.time_zone,
             "periods": [
@@ -238,7 +259,7 @@ def _curves(length_m: float, speed_kmh: float, draw: _Draw) -> list[dict[str, An
     while True:
         radius = RADIUS_MIN_M * (RADIUS_MAX_M / RADIUS_MIN_M) ** draw.rng.random()
         arc = draw.uniform(ARC_MIN_M, ARC_MAX_M)
-        transition = min(120.0, 30.0 + 0.1 * radius)
+        transition = min(TRANSITION_MAX_M, TRANSITION_BASE_M + TRANSITION_PER_RADIUS * radius)
         turns = "left" if draw.chance(0.5) else "right"
         gap = TANGENT_MIN_M + draw.exponential(TANGENT_MEAN_M)
         start, end = round(at), round(at + arc + 2 * transition)
@@ -249,6 +270,37 @@ def _curves(length_m: float, speed_kmh: float, draw: _Draw) -> list[dict[str, An
                        "radius_m": float(round(radius)), "turns": turns, "cant_mm": cant,
                        "transition_m": float(round(transition))})
         at = end + gap
+
+
+def _lubricators(curves: list[dict[str, Any]], length_m: float) -> list[dict[str, Any]]:
+    """Seed 000's rule on the circular arcs (module docs), on T1 and on T2 (T1 mirrored).
+
+    On T2 a curve ``[start, end]`` of T1 is ``[L - end, L - start]``, turning the other way
+    (``twin.geometry``); its transitions are the same length, so its arc starts at
+    ``L - end + transition``.
+    """
+    units: dict[str, list[dict[str, Any]]] = {"T1": [], "T2": []}
+    for curve in curves:
+        if curve["radius_m"] >= LUBRICATION_RADIUS_BELOW_M:
+            continue
+        transition = curve["transition_m"]
+        outer_t1 = "right" if curve["turns"] == "left" else "left"  # kappa > 0 bends left
+        for track, start, outer in (
+            ("T1", curve["start_m"], outer_t1),
+            ("T2", length_m - curve["end_m"], "left" if outer_t1 == "right" else "right"),
+        ):
+            arc_end = start + curve["end_m"] - curve["start_m"] - transition
+            chainage = start + transition + ARC_OFFSET_M
+            number = 1
+            while chainage + APPLICATOR_LENGTH_M <= arc_end:
+                units[track].append({
+                    "id": f"{track}-{curve['id']}-{number}", "track": track,
+                    "chainage_m": float(chainage), "rails": [outer],
+                    **copy.deepcopy(LUBRICATOR),  # no shared objects: no YAML anchors
+                })
+                chainage += LUBRICATOR_SPACING_M
+                number += 1
+    return units["T1"] + sorted(units["T2"], key=lambda u: u["chainage_m"])
 
 
 def _stations(length_m: float, draw: _Draw) -> list[dict[str, Any]]:

@@ -30,16 +30,16 @@ def network(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, NetworkMani
 
 
 def naive_lubricator_count(raw: dict) -> int:  # type: ignore[type-arg]
-    """Seed 000's rule by hand: a unit 15 m into every curve under 1000 m, then every 500 m.
+    """Seed 000's rule by hand on the arcs: a unit 15 m past the entry transition of every
+    curve under 1000 m, then every 500 m while its 2 m applicator stays on the arc.
 
     The reverse track (T2) has the same curves mirrored: the same lengths, the same count.
     """
-    rule = raw["lubricator_placement"]
     count = 0
     for curve in raw["tracks"][0]["curves"]:
-        if curve["radius_m"] < rule["radius_below_m"]:
-            inside = curve["end_m"] - curve["start_m"] - rule["offset_m"]
-            count += math.ceil(inside / rule["spacing_m"]) if inside > 0 else 0
+        if curve["radius_m"] < 1000.0:
+            arc = curve["end_m"] - curve["start_m"] - 2 * curve["transition_m"]
+            count += max(0, math.floor((arc - 15.0 - 2.0) / 500.0) + 1)
     return 2 * count
 
 
