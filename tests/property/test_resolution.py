@@ -17,15 +17,26 @@ dx = 1 m, the seed's own resolution. Tolerances (docs/transport.md, "How far res
 
 Before the per-metre form the first zone's lubricated length was 94 / 185 / 360 m at dx
 0.5 / 1 / 2 m; these tests fail on it by a factor of two.
+
+A generated network's line (seed 18's n03, ``services/tools/network/generate.py``: rail
+greasers, off-contact losses, 55-120 m transitions) after 30 trains at dx 0.5 and 2 m, within
+the same tolerances. When the generator put its units 15 m into the curve, in the transition
+where flange contact starts, 0, 50 or 100 % of a unit's 2 m applicator lay on contact segments
+depending on dx and the line's consumption moved by 10 % (docs/transport.md, "Generated
+lines"); ``test_generated_units_grease_rail_in_flange_contact`` checks the placement itself.
 """
 
 import functools
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from schemas.line import LineConfig
 from schemas.loading import load_line
+from services.tools.network.generate import NetworkSettings, generate_network
 from twin.controllers import controller_dispenses
 from twin.events import Passage
 from twin.geometry import RAILS
@@ -35,6 +46,18 @@ from twin.summary import lubricated_length_m
 
 DX_GRID = (0.25, 0.3, 0.5, 0.7, 1.3, 1.7, 2.0, 2.5, 3.3, 4.0)
 SEED_FIRST_ZONE = ("T1", "left", "T1-C1-1")  # seed 000's first lubrication point, 650 m
+GENERATED = "generated:n03"  # seed 18's line n03: the line the finding was made on
+GENERATED_DX = (0.25, 0.5, 2.0, 4.0)
+
+
+@functools.cache
+def line_config(line_name: str) -> LineConfig:
+    """A shipped line by name, or ``generated:<id>``: that line of seed 18's 40-line network."""
+    if not line_name.startswith("generated:"):
+        return load_line(line_name)
+    with tempfile.TemporaryDirectory() as tmp:
+        generate_network(Path(tmp) / "net", seed=18, settings=NetworkSettings(lines=40))
+        return load_line(Path(tmp) / "net" / "lines" / f"{line_name.split(':')[1]}.yaml")
 
 
 @dataclass(frozen=True)
@@ -50,7 +73,7 @@ class Figures:
 @functools.cache
 def run(line_name: str, dx: float, trains: int) -> Figures:
     """``trains`` passages on the line's first track, dispenses from its controllers."""
-    config = load_line(line_name)
+    config = line_config(line_name)
     line = LineModel(config.model_copy(update={"segment_length_m": dx}))
     model = TwinModel(line)
     model.prime_train_counts()
@@ -129,6 +152,11 @@ def test_seed_scenario_after_forty_trains_does_not_depend_on_dx(dx: float) -> No
 @pytest.mark.parametrize("dx", DX_GRID)
 def test_demo_line_after_thirty_trains_does_not_depend_on_dx(dx: float) -> None:
     assert_independent_of_dx("demo", 30, dx)
+
+
+@pytest.mark.parametrize("dx", GENERATED_DX)
+def test_generated_line_after_thirty_trains_does_not_depend_on_dx(dx: float) -> None:
+    assert_independent_of_dx(GENERATED, 30, dx)
 
 
 def test_the_issue_figures_at_one_metre_are_the_seed_model() -> None:
