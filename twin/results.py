@@ -31,6 +31,7 @@ from twin.summary import (
     dry_top_of_rail,
     friction_span,
     lubricated_length_m,
+    lubricated_mask,
     mean_wear_index_n_mm2,
     over_lubrication_g,
     regime_name,
@@ -123,10 +124,17 @@ class TrackResults:
             else np.asarray(fields[rail])[index]
             for rail, (index, _) in segments.items()
         }
+        # lubricated_length_m of each curve (a count of segments below mu_mid, times dx) from
+        # one running count per rail: the counts are integers, so exactly the same lengths
+        below = {
+            rail: np.concatenate(([0], np.cumsum(lubricated_mask(values, params))))
+            for rail, values in mu.items()
+        }
         lengths = {}
         for curve in curves:
             lo, hi = segments[curve.outer_rail][1][curve.id]
-            lengths[curve.id] = lubricated_length_m(mu[curve.outer_rail][lo:hi], params, line.dx_m)
+            count = below[curve.outer_rail]
+            lengths[curve.id] = float(count[hi] - count[lo]) * line.dx_m
         self.timeline.append((exit_time_ns, lengths))
 
     def add_published_field(self, rail: str, mu: npt.NDArray[np.floating], mu_mid: float) -> None:
