@@ -323,6 +323,15 @@ def region_sums(regions: RailRegions, values: FloatArray) -> list[float]:
     return result
 
 
+def _read_only(array: FloatArray) -> FloatArray:
+    """``array``, no longer writeable: shared by every result of its contact.
+
+    The replay's sums key what they know of it by the array (``twin.results``).
+    """
+    array.flags.writeable = False
+    return array
+
+
 def _any_bit(array: FloatArray) -> bool:
     """``array.view(np.uint64).any()``: whether some element is not +0.0 (the bits).
 
@@ -1530,8 +1539,8 @@ class TwinModel:
 
             cached = (
                 weakref.ref(rail_contact, forget),
-                rail_contact.dry_energy_j(params),
-                rail_contact.dry_wear_ug(params, self.line.dx_m),
+                _read_only(rail_contact.dry_energy_j(params)),
+                _read_only(rail_contact.dry_wear_ug(params, self.line.dx_m)),
             )
             self._dry[key] = cached
         dry = cached[1:]

@@ -22,6 +22,7 @@ from schemas.parameters import TransportParameters
 from twin.climate import LOSS_CAUSES
 from twin.contact import PassageContact
 from twin.geometry import RAILS, CurveSpan
+from twin.jit import jit
 from twin.line_model import LineModel
 from twin.model import PassageResult, TorPassageResult, TwinModel
 from twin.summary import (
@@ -39,6 +40,7 @@ from twin.summary import (
 )
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 
 
 @dataclass
@@ -96,10 +98,21 @@ class TrackResults:
         """
         self.passages += 1
         for rail, rail_result in result.rails.items():
-            self.energy_j[rail] += rail_result.energy_j
-            self.dry_energy_j[rail] += rail_result.dry_energy_j
-            self.consumed_mg[rail] += rail_result.consumed_mg
-            self.wear_ug[rail] += rail_result.wear_ug
+            support = _flange_support(rail_result.dry_energy_j)
+            if support is None:
+                self.energy_j[rail] += rail_result.energy_j
+                self.dry_energy_j[rail] += rail_result.dry_energy_j
+                self.consumed_mg[rail] += rail_result.consumed_mg
+                self.wear_ug[rail] += rail_result.wear_ug
+                continue
+            # the gauge face's four are +0.0 off its flange contact (the kernel writes only
+            # contact steps), and a sum of non-negative terms plus +0.0 keeps its bits: added
+            # where a flange touches only, the same sums (tests/twin/test_offline_speedups.py)
+            lo, hi = support
+            _add_on_spans(self.energy_j[rail], rail_result.energy_j, lo, hi)
+            _add_on_spans(self.dry_energy_j[rail], rail_result.dry_energy_j, lo, hi)
+            _add_on_spans(self.consumed_mg[rail], rail_result.consumed_mg, lo, hi)
+            _add_on_spans(self.wear_ug[rail], rail_result.wear_ug, lo, hi)
         if top_of_rail is not None:
             for rail, tor in top_of_rail.rails.items():
                 self.tor_energy_j[rail] += tor.energy_j
@@ -488,3 +501,40 @@ def _curve_segments(line: LineModel, track: str) -> CurveSegments:
             for rail, chunks in parts.items()
         }
     return found
+
+
+_SUPPORTS: dict[int, tuple[weakref.ref[FloatArray], IntArray, IntArray]] = {}
+"""``_flange_support`` per read-only dry-energy array (the model's per contact), by its id;
+an entry goes with its array, before the id can be reused."""
+
+
+def _flange_support(dry_energy_j: FloatArray) -> tuple[IntArray, IntArray] | None:
+    """``[lo, hi)`` runs of a passage's flange contact on a rail, from its dry energy.
+
+    Dry energy is ``mu_dry q_max`` summed over the wheels: positive exactly where some wheel's
+    flange touches. Known only for a read-only array (the model's cached one, shared by every
+    passage of its contact, ``TwinModel._advance``); None for any other (then the caller adds
+    whole arrays).
+    """
+    if dry_energy_j.flags.writeable:
+        return None
+    key = id(dry_energy_j)
+    found = _SUPPORTS.get(key)
+    if found is None or found[0]() is not dry_energy_j:
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], dry_energy_j != 0.0, [0])).astype(np.int8)))
+
+        def forget(_: object) -> None:
+            _SUPPORTS.pop(key, None)
+
+        found = (weakref.ref(dry_energy_j, forget), edges[0::2].astype(np.int64),
+                 edges[1::2].astype(np.int64))
+        _SUPPORTS[key] = found
+    return found[1], found[2]
+
+
+@jit
+def _add_on_spans(total: FloatArray, values: FloatArray, lo: IntArray, hi: IntArray) -> None:
+    """``total[i] += values[i]`` for every ``i`` in the runs ``[lo[k], hi[k])``."""
+    for k in range(lo.shape[0]):
+        for i in range(lo[k], hi[k]):
+            total[i] += values[i]

@@ -252,3 +252,29 @@ def test_the_runs_of_a_mask_cover_its_true_segments_exactly() -> None:
                 covered[first:end] = True
             assert np.array_equal(covered, mask)
             assert all(a[1] < b[0] for a, b in zip(runs, runs[1:], strict=False))  # apart
+
+
+def test_a_passages_sums_added_where_a_flange_touches_are_the_whole_arrays_sums() -> None:
+    from twin.results import RunResults
+
+    model = TwinModel(line())
+    sums = RunResults.empty(model.line).tracks["T1"]
+    naive = {name: {rail: np.zeros(model.line.geometry["T1"].n_segments) for rail in RAILS}
+             for name in ("energy_j", "dry_energy_j", "consumed_mg", "wear_ug")}
+    touched = 0
+    for k in range(12):  # forward and reverse, measured speeds, shots onto wheels and rail
+        direction = "reverse" if k % 3 == 2 else "forward"
+        passage = Passage(f"p{k}", "T1", "train", f"t{k}", k * 100, k * 100 + 90, direction,
+                          None if k % 2 else 10.0 + k)
+        shots = [Dispense(f"d{k}", f"g{k % 6}", k * 100 + 50, 0.5 + 0.1 * k,
+                          "wheels" if k % 2 else "rail", train_id=f"t{k}")]
+        result = model.apply_passage(passage, shots)
+        sums.add_passage(result)
+        for name, per_rail in naive.items():
+            for rail in RAILS:
+                per_rail[rail] += getattr(result.rails[rail], name)
+        touched += sum(int(r.consumed_mg.any()) for r in result.rails.values())
+    assert touched > 0  # grease was consumed: the sums are not all dry
+    for name, per_rail in naive.items():
+        for rail in RAILS:
+            assert getattr(sums, name)[rail].tobytes() == per_rail[rail].tobytes(), (name, rail)
