@@ -98,7 +98,7 @@ class TrackResults:
         """
         self.passages += 1
         for rail, rail_result in result.rails.items():
-            support = _flange_support(rail_result.dry_energy_j)
+            support = _support(rail_result.dry_energy_j)
             if support is None:
                 self.energy_j[rail] += rail_result.energy_j
                 self.dry_energy_j[rail] += rail_result.dry_energy_j
@@ -115,9 +115,14 @@ class TrackResults:
             _add_on_spans(self.wear_ug[rail], rail_result.wear_ug, lo, hi)
         if top_of_rail is not None:
             for rail, tor in top_of_rail.rails.items():
-                self.tor_energy_j[rail] += tor.energy_j
-                self.tor_dry_energy_j[rail] += tor.dry_energy_j
-                self.tor_consumed_mg[rail] += tor.consumed_mg
+                for total, values in ((self.tor_energy_j[rail], tor.energy_j),
+                                      (self.tor_dry_energy_j[rail], tor.dry_energy_j),
+                                      (self.tor_consumed_mg[rail], tor.consumed_mg)):
+                    support = _support(values)  # a dry top of rail's shared arrays
+                    if support is None:
+                        total += values
+                    else:
+                        _add_on_spans(total, values, *support)
         for curve_id, area in (curve_areas or {}).items():
             self.area_length_mm2_m[curve_id] += area
 
@@ -504,29 +509,29 @@ def _curve_segments(line: LineModel, track: str) -> CurveSegments:
 
 
 _SUPPORTS: dict[int, tuple[weakref.ref[FloatArray], IntArray, IntArray]] = {}
-"""``_flange_support`` per read-only dry-energy array (the model's per contact), by its id;
-an entry goes with its array, before the id can be reused."""
+"""``_support`` per read-only array, by its id; an entry goes with its array, before the id
+can be reused."""
 
 
-def _flange_support(dry_energy_j: FloatArray) -> tuple[IntArray, IntArray] | None:
-    """``[lo, hi)`` runs of a passage's flange contact on a rail, from its dry energy.
+def _support(values: FloatArray) -> tuple[IntArray, IntArray] | None:
+    """``[lo, hi)`` runs of a read-only array's non-zero elements; None if it is writeable.
 
-    Dry energy is ``mu_dry q_max`` summed over the wheels: positive exactly where some wheel's
-    flange touches. Known only for a read-only array (the model's cached one, shared by every
-    passage of its contact, ``TwinModel._advance``); None for any other (then the caller adds
-    whole arrays).
+    Read-only arrays are those a contact shares with all its passages, made once: the
+    model's dry energy of a rail (``mu_dry q_max`` summed over the wheels, positive exactly
+    where some wheel's flange touches, ``TwinModel._advance``) and a dry top of rail's
+    (``twin.summary.dry_top_of_rail``). A writeable one may change: the caller adds it whole.
     """
-    if dry_energy_j.flags.writeable:
+    if values.flags.writeable:
         return None
-    key = id(dry_energy_j)
+    key = id(values)
     found = _SUPPORTS.get(key)
-    if found is None or found[0]() is not dry_energy_j:
-        edges = np.flatnonzero(np.diff(np.concatenate(([0], dry_energy_j != 0.0, [0])).astype(np.int8)))
+    if found is None or found[0]() is not values:
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], values != 0.0, [0])).astype(np.int8)))
 
         def forget(_: object) -> None:
             _SUPPORTS.pop(key, None)
 
-        found = (weakref.ref(dry_energy_j, forget), edges[0::2].astype(np.int64),
+        found = (weakref.ref(values, forget), edges[0::2].astype(np.int64),
                  edges[1::2].astype(np.int64))
         _SUPPORTS[key] = found
     return found[1], found[2]

@@ -59,6 +59,7 @@ Definitions (SPEC §1, §3, §4):
 """
 
 import math
+import weakref
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -309,18 +310,36 @@ def curve_summary(
     )
 
 
+_DRY_TOR: dict[int, tuple[weakref.ref[PassageContact], float, TorPassageResult]] = {}
+"""``dry_top_of_rail`` per contact (by id, with the top of rail's mu_dry); an entry goes
+with its contact, before the id can be reused."""
+
+
 def dry_top_of_rail(model: TwinModel, contact: PassageContact) -> TorPassageResult:
     """The top of rail of a passage the model skipped (nothing on rails or treads): dry.
 
     Every tread dissipates ``mu_dry q_tor`` (``TreadContact.dry_energy_j``), nothing moves.
+    The same for every passage of a contact: made once, its arrays read-only (a replay asks
+    for it at every passage of a line without top-of-rail units).
     """
     mu_dry = model.line.params.top_of_rail.mu_dry
+    key = id(contact)
+    found = _DRY_TOR.get(key)
+    if found is not None and found[0]() is contact and found[1] == mu_dry:
+        return found[2]
     rails = {}
     for rail in RAILS:
         dry = _track_order(contact.tread[rail].dry_energy_j(mu_dry), contact.reverse)
         zeros = np.zeros_like(dry)
+        dry.flags.writeable = zeros.flags.writeable = False
         rails[rail] = TorRailResult(dry, dry, zeros, zeros)
-    return TorPassageResult(rails, {})
+    result = TorPassageResult(rails, {})
+
+    def forget(_: object) -> None:
+        _DRY_TOR.pop(key, None)
+
+    _DRY_TOR[key] = (weakref.ref(contact, forget), mu_dry, result)
+    return result
 
 
 def curve_summaries(

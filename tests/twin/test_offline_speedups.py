@@ -255,12 +255,15 @@ def test_the_runs_of_a_mask_cover_its_true_segments_exactly() -> None:
 
 
 def test_a_passages_sums_added_where_a_flange_touches_are_the_whole_arrays_sums() -> None:
-    from twin.results import RunResults
+    from twin.results import RunResults, passage_top_of_rail
 
     model = TwinModel(line())
     sums = RunResults.empty(model.line).tracks["T1"]
-    naive = {name: {rail: np.zeros(model.line.geometry["T1"].n_segments) for rail in RAILS}
+    n = model.line.geometry["T1"].n_segments
+    naive = {name: {rail: np.zeros(n) for rail in RAILS}
              for name in ("energy_j", "dry_energy_j", "consumed_mg", "wear_ug")}
+    naive_tor = {name: {rail: np.zeros(n) for rail in RAILS}
+                 for name in ("energy_j", "dry_energy_j", "consumed_mg")}
     touched = 0
     for k in range(12):  # forward and reverse, measured speeds, shots onto wheels and rail
         direction = "reverse" if k % 3 == 2 else "forward"
@@ -269,12 +272,22 @@ def test_a_passages_sums_added_where_a_flange_touches_are_the_whole_arrays_sums(
         shots = [Dispense(f"d{k}", f"g{k % 6}", k * 100 + 50, 0.5 + 0.1 * k,
                           "wheels" if k % 2 else "rail", train_id=f"t{k}")]
         result = model.apply_passage(passage, shots)
-        sums.add_passage(result)
+        tor = passage_top_of_rail(model, result)  # a dry top of rail: shared read-only arrays
+        assert tor is not None
+        sums.add_passage(result, top_of_rail=tor)
         for name, per_rail in naive.items():
             for rail in RAILS:
                 per_rail[rail] += getattr(result.rails[rail], name)
+        for name, per_rail in naive_tor.items():
+            for rail in RAILS:
+                per_rail[rail] += getattr(tor.rails[rail], name)
         touched += sum(int(r.consumed_mg.any()) for r in result.rails.values())
     assert touched > 0  # grease was consumed: the sums are not all dry
     for name, per_rail in naive.items():
         for rail in RAILS:
             assert getattr(sums, name)[rail].tobytes() == per_rail[rail].tobytes(), (name, rail)
+    for name, per_rail in naive_tor.items():
+        for rail in RAILS:
+            got = getattr(sums, f"tor_{name}")[rail]
+            assert got.tobytes() == per_rail[rail].tobytes(), (name, rail)
+    assert sums.tor_dry_energy_j["left"].any()
