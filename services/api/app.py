@@ -54,7 +54,7 @@ from services.api.service import TwinService
 from services.api.settings import ApiSettings
 from services.api.sources.base import TwinSource
 from services.api.stream import LiveHub
-from services.version import package_version
+from services.core.version import package_version
 
 log = logging.getLogger(__name__)
 

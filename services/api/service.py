@@ -65,10 +65,10 @@ from services.api.prometheus import ApiMetrics, sample_lines
 from services.api.settings import ApiSettings
 from services.api.sources.base import FloatArray, LiveView, RailField, TwinSource
 from services.bus.auth import key_matches
+from services.core.version import package_version
 from services.tools.whatif.engine import WhatIfEngine, WhatIfLimits
 from services.tools.whatif.errors import WhatIfError, WhatIfTimeout, WhatIfTooLarge
 from services.tools.whatif.runs import StateCopy
-from services.version import package_version
 from twin.line_model import LineModel, clip_spans
 from twin.lubricator_change import SettingsChangeError, apply_change, dose_g
 

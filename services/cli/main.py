@@ -14,8 +14,8 @@ from collections.abc import Sequence
 
 from schemas.loading import ConfigError
 from services.cli.exits import fail
+from services.core.version import package_version
 from services.tools.simulate.plan import SimulationError
-from services.version import package_version
 from twin.model import TwinError
 
 SUBCOMMANDS: tuple[str, ...] = (

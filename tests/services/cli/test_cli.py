@@ -116,7 +116,7 @@ def test_a_command_line_imports_only_its_own_command() -> None:
 
 
 def test_version_prints_the_package_version(capsys: pytest.CaptureFixture[str]) -> None:
-    from services.version import package_version
+    from services.core.version import package_version
 
     with pytest.raises(SystemExit) as stopped:
         build_parser().parse_args(["--version"])
