@@ -508,18 +508,20 @@ def _curve_segments(line: LineModel, track: str) -> CurveSegments:
     return found
 
 
-_SUPPORTS: dict[int, tuple[weakref.ref[FloatArray], IntArray, IntArray]] = {}
+_SUPPORTS: dict[int, tuple[weakref.ref[FloatArray], IntArray | None, IntArray | None]] = {}
 """``_support`` per read-only array, by its id; an entry goes with its array, before the id
 can be reused."""
 
 
 def _support(values: FloatArray) -> tuple[IntArray, IntArray] | None:
-    """``[lo, hi)`` runs of a read-only array's non-zero elements; None if it is writeable.
+    """``[lo, hi)`` runs of a read-only array's non-zero elements, where they are sparse.
 
-    Read-only arrays are those a contact shares with all its passages, made once: the
-    model's dry energy of a rail (``mu_dry q_max`` summed over the wheels, positive exactly
-    where some wheel's flange touches, ``TwinModel._advance``) and a dry top of rail's
-    (``twin.summary.dry_top_of_rail``). A writeable one may change: the caller adds it whole.
+    None if the array is writeable, or if the runs cover more than half of it (a whole-array
+    add is then the cheaper, with the same bits). Read-only arrays are those a contact
+    shares with all its passages, made once: the model's dry energy of a rail (``mu_dry
+    q_max`` summed over the wheels, positive exactly where some wheel's flange touches,
+    ``TwinModel._advance``) and a dry top of rail's (``twin.summary.dry_top_of_rail``). A
+    writeable one may change: the caller adds it whole.
     """
     if values.flags.writeable:
         return None
@@ -531,10 +533,11 @@ def _support(values: FloatArray) -> tuple[IntArray, IntArray] | None:
         def forget(_: object) -> None:
             _SUPPORTS.pop(key, None)
 
-        found = (weakref.ref(values, forget), edges[0::2].astype(np.int64),
-                 edges[1::2].astype(np.int64))
+        lo, hi = edges[0::2].astype(np.int64), edges[1::2].astype(np.int64)
+        sparse = 2 * int(np.sum(hi - lo)) <= values.shape[0]
+        found = (weakref.ref(values, forget), lo if sparse else None, hi if sparse else None)
         _SUPPORTS[key] = found
-    return found[1], found[2]
+    return None if found[1] is None or found[2] is None else (found[1], found[2])
 
 
 @jit
