@@ -228,7 +228,8 @@ def estimate_contact(
     # test_contact_curved_only.py holds every array to the dense computation, bit for bit):
     # 15-40 % of a generated line's segments, and no dense masked temporaries.
     curved = np.flatnonzero(kappa != 0.0)
-    abs_kappa = np.abs(kappa[curved])
+    kappa_curved = kappa[curved]
+    abs_kappa = np.abs(kappa_curved)
     cant = (geometry.cant_m[::-1] if reverse else geometry.cant_m)[curved]
     v = profile.speed_m_s[curved]
     a_q = v**2 * abs_kappa - params.gravity_m_s2 * cant / params.contact_spacing_m
@@ -257,7 +258,7 @@ def estimate_contact(
     rails = {}
     for rail in RAILS:
         # kappa > 0 bends left: the right rail is outside and takes the flange (SPEC §1).
-        outer = kappa[curved] > 0.0 if rail == "right" else kappa[curved] < 0.0
+        outer = kappa_curved > 0.0 if rail == "right" else kappa_curved < 0.0
         rails[rail] = _outer_rail_contact(
             geometry.n_segments, curved[outer], q_max[:, outer], normal[:, outer],
             creep[:, outer], area[:, outer], params.contact_area_mm2,

@@ -12,7 +12,6 @@ import io
 import json
 import logging
 import math
-import weakref
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Self
@@ -27,6 +26,7 @@ from twin.ensemble import Ensemble
 from twin.events import Dispense, Passage, Weather
 from twin.friction import friction_mu, tor_law, tor_mu_field
 from twin.geometry import RAILS
+from twin.id_cache import IdCache
 from twin.kernel import KernelParameters, RailTransport, transport_rail
 from twin.line_model import LineModel, RailRegions
 from twin.tread import tread_wheelsets
@@ -611,7 +611,7 @@ class TwinModel:
         self._hash = geometry_hash(line)
         # dry fields per cached RailContact, dropped when the contact dies (evicted from
         # the line's contact cache): a strong reference here would defeat its cap
-        self._dry: dict[int, tuple[weakref.ref[RailContact], FloatArray, FloatArray]] = {}
+        self._dry: IdCache[RailContact, tuple[FloatArray, FloatArray]] = IdCache()
         self._kernel_params = KernelParameters.from_params(
             line.params.transport, line.dx_m, line.params.weather.wet_mu_dry
         )
@@ -1527,23 +1527,10 @@ class TwinModel:
         def track_order(a: FloatArray) -> FloatArray:
             return np.ascontiguousarray(a[..., ::-1]) if reverse else a
 
-        cached = self._dry.get(id(rail_contact))
-        if cached is None or cached[0]() is not rail_contact:
-            params = self.line.params.transport
-            # the entry goes when the contact dies, before its id can be reused
-            key = id(rail_contact)
-            dry_cache = self._dry
-
-            def forget(_: object) -> None:
-                dry_cache.pop(key, None)
-
-            cached = (
-                weakref.ref(rail_contact, forget),
-                _read_only(rail_contact.dry_energy_j(params)),
-                _read_only(rail_contact.dry_wear_ug(params, self.line.dx_m)),
-            )
-            self._dry[key] = cached
-        dry = cached[1:]
+        params = self.line.params.transport
+        dry = self._dry.get(rail_contact, lambda c: (
+            _read_only(c.dry_energy_j(params)), _read_only(c.dry_wear_ug(params, self.line.dx_m)),
+        ))
         return RailResult(
             track=passage.track,
             rail=rail,

@@ -22,6 +22,7 @@ from schemas.parameters import TransportParameters
 from twin.climate import LOSS_CAUSES
 from twin.contact import PassageContact
 from twin.geometry import RAILS, CurveSpan
+from twin.id_cache import IdCache
 from twin.jit import jit
 from twin.line_model import LineModel
 from twin.model import PassageResult, TorPassageResult, TwinModel
@@ -287,27 +288,16 @@ class CurveAreas:
 
     def __init__(self, line: LineModel) -> None:
         self.line = line
-        self._areas: dict[int, tuple[weakref.ref[PassageContact], dict[str, float]]] = {}
+        self._areas: IdCache[PassageContact, dict[str, float]] = IdCache()
 
     def of(self, contact: PassageContact, track: str) -> dict[str, float]:
         """The areas of every curve of ``track`` under ``contact``."""
-        found = self._areas.get(id(contact))
-        if found is None or found[0]() is not contact:
-            key = id(contact)
-            areas = self._areas
-
-            def forget(_: object) -> None:
-                areas.pop(key, None)
-
-            found = (weakref.ref(contact, forget), {
-                curve.id: contact_area_length_mm2_m(
-                    contact, curve.outer_rail, curve.first_segment, curve.end_segment,
-                    self.line.dx_m,
-                )[0]
-                for curve in self.line.curves(track)
-            })
-            self._areas[id(contact)] = found
-        return found[1]
+        return self._areas.get(contact, lambda c: {
+            curve.id: contact_area_length_mm2_m(
+                c, curve.outer_rail, curve.first_segment, curve.end_segment, self.line.dx_m,
+            )[0]
+            for curve in self.line.curves(track)
+        })
 
 
 def curve_lubricators(line: LineModel) -> dict[tuple[str, str], list[str]]:
@@ -508,9 +498,8 @@ def _curve_segments(line: LineModel, track: str) -> CurveSegments:
     return found
 
 
-_SUPPORTS: dict[int, tuple[weakref.ref[FloatArray], IntArray | None, IntArray | None]] = {}
-"""``_support`` per read-only array, by its id; an entry goes with its array, before the id
-can be reused."""
+_SUPPORTS: IdCache[FloatArray, tuple[IntArray, IntArray] | None] = IdCache()
+"""``_support`` per read-only array."""
 
 
 def _support(values: FloatArray) -> tuple[IntArray, IntArray] | None:
@@ -523,21 +512,13 @@ def _support(values: FloatArray) -> tuple[IntArray, IntArray] | None:
     ``TwinModel._advance``) and a dry top of rail's (``twin.summary.dry_top_of_rail``). A
     writeable one may change: the caller adds it whole.
     """
-    if values.flags.writeable:
-        return None
-    key = id(values)
-    found = _SUPPORTS.get(key)
-    if found is None or found[0]() is not values:
-        edges = np.flatnonzero(np.diff(np.concatenate(([0], values != 0.0, [0])).astype(np.int8)))
+    return None if values.flags.writeable else _SUPPORTS.get(values, _sparse_runs)
 
-        def forget(_: object) -> None:
-            _SUPPORTS.pop(key, None)
 
-        lo, hi = edges[0::2].astype(np.int64), edges[1::2].astype(np.int64)
-        sparse = 2 * int(np.sum(hi - lo)) <= values.shape[0]
-        found = (weakref.ref(values, forget), lo if sparse else None, hi if sparse else None)
-        _SUPPORTS[key] = found
-    return None if found[1] is None or found[2] is None else (found[1], found[2])
+def _sparse_runs(values: FloatArray) -> tuple[IntArray, IntArray] | None:
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], values != 0.0, [0])).astype(np.int8)))
+    lo, hi = edges[0::2].astype(np.int64), edges[1::2].astype(np.int64)
+    return (lo, hi) if 2 * int(np.sum(hi - lo)) <= values.shape[0] else None
 
 
 @jit

@@ -59,7 +59,6 @@ Definitions (SPEC §1, §3, §4):
 """
 
 import math
-import weakref
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -70,6 +69,7 @@ from schemas.parameters import TransportParameters
 from schemas.summary import CurveSummary, ZoneSummary
 from twin.contact import PassageContact
 from twin.geometry import RAILS, CurveSpan
+from twin.id_cache import IdCache
 from twin.line_model import Zone
 from twin.model import (
     LOST_CARRIED_OFF,
@@ -310,9 +310,8 @@ def curve_summary(
     )
 
 
-_DRY_TOR: dict[int, tuple[weakref.ref[PassageContact], float, TorPassageResult]] = {}
-"""``dry_top_of_rail`` per contact (by id, with the top of rail's mu_dry); an entry goes
-with its contact, before the id can be reused."""
+_DRY_TOR: IdCache[PassageContact, dict[float, TorPassageResult]] = IdCache()
+"""``dry_top_of_rail`` per contact, by the top of rail's mu_dry."""
 
 
 def dry_top_of_rail(model: TwinModel, contact: PassageContact) -> TorPassageResult:
@@ -323,23 +322,17 @@ def dry_top_of_rail(model: TwinModel, contact: PassageContact) -> TorPassageResu
     for it at every passage of a line without top-of-rail units).
     """
     mu_dry = model.line.params.top_of_rail.mu_dry
-    key = id(contact)
-    found = _DRY_TOR.get(key)
-    if found is not None and found[0]() is contact and found[1] == mu_dry:
-        return found[2]
-    rails = {}
-    for rail in RAILS:
-        dry = _track_order(contact.tread[rail].dry_energy_j(mu_dry), contact.reverse)
-        zeros = np.zeros_like(dry)
-        dry.flags.writeable = zeros.flags.writeable = False
-        rails[rail] = TorRailResult(dry, dry, zeros, zeros)
-    result = TorPassageResult(rails, {})
-
-    def forget(_: object) -> None:
-        _DRY_TOR.pop(key, None)
-
-    _DRY_TOR[key] = (weakref.ref(contact, forget), mu_dry, result)
-    return result
+    per_mu = _DRY_TOR.get(contact, lambda _: {})
+    found = per_mu.get(mu_dry)
+    if found is None:
+        rails = {}
+        for rail in RAILS:
+            dry = _track_order(contact.tread[rail].dry_energy_j(mu_dry), contact.reverse)
+            zeros = np.zeros_like(dry)
+            dry.flags.writeable = zeros.flags.writeable = False
+            rails[rail] = TorRailResult(dry, dry, zeros, zeros)
+        found = per_mu[mu_dry] = TorPassageResult(rails, {})
+    return found
 
 
 def curve_summaries(
