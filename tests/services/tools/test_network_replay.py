@@ -7,6 +7,7 @@ full-size day is ``benchmarks/network.py``'s.
 import datetime as dt
 import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -68,7 +69,11 @@ def test_replay_on_two_processes_equals_one_and_each_line_alone(
     two = replay_many(folder, jobs=2, out=tmp_path / "out")
     assert one.digests() == two.digests()
     assert one.totals == two.totals  # the same bits: added up in line order
-    assert len(two.peak_rss_kib()) == 2  # two workers ran
+    # the pool's processes ran the lines, not this one; which of its two workers took which
+    # line is the pool's scheduling (a worker still starting may find three short lines taken)
+    workers = two.peak_rss_kib()
+    assert 1 <= len(workers) <= 2 and os.getpid() not in workers
+    assert {line.worker for line in one.lines} == {os.getpid()}  # jobs=1: in this process
     assert [line.line for line in two.lines] == ["n01", "n02", "n03"]
     expected = {key: 0.0 for key in TOTAL_KEYS}
     for line in two.lines:
