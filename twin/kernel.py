@@ -33,8 +33,9 @@ wheels carry across a zone's edge. The fast path counts the boundaries in the ga
 (no contact, no loss there: only doses change a load, taken in segment order).
 
 Work is skipped only where nothing can change: segments out of flange contact are jumped
-over by precomputed contact runs (doses there are still applied; not with off-contact losses
-on, which walk every segment), and ``exp`` is skipped
+over by precomputed contact runs (doses there are still applied; with off-contact losses on,
+a wheel carrying lubricant walks the gap segment by segment, one carrying none loses nothing
+and jumps; a recorded wheel walks every segment), and ``exp`` is skipped
 where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
 
 At dx = 1 m every step is the seed's own arithmetic, bit for bit; docs/transport.md derives
@@ -246,6 +247,60 @@ def _contact_step(
 
 
 @jit
+def _gap(
+    w: int, i: int, lo: int, carried: float, k: int, kb: int, dose_seg: IntArray,
+    dose_mg: FloatArray, boundary_seg: IntArray, flux: FloatArray, off_lost: FloatArray,
+    p: KernelParameters,
+) -> tuple[float, int, int]:
+    """Wheel ``w`` from segment ``i`` up to ``lo`` (exclusive), out of flange contact there.
+
+    Doses and boundaries are taken in segment order, a boundary before its segment's dose;
+    returns the wheel's load and the next dose's and boundary's indices ``(carried, k, kb)``.
+    Without off-contact losses only doses change the load, so the gap is jumped. With them
+    a wheel carrying lubricant keeps ``off_keep`` of it per segment, segment by segment (the
+    same products as a walk over every segment, so the same bits); a wheel carrying nothing
+    loses nothing (``0 * off_keep`` is 0) and jumps to the next dose.
+    """
+    n_doses = dose_seg.shape[0]
+    n_bnd = boundary_seg.shape[0]
+    if not p.lossy:
+        while True:
+            if kb < n_bnd and boundary_seg[kb] < lo and (
+                k >= n_doses or boundary_seg[kb] <= dose_seg[k]
+            ):
+                flux[kb] += carried
+                kb += 1
+            elif k < n_doses and dose_seg[k] < lo:
+                carried += dose_mg[w, k]
+                k += 1
+            else:
+                break
+        return carried, k, kb
+    while i < lo:
+        if carried == 0.0:  # nothing to lose up to the next dose; boundaries there add 0
+            nxt = lo
+            if k < n_doses and dose_seg[k] < lo:
+                nxt = dose_seg[k]
+            while kb < n_bnd and boundary_seg[kb] < nxt:
+                flux[kb] += carried
+                kb += 1
+            i = nxt
+            if i >= lo:
+                break
+        if kb < n_bnd and boundary_seg[kb] == i:
+            flux[kb] += carried
+            kb += 1
+        if k < n_doses and dose_seg[k] == i:
+            carried += dose_mg[w, k]
+            k += 1
+        kept = carried * p.off_keep
+        off_lost[i] += carried - kept
+        carried = kept
+        i += 1
+    return carried, k, kb
+
+
+@jit
 def _transport_rail(
     rail_mg: FloatArray,
     q_max_j: FloatArray,
@@ -272,9 +327,8 @@ def _transport_rail(
         k = 0
         kb = 0
         row = record_row[w]
-        if row >= 0 or p.lossy:
-            # Recorded wheels walk every segment so their records are complete; with
-            # off-contact losses every wheel does, to lose its share on every segment.
+        if row >= 0:
+            # A recorded wheel walks every segment so its records are complete.
             for i in range(n_seg):
                 if kb < n_bnd and boundary_seg[kb] == i:  # crossing, before the dose here
                     flux[kb] += carried
@@ -282,43 +336,28 @@ def _transport_rail(
                 if k < n_doses and dose_seg[k] == i:
                     carried += dose_mg[w, k]
                     k += 1
-                if row >= 0:
-                    wheel_rec[row, i] = carried
+                wheel_rec[row, i] = carried
                 q = q_max_j[w, i]
                 if q > 0.0:
                     carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
                         carried, rail_mg[i], q, area_mm2[w, i], p, wet[i]
                     )
-                    if row >= 0:
-                        mu_rec[row, i] = mu
+                    mu_rec[row, i] = mu
                     energy_j[i] += energy
                     consumed_mg[i] += consumed
                     wear_ug[i] += wear
                 else:
-                    if row >= 0:
-                        mu_rec[row, i] = np.nan
+                    mu_rec[row, i] = np.nan
                     if p.lossy:
                         kept = carried * p.off_keep
                         off_lost[i] += carried - kept
                         carried = kept
-            if kb < n_bnd and boundary_seg[kb] == n_seg:  # leaving the rail
-                flux[kb] += carried
         else:
+            i = 0  # the first segment not yet passed
             for r in range(run_ptr[w], run_ptr[w + 1]):
                 lo = run_lo[r]
-                # the gap before the run: no contact, no loss, only doses change the load;
-                # boundaries and doses in segment order, a boundary before its segment's dose
-                while True:
-                    if kb < n_bnd and boundary_seg[kb] < lo and (
-                        k >= n_doses or boundary_seg[kb] <= dose_seg[k]
-                    ):
-                        flux[kb] += carried
-                        kb += 1
-                    elif k < n_doses and dose_seg[k] < lo:
-                        carried += dose_mg[w, k]
-                        k += 1
-                    else:
-                        break
+                carried, k, kb = _gap(w, i, lo, carried, k, kb, dose_seg, dose_mg,
+                                      boundary_seg, flux, off_lost, p)
                 for i in range(lo, run_hi[r]):
                     if kb < n_bnd and boundary_seg[kb] == i:
                         flux[kb] += carried
@@ -332,16 +371,13 @@ def _transport_rail(
                     energy_j[i] += energy
                     consumed_mg[i] += consumed
                     wear_ug[i] += wear
-            # after the last run: the rest of the doses and boundaries (up to n_seg)
-            while True:
-                if kb < n_bnd and (k >= n_doses or boundary_seg[kb] <= dose_seg[k]):
-                    flux[kb] += carried
-                    kb += 1
-                elif k < n_doses:
-                    carried += dose_mg[w, k]
-                    k += 1
-                else:
-                    break
+                i = run_hi[r]
+            # after the last run: the rest of the rail, its doses and boundaries below n_seg
+            carried, k, kb = _gap(w, i, n_seg, carried, k, kb, dose_seg, dose_mg,
+                                  boundary_seg, flux, off_lost, p)
+        while kb < n_bnd:  # leaving the rail (boundary n_seg)
+            flux[kb] += carried
+            kb += 1
         wheel_mg[w] = carried
 
 
