@@ -38,6 +38,13 @@ a wheel carrying lubricant walks the gap segment by segment, one carrying none l
 and jumps; a recorded wheel walks every segment), and ``exp`` is skipped
 where its result is exactly ``mu_lub`` in float64 (``twin.friction.saturation_mg``).
 
+Two consecutive wheels in flange contact on the same segments (alike wheelsets, most of a
+train) pass side by side, the second one segment behind the first: it meets every segment's
+rail as the first left it and every output element gets the first wheel's term before the
+second's, so the numbers are those of one wheel after the other, bit for bit
+(``tests/twin/test_kernel.py``), while the processor overlaps the two wheels' chains of
+dependent steps.
+
 At dx = 1 m every step is the seed's own arithmetic, bit for bit; docs/transport.md derives
 the per-metre form and measures how far results move with dx.
 """
@@ -301,6 +308,86 @@ def _gap(
 
 
 @jit
+def _gap_pair(
+    a: int, b: int, i: int, lo: int, ca: float, cb: float, k: int, kb: int,
+    dose_seg: IntArray, dose_mg: FloatArray, boundary_seg: IntArray, flux: FloatArray,
+    off_lost: FloatArray, p: KernelParameters,
+) -> tuple[float, float, int, int]:
+    """``_gap`` for two wheels ``a`` then ``b`` over the same segments, side by side.
+
+    Every element gets ``a``'s term before ``b``'s, as when ``a`` passes first: the same
+    sums. The two loads' losses are two independent chains of products, which the processor
+    overlaps (one wheel's chain alone waits on each multiplication).
+    """
+    n_doses = dose_seg.shape[0]
+    n_bnd = boundary_seg.shape[0]
+    if not p.lossy:
+        while True:
+            if kb < n_bnd and boundary_seg[kb] < lo and (
+                k >= n_doses or boundary_seg[kb] <= dose_seg[k]
+            ):
+                flux[kb] += ca
+                flux[kb] += cb
+                kb += 1
+            elif k < n_doses and dose_seg[k] < lo:
+                ca += dose_mg[a, k]
+                cb += dose_mg[b, k]
+                k += 1
+            else:
+                break
+        return ca, cb, k, kb
+    keep = p.off_keep
+    while i < lo:
+        if ca == 0.0 and cb == 0.0:  # nothing to lose up to the next dose
+            nxt = lo
+            if k < n_doses and dose_seg[k] < lo:
+                nxt = dose_seg[k]
+            while kb < n_bnd and boundary_seg[kb] < nxt:
+                flux[kb] += ca
+                flux[kb] += cb
+                kb += 1
+            i = nxt
+            if i >= lo:
+                break
+        if kb < n_bnd and boundary_seg[kb] == i:
+            flux[kb] += ca
+            flux[kb] += cb
+            kb += 1
+        if k < n_doses and dose_seg[k] == i:
+            ca += dose_mg[a, k]
+            cb += dose_mg[b, k]
+            k += 1
+        stop = lo  # up to the next boundary or dose: the losses alone
+        if kb < n_bnd and boundary_seg[kb] < stop:
+            stop = boundary_seg[kb]
+        if k < n_doses and dose_seg[k] < stop:
+            stop = dose_seg[k]
+        stop = max(stop, i + 1)
+        for j in range(i, stop):
+            kept_a = ca * keep
+            off_lost[j] += ca - kept_a
+            ca = kept_a
+            kept_b = cb * keep
+            off_lost[j] += cb - kept_b
+            cb = kept_b
+        i = stop
+    return ca, cb, k, kb
+
+
+@jit
+def _same_runs(runs: ContactRuns, a: int, b: int) -> bool:
+    """Whether wheels ``a`` and ``b`` are in flange contact on the same segments."""
+    ptr, lo, hi = runs
+    n = ptr[a + 1] - ptr[a]
+    if ptr[b + 1] - ptr[b] != n:
+        return False
+    for j in range(n):  # noqa: SIM110 - a compiled loop, not a generator
+        if lo[ptr[a] + j] != lo[ptr[b] + j] or hi[ptr[a] + j] != hi[ptr[b] + j]:
+            return False
+    return True
+
+
+@jit
 def _transport_rail(
     rail_mg: FloatArray,
     q_max_j: FloatArray,
@@ -322,25 +409,27 @@ def _transport_rail(
     run_ptr, run_lo, run_hi = runs
     n_doses = dose_seg.shape[0]
     n_bnd = boundary_seg.shape[0]
-    for w in range(n_wheels):
-        carried = wheel_mg[w]
-        k = 0
-        kb = 0
-        row = record_row[w]
+    w = 0
+    while w < n_wheels:
+        a = w
+        ca = wheel_mg[a]
+        k_a = 0
+        kb_a = 0
+        row = record_row[a]
         if row >= 0:
             # A recorded wheel walks every segment so its records are complete.
             for i in range(n_seg):
-                if kb < n_bnd and boundary_seg[kb] == i:  # crossing, before the dose here
-                    flux[kb] += carried
-                    kb += 1
-                if k < n_doses and dose_seg[k] == i:
-                    carried += dose_mg[w, k]
-                    k += 1
-                wheel_rec[row, i] = carried
-                q = q_max_j[w, i]
+                if kb_a < n_bnd and boundary_seg[kb_a] == i:  # crossing, before the dose here
+                    flux[kb_a] += ca
+                    kb_a += 1
+                if k_a < n_doses and dose_seg[k_a] == i:
+                    ca += dose_mg[a, k_a]
+                    k_a += 1
+                wheel_rec[row, i] = ca
+                q = q_max_j[a, i]
                 if q > 0.0:
-                    carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
-                        carried, rail_mg[i], q, area_mm2[w, i], p, wet[i]
+                    ca, rail_mg[i], mu, energy, consumed, wear = _contact_step(
+                        ca, rail_mg[i], q, area_mm2[a, i], p, wet[i]
                     )
                     mu_rec[row, i] = mu
                     energy_j[i] += energy
@@ -349,36 +438,79 @@ def _transport_rail(
                 else:
                     mu_rec[row, i] = np.nan
                     if p.lossy:
-                        kept = carried * p.off_keep
-                        off_lost[i] += carried - kept
-                        carried = kept
-        else:
-            i = 0  # the first segment not yet passed
-            for r in range(run_ptr[w], run_ptr[w + 1]):
-                lo = run_lo[r]
-                carried, k, kb = _gap(w, i, lo, carried, k, kb, dose_seg, dose_mg,
-                                      boundary_seg, flux, off_lost, p)
-                for i in range(lo, run_hi[r]):
-                    if kb < n_bnd and boundary_seg[kb] == i:
-                        flux[kb] += carried
-                        kb += 1
-                    if k < n_doses and dose_seg[k] == i:
-                        carried += dose_mg[w, k]
-                        k += 1
-                    carried, rail_mg[i], mu, energy, consumed, wear = _contact_step(
-                        carried, rail_mg[i], q_max_j[w, i], area_mm2[w, i], p, wet[i]
+                        kept = ca * p.off_keep
+                        off_lost[i] += ca - kept
+                        ca = kept
+            while kb_a < n_bnd:  # leaving the rail (boundary n_seg)
+                flux[kb_a] += ca
+                kb_a += 1
+            wheel_mg[a] = ca
+            w += 1
+            continue
+        # The next wheel runs beside this one, one segment behind, where both touch the same
+        # segments (alike wheelsets): it meets each segment's rail after this one, as when it
+        # follows the whole way, and the two wheels' chains of steps overlap in the processor.
+        pair = w + 1 < n_wheels and record_row[w + 1] < 0 and _same_runs(runs, w, w + 1)
+        b = w + 1 if pair else w
+        cb = wheel_mg[b] if pair else 0.0
+        k_b = 0
+        kb_b = 0
+        i = 0  # the first segment not yet passed
+        for r in range(run_ptr[a], run_ptr[a + 1]):
+            lo = run_lo[r]
+            hi = run_hi[r]
+            if pair:  # both wheels have passed every dose and boundary before segment i
+                ca, cb, k_a, kb_a = _gap_pair(a, b, i, lo, ca, cb, k_a, kb_a, dose_seg, dose_mg,
+                                            boundary_seg, flux, off_lost, p)
+                k_b, kb_b = k_a, kb_a
+            else:
+                ca, k_a, kb_a = _gap(a, i, lo, ca, k_a, kb_a, dose_seg, dose_mg, boundary_seg, flux,
+                                   off_lost, p)
+            for t in range(lo, hi + 1 if pair else hi):
+                if t < hi:  # wheel a at segment t
+                    if kb_a < n_bnd and boundary_seg[kb_a] == t:
+                        flux[kb_a] += ca
+                        kb_a += 1
+                    if k_a < n_doses and dose_seg[k_a] == t:
+                        ca += dose_mg[a, k_a]
+                        k_a += 1
+                    ca, rail_mg[t], mu, energy, consumed, wear = _contact_step(
+                        ca, rail_mg[t], q_max_j[a, t], area_mm2[a, t], p, wet[t]
                     )
-                    energy_j[i] += energy
-                    consumed_mg[i] += consumed
-                    wear_ug[i] += wear
-                i = run_hi[r]
-            # after the last run: the rest of the rail, its doses and boundaries below n_seg
-            carried, k, kb = _gap(w, i, n_seg, carried, k, kb, dose_seg, dose_mg,
-                                  boundary_seg, flux, off_lost, p)
-        while kb < n_bnd:  # leaving the rail (boundary n_seg)
-            flux[kb] += carried
-            kb += 1
-        wheel_mg[w] = carried
+                    energy_j[t] += energy
+                    consumed_mg[t] += consumed
+                    wear_ug[t] += wear
+                if pair and t > lo:  # wheel b at segment t - 1, which a has left
+                    s = t - 1
+                    if kb_b < n_bnd and boundary_seg[kb_b] == s:
+                        flux[kb_b] += cb
+                        kb_b += 1
+                    if k_b < n_doses and dose_seg[k_b] == s:
+                        cb += dose_mg[b, k_b]
+                        k_b += 1
+                    cb, rail_mg[s], mu, energy, consumed, wear = _contact_step(
+                        cb, rail_mg[s], q_max_j[b, s], area_mm2[b, s], p, wet[s]
+                    )
+                    energy_j[s] += energy
+                    consumed_mg[s] += consumed
+                    wear_ug[s] += wear
+            i = hi
+        # after the last run: the rest of the rail, its doses and boundaries below n_seg
+        if pair:
+            ca, cb, k_a, kb_a = _gap_pair(a, b, i, n_seg, ca, cb, k_a, kb_a, dose_seg, dose_mg,
+                                        boundary_seg, flux, off_lost, p)
+        else:
+            ca, k_a, kb_a = _gap(a, i, n_seg, ca, k_a, kb_a, dose_seg, dose_mg, boundary_seg, flux,
+                               off_lost, p)
+        while kb_a < n_bnd:  # leaving the rail (boundary n_seg)
+            flux[kb_a] += ca
+            if pair:
+                flux[kb_a] += cb
+            kb_a += 1
+        wheel_mg[a] = ca
+        if pair:
+            wheel_mg[b] = cb
+        w += 2 if pair else 1
 
 
 def transport_rail(

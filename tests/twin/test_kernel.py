@@ -254,6 +254,53 @@ def test_kernel_bit_exact_fixed_case() -> None:
     assert_matches_oracle(case, exact=True)
 
 
+@SETTINGS
+@given(kernel_cases(max_wheels=6, max_seg=40), st.lists(st.booleans(), min_size=5, max_size=5))
+def test_kernel_matches_oracle_with_alike_wheels(case: Case, alike: list[bool]) -> None:
+    """Wheels in flange contact on the same segments as the wheel before them (alike
+    wheelsets, the common case of a real train) pass side by side in the kernel, one segment
+    behind: still the oracle's numbers, bit for bit, with and without losses, doses,
+    boundaries, records and rain."""
+    q = case.q_max_j.copy()
+    for w in range(1, case.n_wheels):
+        if alike[w - 1]:  # wheel w touches where wheel w - 1 does, with loads of its own
+            q[w] = np.where(q[w - 1] > 0.0, np.maximum(q[w], 0.5) + 0.25 * w, 0.0)
+    case.q_max_j = q
+    if case.area_mm2 is not None:
+        case.area_mm2 = np.where(q > 0.0, case.area_mm2, 50.0)
+    assert_matches_oracle(case, exact=BIT_EXACT)
+
+
+def test_kernel_alike_wheels_fixed_case() -> None:
+    """Six alike wheels over greased and dry stretches, with doses and zone boundaries in
+    the gaps and the runs, fling-off losses on: equal to the oracle, exactly (the wheels'
+    terms added to each segment and boundary in wheel order)."""
+    rng = np.random.default_rng(20261225)
+    n_wheels, n_seg = 6, 300
+    touch = np.ones(n_seg, dtype=bool)
+    touch[40:90] = False
+    touch[150:152] = False
+    touch[200:260] = False
+    q = np.where(touch, rng.uniform(200.0, 1500.0, (n_wheels, n_seg)), 0.0)
+    rail = np.where(rng.random(n_seg) < 0.9, rng.uniform(0.0, 300.0, n_seg), 0.0)
+    segs = [5, 41, 60, 151, 210, 299]
+    case = Case(
+        boundaries=[0, 5, 40, 41, 89, 90, 150, 205, 299, 300],
+        rail_mg=rail,
+        q_max_j=q,
+        area_mm2=rng.uniform(20.0, 200.0, (n_wheels, n_seg)),
+        dose_seg=segs,
+        dose_mg=rng.uniform(0.0, 40.0, (n_wheels, len(segs))) * rng.uniform(0.01, 3.0, (n_wheels, 1)),
+        wheel_mg_in=np.array([0.0, 3.0, 0.7, 11.0, 0.01, 5.0]),  # sums that round by order
+        record_wheels=(),
+        params=TransportParameters(off_contact_loss_per_m=0.002),
+        dx_m=1.0,
+    )
+    assert_matches_oracle(case, exact=True)
+    case.record_wheels = (1,)  # a recorded wheel walks alone; the others pair around it
+    assert_matches_oracle(case, exact=True)
+
+
 # ----- chunking ------------------------------------------------------------------------------
 @SETTINGS
 @given(kernel_cases(), st.lists(st.floats(0.0, 1.0), max_size=4))
