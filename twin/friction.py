@@ -79,6 +79,41 @@ def _friction_field(
         out[i] = contact_mu(v[i], law)
 
 
+def count_below(
+    lubricant_mg: npt.NDArray[np.float64], per_m: float, law: FrictionLaw,
+    wet: npt.NDArray[np.bool_] | None, wet_law: FrictionLaw, first: npt.NDArray[np.int64],
+    end: npt.NDArray[np.int64], mu_threshold: float,
+) -> npt.NDArray[np.int64]:
+    """Per span ``[first[k], end[k])``: the segments whose friction is below ``mu_threshold``.
+
+    Segment ``i``'s friction is ``contact_mu(lubricant_mg[i] * per_m, law)`` (``wet_law``
+    where ``wet[i]``), the very products and law of ``friction_mu`` on that segment: the
+    count of ``friction_mu(...) < mu_threshold`` over each span, without the field's arrays
+    (``tests/twin/test_offline_shortcuts.py``).
+    """
+    counts = np.zeros(first.shape[0], dtype=np.int64)
+    no_rain = np.zeros(0, dtype=np.bool_)
+    _count_below(lubricant_mg, per_m, law, no_rain if wet is None else wet, wet_law,
+                 first, end, mu_threshold, counts)
+    return counts
+
+
+@jit
+def _count_below(
+    lubricant_mg: npt.NDArray[np.float64], per_m: float, law: FrictionLaw,
+    wet: npt.NDArray[np.bool_], wet_law: FrictionLaw, first: npt.NDArray[np.int64],
+    end: npt.NDArray[np.int64], mu_threshold: float, counts: npt.NDArray[np.int64],
+) -> None:
+    raining = wet.shape[0] > 0
+    for k in range(first.shape[0]):
+        n = 0
+        for i in range(first[k], end[k]):
+            here = wet_law if raining and wet[i] else law
+            if contact_mu(lubricant_mg[i] * per_m, here) < mu_threshold:
+                n += 1
+        counts[k] = n
+
+
 def saturation_mg(params: TransportParameters) -> float:
     """Contact lubricant (mg) above which the friction law gives exactly ``mu_lub`` in float64.
 

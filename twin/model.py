@@ -24,7 +24,7 @@ from twin.climate import LOSS_CAUSES, TrackClimate, settle_segments, weather_seg
 from twin.contact import PassageContact, RailContact
 from twin.ensemble import Ensemble
 from twin.events import Dispense, Passage, Weather
-from twin.friction import friction_mu, tor_law, tor_mu_field
+from twin.friction import count_below, friction_mu, tor_law, tor_mu_field
 from twin.geometry import RAILS
 from twin.id_cache import IdCache
 from twin.kernel import KernelParameters, RailTransport, transport_rail
@@ -729,6 +729,19 @@ class TwinModel:
             here = wet[segments]
             mu[here] = friction_mu(per_m[here], self._kernel_params.friction_wet)
         return mu
+
+    def count_below(
+        self, track: str, rail: str, first: npt.NDArray[np.int64], end: npt.NDArray[np.int64],
+        mu_threshold: float,
+    ) -> npt.NDArray[np.int64]:
+        """Per span ``[first[k], end[k])``: the segments with ``mu_field`` below a threshold.
+
+        Counted segment by segment on the rail's lubricant (``twin.friction.count_below``),
+        the field's own products and law, without making the field.
+        """
+        kernel = self._kernel_params
+        return count_below(self._rail_mg[(track, rail)], kernel.per_m, kernel.friction,
+                           self.wet(track), kernel.friction_wet, first, end, mu_threshold)
 
     def wet(self, track: str) -> npt.NDArray[np.bool_] | None:
         """Where rain is in force on ``track`` (segments, track order).

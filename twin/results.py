@@ -132,17 +132,21 @@ class TrackResults:
     ) -> None:
         """Record each curve's lubricated length (m) in ``fields`` (per rail) at a time.
 
-        ``fields`` a model: its published field now, of the curves' segments only
-        (``TwinModel.mu_at``: every curve of a rail at once), not of the whole track.
+        ``fields`` a model: its published field now, counted on the curves' segments only
+        (``TwinModel.count_below``: every curve of a rail in one compiled pass), not made.
         """
         params = line.params.transport
         curves = line.curves(self.track)
+        if isinstance(fields, TwinModel):
+            lengths = {}
+            for rail, (ids, first, end) in _curve_spans(line, self.track).items():
+                counts = fields.count_below(self.track, rail, first, end, params.mu_mid)
+                for curve_id, count in zip(ids, counts.tolist(), strict=True):
+                    lengths[curve_id] = float(count) * line.dx_m
+            self.timeline.append((exit_time_ns, {c.id: lengths[c.id] for c in curves}))
+            return
         segments = _curve_segments(line, self.track)
-        mu = {
-            rail: fields.mu_at(self.track, rail, index) if isinstance(fields, TwinModel)
-            else np.asarray(fields[rail])[index]
-            for rail, (index, _) in segments.items()
-        }
+        mu = {rail: np.asarray(fields[rail])[index] for rail, (index, _) in segments.items()}
         # lubricated_length_m of each curve (a count of segments below mu_mid, times dx) from
         # one running count per rail: the counts are integers, so exactly the same lengths
         below = {
@@ -477,6 +481,32 @@ _CURVE_SEGMENTS: "weakref.WeakKeyDictionary[LineModel, dict[str, CurveSegments]]
 )
 CurveSegments = dict[str, tuple[npt.NDArray[np.intp], dict[str, tuple[int, int]]]]
 """Per outer rail: the segments of its curves end to end, and each curve's ``[lo, hi)`` there."""
+
+
+CurveSpans = dict[str, tuple[list[str], IntArray, IntArray]]
+"""Per outer rail of a track: its curves' ids, first segments and end segments."""
+
+_CURVE_SPANS: "weakref.WeakKeyDictionary[LineModel, dict[str, CurveSpans]]" = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _curve_spans(line: LineModel, track: str) -> CurveSpans:
+    """The curves of a track per outer rail, as spans of segments (``add_lengths``), kept."""
+    per_track = _CURVE_SPANS.setdefault(line, {})
+    found = per_track.get(track)
+    if found is None:
+        spans: dict[str, tuple[list[str], list[int], list[int]]] = {}
+        for curve in line.curves(track):
+            ids, first, end = spans.setdefault(curve.outer_rail, ([], [], []))
+            ids.append(curve.id)
+            first.append(curve.first_segment)
+            end.append(curve.end_segment)
+        found = per_track[track] = {
+            rail: (ids, np.asarray(first, dtype=np.int64), np.asarray(end, dtype=np.int64))
+            for rail, (ids, first, end) in spans.items()
+        }
+    return found
 
 
 def _curve_segments(line: LineModel, track: str) -> CurveSegments:

@@ -183,3 +183,44 @@ def test_curve_lengths_from_the_curves_segments_are_those_of_the_whole_field() -
                                       c.end_segment)
             for c in line.curves("T1")
         })
+
+
+def test_counts_below_a_threshold_are_those_of_the_field_span_by_span() -> None:
+    """``count_below`` against ``friction_mu`` made over the whole rail, masked and summed:
+    random lubricant around the threshold, spans touching both ends, rain on some segments."""
+    from schemas.parameters import TransportParameters
+    from twin.friction import FrictionLaw, count_below, friction_mu
+
+    params = TransportParameters()
+    law = FrictionLaw.from_params(params)
+    wet_law = FrictionLaw.from_params(params.model_copy(update={"mu_dry": 0.3}))
+    rng = np.random.default_rng(11)
+    n = 500
+    lubricant = np.where(rng.random(n) < 0.3, 0.0, rng.uniform(0.0, 8.0, n))
+    first = np.array([0, 17, 100, 250, 499, 300], dtype=np.int64)
+    end = np.array([17, 18, 250, 500, 500, 300], dtype=np.int64)
+    for per_m, wet in ((1.0, None), (0.5, rng.random(n) < 0.4)):
+        mu = friction_mu(lubricant * per_m, law)
+        if wet is not None:
+            mu[wet] = friction_mu((lubricant * per_m)[wet], wet_law)
+        below = mu < params.mu_mid
+        naive = [int(below[a:b].sum()) for a, b in zip(first, end, strict=True)]
+        counts = count_below(lubricant, per_m, law, wet, wet_law, first, end, params.mu_mid)
+        assert counts.tolist() == naive
+        assert 0 < sum(naive) < n  # both sides of the threshold are met
+
+
+def test_curve_lengths_of_a_rail_greased_end_to_end_count_every_curve_segment() -> None:
+    """Every segment of every curve below mu_mid: each curve's whole length, no more."""
+    from twin.results import RunResults
+
+    curves = [CURVE, {**CURVE, "id": "C2", "start_m": 600, "end_m": 800, "turns": "right"}]
+    model = TwinModel(LineModel(small_line(curves=curves, lubricators=[FLANGE_UNIT])))
+    for rail in ("left", "right"):
+        model._rail_mg[("T1", rail)][:] = 50.0  # mg per metre: mu far below mu_mid
+    results = RunResults.empty(model.line).tracks["T1"]
+    results.add_lengths(model.line, 7, model)
+    expected = {c.id: float(c.end_segment - c.first_segment) * model.line.dx_m
+                for c in model.line.curves("T1")}
+    assert results.timeline == [(7, expected)]
+    assert set(expected) == {"C1", "C2"} and all(v > 0.0 for v in expected.values())
