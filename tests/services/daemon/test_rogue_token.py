@@ -7,6 +7,7 @@ real daemon the refusal says that one answers.
 """
 
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -45,8 +46,16 @@ def test_a_rogue_token_stops_the_start_naming_its_holder(tmp_path: Path) -> None
         try:
             assert again.session is not None
             own = f"lubtwin/demo/daemon/{again.session.zid()}"
-            replies = list(rogue.liveliness().get("lubtwin/demo/daemon/*", timeout=2.0))
-            assert [str(r.ok.key_expr) for r in replies if r.ok is not None] == [own]
+            # its token reaches the other session a moment after the start (on a loaded machine
+            # the first query once found none yet), so ask until a holder answers
+            deadline = time.monotonic() + 10.0
+            while True:
+                replies = list(rogue.liveliness().get("lubtwin/demo/daemon/*", timeout=2.0))
+                held = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+                if held or time.monotonic() > deadline:
+                    break
+                time.sleep(0.1)
+            assert held == [own]
         finally:
             again.stop()
 
