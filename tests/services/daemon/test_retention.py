@@ -235,7 +235,9 @@ def snapshot_file(db: sqlite3.Connection, state_dir: Path, pos: int) -> Path:
 
 def test_verify_names_a_journal_gap_and_a_snapshot_that_does_not_restore(tmp_path: Path) -> None:
     state_dir = tmp_path / "state"
-    daemon = Daemon(settings(state_dir, mcap_log=False), [load_line("demo")])
+    # three snapshots kept: the oldest lies a whole snapshot_every before the last event (with
+    # two, a periodic one next to the stop's left no position to take out below the last)
+    daemon = Daemon(settings(state_dir, mcap_log=False, snapshots_keep=3), [load_line("demo")])
     daemon.start()
     try:
         feed(daemon, events(10))
@@ -244,8 +246,11 @@ def test_verify_names_a_journal_gap_and_a_snapshot_that_does_not_restore(tmp_pat
     assert verify_state(state_dir) == []
     assert main(["state", "verify", str(state_dir)]) == 0
     with sqlite3.connect(state_dir / "journal.sqlite3") as db:
-        newest, oldest = (p for (p,) in db.execute(
-            "SELECT pos FROM snapshots WHERE line = 'demo' ORDER BY pos DESC"))
+        kept = [p for (p,) in db.execute(
+            "SELECT pos FROM snapshots WHERE line = 'demo' ORDER BY pos DESC")]
+        newest, oldest = kept[0], kept[-1]
+        last = db.execute("SELECT MAX(pos) FROM events").fetchone()[0]
+        assert oldest + 2 < last, (kept, last)
         db.execute("DELETE FROM events WHERE pos = ?", (oldest + 2,))
         # garbage under a matching checksum: stored so, it must still fail to restore
         snapshot_file(db, state_dir, newest).write_bytes(b"garbage")
