@@ -136,29 +136,19 @@ class TrackResults:
         (``TwinModel.count_below``: every curve of a rail in one compiled pass), not made.
         """
         params = line.params.transport
-        curves = line.curves(self.track)
-        if isinstance(fields, TwinModel):
-            lengths = {}
-            for rail, (ids, first, end) in _curve_spans(line, self.track).items():
-                counts = fields.count_below(self.track, rail, first, end, params.mu_mid)
-                for curve_id, count in zip(ids, counts.tolist(), strict=True):
-                    lengths[curve_id] = float(count) * line.dx_m
-            self.timeline.append((exit_time_ns, {c.id: lengths[c.id] for c in curves}))
-            return
-        segments = _curve_segments(line, self.track)
-        mu = {rail: np.asarray(fields[rail])[index] for rail, (index, _) in segments.items()}
-        # lubricated_length_m of each curve (a count of segments below mu_mid, times dx) from
-        # one running count per rail: the counts are integers, so exactly the same lengths
-        below = {
-            rail: np.concatenate(([0], np.cumsum(lubricated_mask(values, params))))
-            for rail, values in mu.items()
-        }
         lengths = {}
-        for curve in curves:
-            lo, hi = segments[curve.outer_rail][1][curve.id]
-            count = below[curve.outer_rail]
-            lengths[curve.id] = float(count[hi] - count[lo]) * line.dx_m
-        self.timeline.append((exit_time_ns, lengths))
+        for rail, (ids, first, end) in _curve_spans(line, self.track).items():
+            if isinstance(fields, TwinModel):
+                counts = fields.count_below(self.track, rail, first, end, params.mu_mid).tolist()
+            else:
+                below = lubricated_mask(np.asarray(fields[rail]), params)
+                counts = [int(np.count_nonzero(below[a:b]))
+                          for a, b in zip(first.tolist(), end.tolist(), strict=True)]
+            for curve_id, count in zip(ids, counts, strict=True):
+                lengths[curve_id] = float(count) * line.dx_m
+        self.timeline.append(
+            (exit_time_ns, {curve.id: lengths[curve.id] for curve in line.curves(self.track)})
+        )
 
     def add_published_field(self, rail: str, mu: npt.NDArray[np.floating], mu_mid: float) -> None:
         """Add a rail's published field after a passage (any float dtype) to the sums."""
@@ -476,13 +466,6 @@ def run_totals(runs: Sequence[RunResults], interfaces: Mapping[str, str]) -> Run
     )
 
 
-_CURVE_SEGMENTS: "weakref.WeakKeyDictionary[LineModel, dict[str, CurveSegments]]" = (
-    weakref.WeakKeyDictionary()
-)
-CurveSegments = dict[str, tuple[npt.NDArray[np.intp], dict[str, tuple[int, int]]]]
-"""Per outer rail: the segments of its curves end to end, and each curve's ``[lo, hi)`` there."""
-
-
 CurveSpans = dict[str, tuple[list[str], IntArray, IntArray]]
 """Per outer rail of a track: its curves' ids, first segments and end segments."""
 
@@ -505,25 +488,6 @@ def _curve_spans(line: LineModel, track: str) -> CurveSpans:
         found = per_track[track] = {
             rail: (ids, np.asarray(first, dtype=np.int64), np.asarray(end, dtype=np.int64))
             for rail, (ids, first, end) in spans.items()
-        }
-    return found
-
-
-def _curve_segments(line: LineModel, track: str) -> CurveSegments:
-    """The segments of a track's curves per outer rail (``TrackResults.add_lengths``), kept."""
-    per_track = _CURVE_SEGMENTS.setdefault(line, {})
-    found = per_track.get(track)
-    if found is None:
-        parts: dict[str, list[npt.NDArray[np.intp]]] = {}
-        where: dict[str, dict[str, tuple[int, int]]] = {}
-        for curve in line.curves(track):
-            rail = curve.outer_rail
-            lo = sum(len(p) for p in parts.get(rail, []))
-            parts.setdefault(rail, []).append(np.arange(curve.first_segment, curve.end_segment))
-            where.setdefault(rail, {})[curve.id] = (lo, lo + curve.end_segment - curve.first_segment)
-        found = per_track[track] = {
-            rail: (np.concatenate(chunks).astype(np.intp), where[rail])
-            for rail, chunks in parts.items()
         }
     return found
 
